@@ -1,0 +1,121 @@
+"""Gradient-safe elementary maths: every singular operation in diffshade lives here.
+
+Each helper is finite in value *and* gradient at its singular point, using the
+"double where" pattern: the unsafe branch is fed a harmless placeholder where it
+would be singular, so its (discarded) derivative is never NaN or inf. Elsewhere
+each function equals the plain expression exactly, so gradients match finite
+differences. `tests/test_numerics.py` checks every helper at its singular point.
+
+Neighbours: everything else imports from here; nothing here imports diffshade.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+__all__ = [
+    "tiny",
+    "safe_sqrt",
+    "safe_norm",
+    "safe_normalize",
+    "safe_div",
+    "safe_pow",
+    "safe_acos",
+    "clamped_dot",
+    "clamp_min",
+    "MIN_LIGHT_DISTANCE",
+]
+
+#: Distances from a point or spot light to a shaded point are clamped to at least
+#: this (in scene units) before the attenuation ``1 / (c + l d + q d^2)`` is
+#: evaluated, so a light *at* the surface (d -> 0, c = 0) gives a large but finite
+#: value. 1e-4 is far below any scene scale diffshade is used at (unit spheres,
+#: rooms of a few units) yet keeps 1/d^2 <= 1e8, well inside float32.
+MIN_LIGHT_DISTANCE = 1e-4
+
+
+def tiny(x):
+    """Smallest positive normal number of ``x``'s floating dtype."""
+    return jnp.finfo(jnp.result_type(x, jnp.float32)).tiny
+
+
+def safe_sqrt(x):
+    """``sqrt(max(x, 0))`` with a finite gradient (0) at and below 0.
+
+    d/dx sqrt(x) = 1 / (2 sqrt x) is infinite at 0; the placeholder 1 keeps the
+    discarded branch finite.
+    """
+    x = jnp.asarray(x)
+    ok = x > 0
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, x, 1.0)), 0.0)
+
+
+def safe_norm(v, axis=-1, keepdims=False):
+    """Euclidean norm along ``axis``; value and gradient 0 for a zero vector."""
+    return safe_sqrt(jnp.sum(v * v, axis=axis, keepdims=keepdims))
+
+
+def safe_normalize(v, axis=-1):
+    """``v / |v|``, or the zero vector where ``|v|`` is 0 (or below ``tiny``).
+
+    A zero-length normal or light vector has no direction; returning zero makes
+    every cosine built from it 0, so such a point receives only ambient light,
+    instead of NaN spreading through an image and its gradient.
+    """
+    sq = jnp.sum(v * v, axis=axis, keepdims=True)
+    ok = sq > tiny(v) ** 0.5  # |v|^2 > ~1e-19 (f32) / 1e-154 (f64): 1/|v| is finite
+    inv = jnp.where(ok, 1.0 / jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+    return v * inv
+
+
+def safe_div(a, b, eps=None):
+    """``a / b`` with ``|b|`` raised to at least ``eps`` (sign kept, 0 -> +eps).
+
+    ``eps`` defaults to the dtype's ``tiny``; the gradient w.r.t. ``b`` is 0 where
+    the clamp is active.
+    """
+    b = jnp.asarray(b)
+    eps = tiny(b) if eps is None else eps
+    sign = jnp.where(b < 0, -1.0, 1.0)
+    return a / (sign * jnp.maximum(jnp.abs(b), eps))
+
+
+def safe_pow(x, n):
+    """``x ** n`` for ``x >= 0``, ``n >= 1`` (a Phong ``cos^n`` with fitted ``n``).
+
+    ``d/dn x^n = x^n log x`` is ``0 * -inf = NaN`` at ``x = 0`` and
+    ``d/dx x^n = n x^(n-1)`` is NaN for ``x < 0``; below ``tiny`` the value is 0
+    and both gradients are 0 (for n = 1 the true d/dx is 1 there, but the jump is
+    below ``tiny``). Negative ``x`` (a cosine behind the surface) gives 0.
+    Implemented with ``jnp.power`` so that a compiled renderer that needs no
+    specular term is visibly free of ``pow`` in its jaxpr.
+    """
+    x = jnp.asarray(x)
+    ok = x > tiny(x)
+    return jnp.where(ok, jnp.power(jnp.where(ok, x, 1.0), n), 0.0)
+
+
+def safe_acos(x):
+    """``arccos`` of ``x`` clipped to ``[-1, 1]``, with a finite gradient at +-1.
+
+    d/dx acos x = -1/sqrt(1 - x^2) is infinite at |x| = 1; the argument is kept a
+    hair inside so the gradient is large but finite (it is only used for spot
+    light angles, where |x| = 1 means exactly on the axis).
+    """
+    x = jnp.asarray(x)
+    lim = 1.0 - jnp.finfo(jnp.result_type(x, jnp.float32)).eps
+    return jnp.arccos(jnp.clip(x, -lim, lim))
+
+
+def clamped_dot(a, b, axis=-1):
+    """``max(a . b, 0)``: a cosine that is 0 when the light is below the horizon.
+
+    At exactly 0 JAX's ``maximum`` takes the average of the two one-sided
+    slopes, which is also what a central difference gives.
+    """
+    return jnp.maximum(jnp.sum(a * b, axis=axis), 0.0)
+
+
+def clamp_min(x, lo):
+    """``max(x, lo)``; named so that every clamp in diffshade is greppable here."""
+    return jnp.maximum(x, lo)

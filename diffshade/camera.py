@@ -1,0 +1,158 @@
+"""Perspective pinhole camera whose pixel rays are exactly Mitsuba 3's ``perspective`` sensor.
+
+Convention (DESIGN.md, checked against Mitsuba renders in ``tests/test_camera.py``):
+``look_at(origin, target, up)`` gives ``dir = normalize(target - origin)``,
+``left = normalize(cross(up, dir))``, ``up' = cross(dir, left)``. Pixel (row i,
+column j) of a W x H film has ``u = (j + 0.5) / W``, ``v = (i + 0.5) / H`` and ray
+direction ``normalize(t (1 - 2u) left + t (1 - 2v) / a up' + dir)`` with
+``t = tan(fov_x / 2)`` and ``a = W / H``. Row 0 is the top of the image.
+
+Neighbours: geometry.py builds meshes, visibility.py casts these rays.
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import numpy as np
+
+__all__ = ["Camera", "look_at"]
+
+_FOV_AXES = ("x", "y", "smaller", "larger")
+
+
+def _normalize(v):
+    v = np.asarray(v, dtype=np.float64)
+    n = np.linalg.norm(v)
+    if not np.isfinite(n) or n == 0.0:
+        raise ValueError(f"cannot normalise the zero or non-finite vector {v.tolist()}")
+    return v / n
+
+
+def look_at(origin, target, up):
+    """Camera frame ``(origin, left, up', dir)`` as float64 arrays, Mitsuba's ``look_at``."""
+    origin = np.asarray(origin, dtype=np.float64)
+    direction = _normalize(np.asarray(target, dtype=np.float64) - origin)
+    left = np.cross(np.asarray(up, dtype=np.float64), direction)
+    if np.linalg.norm(left) < 1e-12:
+        raise ValueError("look_at: 'up' is parallel to the viewing direction")
+    left = _normalize(left)
+    return origin, left, np.cross(direction, left), direction
+
+
+class Camera(eqx.Module):
+    """A perspective camera: a frame, a horizontal/vertical field of view and a film.
+
+    Fields are plain (static) numbers: the camera belongs to the geometry stage,
+    which is never differentiated.
+
+    Attributes:
+        origin, left, up, direction: the orthonormal camera frame (world space);
+            ``left``, ``up``, ``direction`` are the columns of Mitsuba's
+            ``to_world`` rotation (x, y, z axes).
+        fov: field of view in degrees along ``fov_axis``.
+        fov_axis: ``"x"``, ``"y"``, ``"smaller"`` or ``"larger"`` (Mitsuba's meaning).
+        width, height: film size in pixels.
+    """
+
+    origin: tuple = eqx.field(static=True)
+    left: tuple = eqx.field(static=True)
+    up: tuple = eqx.field(static=True)
+    direction: tuple = eqx.field(static=True)
+    fov: float = eqx.field(static=True)
+    fov_axis: str = eqx.field(static=True)
+    width: int = eqx.field(static=True)
+    height: int = eqx.field(static=True)
+
+    def __init__(self, origin, left, up, direction, *, fov=45.0, fov_axis="x", width=256, height=256):
+        if fov_axis not in _FOV_AXES:
+            raise ValueError(f"Camera: fov_axis must be one of {_FOV_AXES}, got {fov_axis!r}")
+        if not (0.0 < float(fov) < 180.0):
+            raise ValueError(f"Camera: fov must be in (0, 180) degrees, got {fov}")
+        if int(width) < 1 or int(height) < 1:
+            raise ValueError(f"Camera: film must be at least 1 x 1, got {width} x {height}")
+        self.origin = tuple(float(x) for x in origin)
+        self.left = tuple(float(x) for x in left)
+        self.up = tuple(float(x) for x in up)
+        self.direction = tuple(float(x) for x in direction)
+        self.fov = float(fov)
+        self.fov_axis = fov_axis
+        self.width = int(width)
+        self.height = int(height)
+
+    @classmethod
+    def look_at(cls, origin, target, up=(0.0, 1.0, 0.0), **kwargs):
+        """Camera at ``origin`` looking at ``target`` (Mitsuba's ``look_at``)."""
+        o, left, up_, d = look_at(origin, target, up)
+        return cls(o, left, up_, d, **kwargs)
+
+    @classmethod
+    def from_to_world(cls, matrix, **kwargs):
+        """Camera from a 4x4 camera-to-world matrix as Mitsuba stores it.
+
+        Columns 0-2 are (left, up, dir) and column 3 the origin; a scale in the
+        matrix is normalised away, as Mitsuba's perspective sensor does.
+        """
+        m = np.asarray(matrix, dtype=np.float64)
+        if m.shape != (4, 4):
+            raise ValueError(f"Camera.from_to_world: expected a 4x4 matrix, got shape {m.shape}")
+        return cls(m[:3, 3], _normalize(m[:3, 0]), _normalize(m[:3, 1]), _normalize(m[:3, 2]), **kwargs)
+
+    @property
+    def aspect(self) -> float:
+        return self.width / self.height
+
+    @property
+    def tan_half_fov_x(self) -> float:
+        """``tan(fov_x / 2)`` after resolving ``fov_axis`` (Mitsuba's rule)."""
+        axis = self.fov_axis
+        if axis == "smaller":
+            axis = "x" if self.width <= self.height else "y"
+        elif axis == "larger":
+            axis = "x" if self.width >= self.height else "y"
+        t = math.tan(math.radians(self.fov) / 2.0)
+        return t if axis == "x" else self.aspect * t
+
+    def with_film(self, width: int, height: int) -> "Camera":
+        """The same camera (same horizontal field of view) on another film size.
+
+        Used for supersampling: an ``s W x s H`` film has its pixel centres on the
+        ``s x s`` sub-pixel grid of the original.
+        """
+        fov_x = 2.0 * math.degrees(math.atan(self.tan_half_fov_x))
+        return Camera(self.origin, self.left, self.up, self.direction, fov=fov_x, fov_axis="x", width=width, height=height)
+
+    def rays(self, dtype=np.float64):
+        """Pixel-centre rays: ``(origin (3,), directions (H, W, 3))``, unit directions.
+
+        Row 0 is the top of the image, column 0 the left, as in Mitsuba's film.
+        """
+        W, H = self.width, self.height
+        t = self.tan_half_fov_x
+        u = (np.arange(W, dtype=np.float64) + 0.5) / W
+        v = (np.arange(H, dtype=np.float64) + 0.5) / H
+        x = t * (1.0 - 2.0 * u)  # along `left`
+        y = t * (1.0 - 2.0 * v) / self.aspect  # along `up`
+        left, up, d = (np.asarray(a) for a in (self.left, self.up, self.direction))
+        dirs = x[None, :, None] * left + y[:, None, None] * up + d
+        dirs = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)
+        return np.asarray(self.origin, dtype=dtype), dirs.astype(dtype)
+
+    def project(self, points):
+        """World points ``(..., 3)`` to continuous pixel coordinates ``(col, row)`` and depth.
+
+        Inverse of ``rays``: pixel centre (i, j) maps to ``(j + 0.5, i + 0.5)``.
+        ``depth`` is the distance along ``direction`` (camera-space z); points with
+        ``depth <= 0`` are behind the camera and their pixel coordinates are
+        meaningless.
+        """
+        p = np.asarray(points, dtype=np.float64) - np.asarray(self.origin)
+        xc = p @ np.asarray(self.left)
+        yc = p @ np.asarray(self.up)
+        z = p @ np.asarray(self.direction)
+        t = self.tan_half_fov_x
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = (1.0 - xc / (z * t)) / 2.0
+            v = (1.0 - yc * self.aspect / (z * t)) / 2.0
+        return np.stack([u * self.width, v * self.height], axis=-1), z
