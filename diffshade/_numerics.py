@@ -34,9 +34,15 @@ __all__ = [
 MIN_LIGHT_DISTANCE = 1e-4
 
 
+def _float_dtype(x):
+    """``x``'s floating dtype; JAX's default float for integers and Python numbers."""
+    dt = jnp.asarray(x).dtype
+    return dt if jnp.issubdtype(dt, jnp.floating) else jnp.result_type(float)
+
+
 def tiny(x):
     """Smallest positive normal number of ``x``'s floating dtype."""
-    return jnp.finfo(jnp.result_type(x, jnp.float32)).tiny
+    return jnp.finfo(_float_dtype(x)).tiny
 
 
 def safe_sqrt(x):
@@ -63,7 +69,9 @@ def safe_normalize(v, axis=-1):
     instead of NaN spreading through an image and its gradient.
     """
     sq = jnp.sum(v * v, axis=axis, keepdims=True)
-    ok = sq > tiny(v) ** 0.5  # |v|^2 > ~1e-19 (f32) / 1e-154 (f64): 1/|v| is finite
+    # |v|^2 > tiny^0.6 (~2e-23 in f32, 3e-185 in f64) keeps 1/|v| *and* the
+    # derivative of 1/sqrt(|v|^2), which goes as |v|^-3, finite.
+    ok = sq > tiny(v) ** 0.6
     inv = jnp.where(ok, 1.0 / jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
     return v * inv
 
@@ -71,13 +79,15 @@ def safe_normalize(v, axis=-1):
 def safe_div(a, b, eps=None):
     """``a / b`` with ``|b|`` raised to at least ``eps`` (sign kept, 0 -> +eps).
 
-    ``eps`` defaults to the dtype's ``tiny``; the gradient w.r.t. ``b`` is 0 where
-    the clamp is active.
+    ``eps`` defaults to ``tiny ** 0.4`` (~1e-15 in float32, ~1e-123 in float64),
+    small enough never to matter for a meaningful denominator and large enough
+    that ``a / eps`` and its derivative ``a / eps^2`` stay finite. The gradient
+    w.r.t. ``b`` is 0 where the clamp is active.
     """
-    b = jnp.asarray(b)
-    eps = tiny(b) if eps is None else eps
-    sign = jnp.where(b < 0, -1.0, 1.0)
-    return a / (sign * jnp.maximum(jnp.abs(b), eps))
+    b = jnp.asarray(b, dtype=_float_dtype(b))
+    eps = tiny(b) ** 0.4 if eps is None else eps
+    small = jnp.abs(b) < eps
+    return a / jnp.where(small, jnp.where(b < 0, -eps, eps), b)
 
 
 def safe_pow(x, n):
@@ -102,8 +112,8 @@ def safe_acos(x):
     hair inside so the gradient is large but finite (it is only used for spot
     light angles, where |x| = 1 means exactly on the axis).
     """
-    x = jnp.asarray(x)
-    lim = 1.0 - jnp.finfo(jnp.result_type(x, jnp.float32)).eps
+    x = jnp.asarray(x, dtype=_float_dtype(x))
+    lim = 1.0 - jnp.finfo(x.dtype).eps
     return jnp.arccos(jnp.clip(x, -lim, lim))
 
 

@@ -1,0 +1,93 @@
+"""Built-in scenes, by name: what the CLI, the demo, the notebooks and the benchmarks use.
+
+``builtin(name, **overrides)`` returns a ``Scene``; ``NAMES`` lists them:
+
+- ``sphere``: a classic-Phong unit sphere under one point light and an ambient light.
+- ``floor``: a diffuse floor lit by an attenuated point light from just above it
+  (what attenuation fits look at).
+- ``three_lights``: a Phong sphere on a floor under a point, a directional and a
+  spot light (the performance scene of the benchmarks).
+- ``diffuse``: a Lambertian sphere under a directional light only (the cheapest
+  effect set: no pow, no attenuation).
+
+Neighbours: geometry.py (meshes), scene.py, cli.py.
+"""
+
+from __future__ import annotations
+
+from .camera import Camera
+from .geometry import icosphere, rectangle, rotate, scale, translate
+from .lights import AmbientLight, Attenuation, DirectionalLight, PointLight, SpotLight
+from .materials import Phong, lambertian
+from .scene import Scene, Shape
+
+__all__ = ["builtin", "NAMES", "DEFAULT_SPHERE_LEVEL"]
+
+#: Icosphere subdivision level of the built-in spheres: the level at which Phong
+#: shading of the mesh matches the exact sphere to < 0.1% relative RMSE on interior
+#: pixels (docs/benchmarks.md).
+DEFAULT_SPHERE_LEVEL = 5
+
+
+def _camera(width, height, origin=(0.0, 0.0, 4.0), target=(0.0, 0.0, 0.0), fov=40.0):
+    return Camera.look_at(origin, target, (0.0, 1.0, 0.0), fov=fov, width=width, height=height)
+
+
+def _sphere_scene(width=256, height=256, level=DEFAULT_SPHERE_LEVEL, form="classic", n=50.0):
+    material = Phong(ka=(0.9, 0.3, 0.2), kd=(0.7, 0.25, 0.15), ks=(0.4, 0.4, 0.4), n=n, form=form)
+    return Scene(
+        camera=_camera(width, height),
+        shapes=[Shape(icosphere(level=level), material, name="sphere")],
+        lights=[PointLight(position=(3.0, 4.0, 5.0), intensity=40.0)],
+        ambient=AmbientLight(0.05),
+    )
+
+
+def _floor_scene(width=256, height=256):
+    floor = rectangle(translate((0.0, -1.0, 0.0)) @ rotate((1.0, 0.0, 0.0), -90.0) @ scale(4.0))
+    return Scene(
+        camera=_camera(width, height, origin=(0.0, 2.5, 5.0), target=(0.0, -1.0, 0.0), fov=50.0),
+        shapes=[Shape(floor, lambertian((0.6, 0.6, 0.6)), name="floor")],
+        lights=[PointLight(position=(0.0, 0.0, 0.0), intensity=2.0, attenuation=Attenuation(c=0.2, l=0.5, q=0.3))],
+    )
+
+
+def _three_lights_scene(width=256, height=256, level=DEFAULT_SPHERE_LEVEL):
+    floor = rectangle(translate((0.0, -1.0, 0.0)) @ rotate((1.0, 0.0, 0.0), -90.0) @ scale(4.0))
+    ball = Phong(ka=(0.2, 0.4, 0.9), kd=(0.15, 0.35, 0.8), ks=0.5, n=40.0)
+    return Scene(
+        camera=_camera(width, height, origin=(0.0, 1.5, 5.0), target=(0.0, -0.2, 0.0)),
+        shapes=[Shape(icosphere(level=level), ball, name="sphere"), Shape(floor, lambertian(0.5), name="floor")],
+        lights=[
+            PointLight(position=(3.0, 4.0, 3.0), intensity=(30.0, 28.0, 25.0)),
+            DirectionalLight(direction=(1.0, -1.0, -0.5), intensity=(0.25, 0.3, 0.4)),
+            SpotLight(position=(-3.0, 3.0, 2.0), direction=(3.0, -3.5, -2.0), intensity=60.0, cutoff_angle=25.0),
+        ],
+        ambient=AmbientLight(0.03),
+    )
+
+
+def _diffuse_scene(width=256, height=256, level=DEFAULT_SPHERE_LEVEL):
+    return Scene(
+        camera=_camera(width, height),
+        shapes=[Shape(icosphere(level=level), lambertian((0.8, 0.5, 0.3)), name="sphere")],
+        lights=[DirectionalLight(direction=(-1.0, -1.0, -1.0), intensity=1.0)],
+    )
+
+
+_BUILDERS = {
+    "sphere": _sphere_scene,
+    "floor": _floor_scene,
+    "three_lights": _three_lights_scene,
+    "diffuse": _diffuse_scene,
+}
+NAMES = tuple(_BUILDERS)
+
+
+def builtin(name: str, **overrides) -> Scene:
+    """The built-in scene ``name`` (see ``NAMES``); keywords such as ``width``, ``height``, ``level``."""
+    try:
+        build = _BUILDERS[name]
+    except KeyError:
+        raise ValueError(f"unknown built-in scene {name!r}; available: {', '.join(NAMES)}") from None
+    return build(**overrides)
