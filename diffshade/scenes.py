@@ -61,7 +61,7 @@ def _three_lights_scene(width=256, height=256, level=DEFAULT_SPHERE_LEVEL):
         lights=[
             PointLight(position=(3.0, 4.0, 3.0), intensity=(30.0, 28.0, 25.0)),
             DirectionalLight(direction=(1.0, -1.0, -0.5), intensity=(0.25, 0.3, 0.4)),
-            SpotLight(position=(-3.0, 3.0, 2.0), direction=(3.0, -3.5, -2.0), intensity=60.0, cutoff_angle=25.0),
+            SpotLight(position=(-3.0, 3.0, 2.0), direction=(3.0, -3.5, -2.0), intensity=20.0, cutoff_angle=25.0),
         ],
         ambient=AmbientLight(0.03),
     )

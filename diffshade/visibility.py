@@ -147,7 +147,7 @@ def gbuffer(camera, geometry: SceneGeometry, *, supersample: int = 1, backend: s
     from ._raster import rasterize  # noqa: PLC0415 (keeps the package importable on its own)
 
     cam = camera if s == 1 else camera.with_film(camera.width * s, camera.height * s)
-    frag = rasterize(cam, geometry.vertices, geometry.faces, dtype=np.float64)
+    frag = rasterize(cam, geometry.vertices, geometry.faces)  # float64 when x64 is on
     face_id = np.asarray(frag.face_id)
     hit = face_id >= 0
     fid = np.where(hit, face_id, 0)
