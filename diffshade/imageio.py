@@ -1,0 +1,237 @@
+"""Image files: write and read ``(H, W, 3)`` renders as PNG, OpenEXR or NumPy ``.npy``.
+
+Renders are linear radiance (DESIGN.md, "Units"), so the format decides what is
+kept:
+
+=========  ==============================================================
+``.png``   display only: clipped to [0, 1], sRGB-encoded, 8 bits per channel
+``.exr``   linear float32 (written and read through Mitsuba's ``Bitmap``)
+``.npy``   linear float32 (NumPy)
+=========  ==============================================================
+
+``srgb_encode`` / ``srgb_decode`` are the exact piecewise transfer function of
+IEC 61966-2-1 (a linear segment below 0.0031308, a 2.4 power above), not the
+``x ** (1 / 2.2)`` approximation: the two differ by up to ~10 8-bit levels in
+the shadows, which is where a fit to a PNG target would feel it.
+
+Every write goes to a temporary file in the destination folder and is then
+renamed over the destination (``os.replace``), so a crash or a full disk never
+leaves a half-written image under the final name.
+
+Neighbours: cli.py (the only caller inside the package), render.py (what makes
+the images).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+import warnings
+
+import numpy as np
+
+__all__ = [
+    "write_image",
+    "read_image",
+    "srgb_encode",
+    "srgb_decode",
+    "atomic_output",
+    "to_srgb8",
+    "check_extension",
+    "EXTENSIONS",
+]
+
+#: Supported file extensions (lower case, with the dot).
+EXTENSIONS = (".png", ".exr", ".npy")
+
+# IEC 61966-2-1 constants. The decode threshold 0.04045 is the standard's, not
+# 12.92 * 0.0031308 = 0.040449936; the two pieces of the curve meet to ~1e-9
+# there, so the pair is still an inverse to well below float32 resolution.
+_LINEAR_CUTOFF = 0.0031308
+_ENCODED_CUTOFF = 0.04045
+_SLOPE = 12.92
+_A = 0.055
+_GAMMA = 2.4
+
+
+def _namespace(x):
+    """``jax.numpy`` for JAX arrays and tracers (so the curves differentiate), else NumPy."""
+    try:
+        import jax
+    except ImportError:  # pragma: no cover - jax is a dependency
+        return np
+    return jax.numpy if isinstance(x, jax.Array) else np
+
+
+def srgb_encode(linear):
+    """Linear values -> sRGB-encoded values (IEC 61966-2-1), elementwise, no clipping.
+
+    ``12.92 x`` for ``x <= 0.0031308``, else ``1.055 x^(1/2.4) - 0.055``. Values
+    outside [0, 1] follow the same two pieces (negatives stay on the linear one);
+    clip first for display. The power's argument is clamped to the cutoff so the
+    branch not taken stays finite and so do gradients through ``jnp.where``.
+    """
+    xp = _namespace(linear)
+    x = xp.asarray(linear)
+    if not xp.issubdtype(x.dtype, xp.floating):
+        x = x.astype(xp.float64 if xp is np else float)
+    power = (1.0 + _A) * xp.maximum(x, _LINEAR_CUTOFF) ** (1.0 / _GAMMA) - _A
+    return xp.where(x <= _LINEAR_CUTOFF, _SLOPE * x, power)
+
+
+def srgb_decode(encoded):
+    """sRGB-encoded values -> linear values (IEC 61966-2-1), the inverse of ``srgb_encode``.
+
+    ``y / 12.92`` for ``y <= 0.04045``, else ``((y + 0.055) / 1.055)^2.4``.
+    """
+    xp = _namespace(encoded)
+    y = xp.asarray(encoded)
+    if not xp.issubdtype(y.dtype, xp.floating):
+        y = y.astype(xp.float64 if xp is np else float)
+    power = ((xp.maximum(y, _ENCODED_CUTOFF) + _A) / (1.0 + _A)) ** _GAMMA
+    return xp.where(y <= _ENCODED_CUTOFF, y / _SLOPE, power)
+
+
+def check_extension(path) -> str:
+    """The lower-case extension of ``path`` if it is a supported image format, else ``ValueError``."""
+    ext = os.path.splitext(os.fspath(path))[1].lower()
+    if ext not in EXTENSIONS:
+        shown = repr(ext) if ext else "no extension"
+        raise ValueError(
+            f"unsupported image format {shown} in {os.fspath(path)!r}; supported: {', '.join(EXTENSIONS)}"
+        )
+    return ext
+
+
+def _validated(image) -> np.ndarray:
+    """``image`` as a float32 NumPy ``(H, W, 3)`` array, or a clear error."""
+    arr = np.asarray(image)
+    if arr.ndim != 3 or arr.shape[-1] != 3 or arr.shape[0] == 0 or arr.shape[1] == 0:
+        raise ValueError(f"an image must have shape (H, W, 3) with H, W > 0, got {arr.shape}")
+    if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        raise ValueError(f"an image must hold real numbers, got dtype {arr.dtype}")
+    arr = arr.astype(np.float32)
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        n_nan = int(np.isnan(arr).sum())
+        n_inf = int(bad.sum()) - n_nan
+        rows, cols = np.nonzero(bad.any(axis=-1))
+        raise ValueError(
+            f"image has non-finite values ({n_nan} NaN, {n_inf} inf) in {rows.size} pixels, "
+            f"first at (row {rows[0]}, column {cols[0]}); refusing to write it"
+        )
+    return arr
+
+
+def _umask() -> int:
+    # The only portable way to read the umask is to set it; done once per write.
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+@contextlib.contextmanager
+def atomic_output(path):
+    """Yield a temporary path next to ``path`` (same extension); on success rename it over ``path``.
+
+    The temporary file lives in the destination folder so that ``os.replace`` is a
+    rename on one file system (atomic on POSIX). On any error the temporary file is
+    removed and ``path`` is left as it was.
+    """
+    path = os.fspath(path)
+    folder, name = os.path.split(os.path.abspath(path))
+    ext = os.path.splitext(name)[1]
+    fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=f".tmp{ext}", dir=folder)
+    os.close(fd)
+    try:
+        yield tmp
+        # mkstemp makes the file 0600; give the result the permissions a plain open() would.
+        os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        raise
+
+
+def _mitsuba():
+    """Mitsuba with *some* variant set (``scalar_rgb`` if the process has chosen none)."""
+    import mitsuba as mi
+
+    if mi.variant() is None:
+        mi.set_variant("scalar_rgb")
+    return mi
+
+
+def to_srgb8(image) -> np.ndarray:
+    """Linear ``(H, W, 3)`` -> display ``uint8``: clip to [0, 1], sRGB-encode, round to 8 bits."""
+    encoded = srgb_encode(np.clip(_validated(image).astype(np.float64), 0.0, 1.0))
+    return np.round(encoded * 255.0).astype(np.uint8)
+
+
+def write_image(path, image) -> str:
+    """Write ``image`` (linear ``(H, W, 3)``) to ``path``; the extension picks the format.
+
+    ``.png``: clipped to [0, 1], sRGB-encoded, 8-bit (pillow); lossy, for looking at.
+    ``.exr``: linear float32 RGB (Mitsuba's ``Bitmap``). ``.npy``: linear float32.
+
+    Raises ``ValueError`` for an unsupported extension, a wrong shape or NaN/inf
+    values (checked before anything is written), ``OSError`` if the folder is
+    missing or unwritable. Returns ``path`` as a string.
+    """
+    path = os.fspath(path)
+    ext = check_extension(path)
+    arr = _validated(image)
+    with atomic_output(path) as tmp:
+        if ext == ".png":
+            from PIL import Image
+
+            Image.fromarray(to_srgb8(arr)).save(tmp, format="PNG")
+        elif ext == ".exr":
+            mi = _mitsuba()
+            mi.Bitmap(np.ascontiguousarray(arr, dtype=np.float32)).write(tmp)
+        else:
+            with open(tmp, "wb") as f:
+                np.save(f, arr, allow_pickle=False)
+    return path
+
+
+def read_image(path) -> np.ndarray:
+    """Read an image written by ``write_image`` (or any RGB PNG/EXR) as linear float32 ``(H, W, 3)``.
+
+    PNG values are sRGB-decoded back to linear; they carry only 8 bits and were
+    clipped to [0, 1] on writing, so a warning says so (use ``.exr`` or ``.npy``
+    for fitting targets). EXR alpha channels are dropped, grey images replicated
+    to RGB.
+    """
+    path = os.fspath(path)
+    ext = check_extension(path)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no such image file: {path!r}")
+    if ext == ".png":
+        from PIL import Image
+
+        warnings.warn(
+            f"{path}: a PNG holds 8-bit sRGB values clipped to [0, 1]; decoded to linear, "
+            "it is quantised to 256 sRGB levels and loses everything above 1. "
+            "Use .exr or .npy for quantitative work.",
+            UserWarning,
+            stacklevel=2,
+        )
+        with Image.open(path) as im:
+            if im.mode in ("I;16", "I;16B", "I;16L", "I"):
+                scale, arr = 65535.0, np.asarray(im, dtype=np.float64)
+            else:
+                scale, arr = 255.0, np.asarray(im.convert("RGB"), dtype=np.float64)
+        if arr.ndim == 2:
+            arr = np.repeat(arr[..., None], 3, axis=-1)
+        return srgb_decode(arr / scale).astype(np.float32)
+    if ext == ".exr":
+        mi = _mitsuba()
+        bitmap = mi.Bitmap(path).convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32, srgb_gamma=False)
+        return np.array(bitmap, dtype=np.float32).reshape(bitmap.height(), bitmap.width(), 3)
+    arr = np.load(path, allow_pickle=False)
+    if arr.ndim != 3 or arr.shape[-1] != 3:
+        raise ValueError(f"{path!r} holds an array of shape {arr.shape}, not an (H, W, 3) image")
+    return arr.astype(np.float32)
