@@ -7,8 +7,10 @@ direction of ``L``. Both light terms vanish when the light is below the surface
 (``N.L <= 0``). The ``modified`` form replaces the specular term by
 ``k_s (n+2)/2 cos^n(alpha) cos(theta)`` (Mitsuba 0.6's normalised phong BRDF
 ``k_s (n+2)/(2 pi) cos^n(alpha)`` in the seed's units), and ``blinn`` uses
-``(N.H)^n`` with the half vector ``H``. Depth cueing scales all three terms by
-``alpha(d_eye)``.
+``(N.H)^n`` with the half vector ``H``. Depth cueing blends towards the cue
+colour, ``I' = alpha(d_eye) I + (1 - alpha) I_dc`` (``apply_depth_cue``); the
+renderer applies it per pixel, at the pixel's own eye distance, whatever the
+shading algorithm, so the two weights always add up to one.
 
 Written for one point and ``vmap``ped once by shading.py; the ``effects`` set
 (static) decides which terms are traced at all, so a diffuse-only renderer has
@@ -24,7 +26,7 @@ import jax.numpy as jnp
 
 from ._numerics import clamp_min, safe_norm, safe_normalize, safe_pow
 
-__all__ = ["local_illumination", "specular_lobe"]
+__all__ = ["local_illumination", "specular_lobe", "apply_depth_cue"]
 
 
 def specular_lobe(form, n_hat, l_hat, v_hat, cos_theta, exponent):
@@ -79,6 +81,16 @@ def local_illumination(p, n_hat, eye, material, lights, ambient, depth_cue, effe
                 lobe = specular_lobe(material.form, n_hat, l_hat, v_hat, cos_theta, material.n)
                 spec = spec + intensity * material.ks * lobe
     if "depth_cue" in effects and depth_cue is not None:
-        alpha = depth_cue.alpha(safe_norm(to_eye))
-        amb, diff, spec = alpha * amb, alpha * diff, alpha * spec
+        amb, diff, spec, _ = apply_depth_cue((amb, diff, spec), safe_norm(to_eye), depth_cue)
     return amb, diff, spec
+
+
+def apply_depth_cue(terms, distance, depth_cue):
+    """Depth cueing ``I' = alpha(d) I + (1 - alpha(d)) I_dc`` of ``(ambient, diffuse, specular)``.
+
+    Returns the three terms scaled by ``alpha`` and the blend term
+    ``(1 - alpha) I_dc`` separately, so that both use the same ``alpha``.
+    ``distance`` may carry leading axes (a whole image of eye distances).
+    """
+    alpha = depth_cue.alpha(distance)[..., None]
+    return (*(alpha * t for t in terms), (1.0 - alpha) * depth_cue.color)

@@ -15,6 +15,8 @@ Neighbours: geometry.py (meshes), scene.py, cli.py.
 
 from __future__ import annotations
 
+import inspect
+
 from .camera import Camera
 from .geometry import icosphere, rectangle, rotate, scale, translate
 from .lights import AmbientLight, Attenuation, DirectionalLight, PointLight, SpotLight
@@ -85,9 +87,13 @@ NAMES = tuple(_BUILDERS)
 
 
 def builtin(name: str, **overrides) -> Scene:
-    """The built-in scene ``name`` (see ``NAMES``); keywords such as ``width``, ``height``, ``level``."""
+    """The built-in scene ``name`` (see ``NAMES``); keywords such as ``width``, ``height`` (and ``level`` for spheres)."""
     try:
         build = _BUILDERS[name]
     except KeyError:
         raise ValueError(f"unknown built-in scene {name!r}; available: {', '.join(NAMES)}") from None
+    accepted = tuple(inspect.signature(build).parameters)
+    unknown = sorted(set(overrides) - set(accepted))
+    if unknown:
+        raise ValueError(f"built-in scene {name!r} takes {', '.join(accepted)}; got unknown {', '.join(unknown)}")
     return build(**overrides)

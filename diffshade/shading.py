@@ -25,7 +25,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .illumination import local_illumination
+from .illumination import apply_depth_cue, local_illumination
 
 __all__ = ["SHADING_ALGORITHMS", "shade_components"]
 
@@ -45,6 +45,7 @@ def evaluate(points, normals, material_ids, params, eye, effects):
 
     Materials are stacked along a leading axis and gathered by ``material_ids``.
     Scenes mixing Phong forms evaluate each form present and select per point.
+    The depth cue is left out here: ``shade_components`` applies it per pixel.
     """
     mats = params.materials
     stack = {k: jnp.stack([getattr(m, k) for m in mats]) for k in ("ka", "kd", "ks", "n")}
@@ -55,7 +56,7 @@ def evaluate(points, normals, material_ids, params, eye, effects):
         fields = {k: v[mid] for k, v in stack.items()}
         terms = [
             local_illumination(
-                p, n_hat, eye, _PointMaterial(form=f, **fields), params.lights, params.ambient, params.depth_cue, effects
+                p, n_hat, eye, _PointMaterial(form=f, **fields), params.lights, params.ambient, None, effects
             )
             for f in forms
         ]
@@ -100,10 +101,9 @@ def shade_components(gbuf, geometry, params, eye, *, shading, effects):
         terms = tuple(_gather_faces(t, gbuf, geometry) for t in per_face)
     else:
         raise ValueError(f"unknown shading algorithm {shading!r}; choose one of {SHADING_ALGORITHMS}")
-    mask = gbuf.front[..., None]
-    terms = tuple(jnp.where(mask, t, 0.0) for t in terms)
     fog = jnp.zeros_like(terms[0])
     if "depth_cue" in effects and params.depth_cue is not None:
-        alpha = params.depth_cue.alpha(gbuf.depth)[..., None]
-        fog = jnp.where(mask, (1.0 - alpha) * params.depth_cue.color, 0.0)
-    return (*terms, fog)
+        # per pixel, at the pixel's eye distance, for every algorithm (like OpenGL fog)
+        *terms, fog = apply_depth_cue(terms, gbuf.depth, params.depth_cue)
+    mask = gbuf.front[..., None]
+    return tuple(jnp.where(mask, t, 0.0) for t in (*terms, fog))

@@ -332,6 +332,24 @@ def test_float32_matches_float64():
     assert rel.max() < 1e-5, rel.max()
 
 
+@pytest.mark.parametrize("shading", ["flat", "gouraud", "phong"])
+def test_depth_cue_weights_add_up_to_one(shading):
+    # An ambient-only white plane fogged towards white is exactly white at every depth:
+    # alpha I + (1 - alpha) I_dc with I = I_dc = 1, whatever the shading algorithm.
+    floor = geometry.rectangle(geometry.translate((0, -1, 0)) @ geometry.rotate((1, 0, 0), -90.0) @ geometry.scale(4.0))
+    cam = ds.Camera.look_at((0, 1.0, 5.0), (0, -1, 0), fov=50.0, width=32, height=32)
+    cue = ds.DepthCue(near=2.0, far=9.0, alpha_far=0.0, color=1.0)
+    scene = ds.Scene(cam, [ds.Shape(floor, ds.Phong(ka=1.0, kd=0.0))], ambient=ds.AmbientLight(1.0), depth_cue=cue)
+    renderer = ds.prepare(scene, shading=shading)
+    img = np.asarray(renderer(scene.params))
+    front = np.asarray(renderer.gbuffer.front)
+    np.testing.assert_allclose(img[front], 1.0, rtol=1e-12)
+    # and with a black cue colour the image is alpha(d) itself, d the pixel's eye distance
+    dark = eqx.tree_at(lambda p: p.depth_cue.color, scene.params, jnp.zeros(3))
+    d = np.asarray(renderer.gbuffer.depth)[front]
+    np.testing.assert_allclose(np.asarray(renderer(dark))[front][:, 0], np.clip(1 - (d - 2.0) / 7.0, 0, 1), rtol=1e-12)
+
+
 class TestHardGeometry:
     def test_degenerate_triangles_and_zero_normals_render_finite(self):
         # A quad plus a zero-area sliver and a vertex with a zero-length normal.
@@ -387,3 +405,5 @@ class TestErrors:
             assert isinstance(ds.scenes.builtin(name, width=8, height=8), ds.Scene)
         with pytest.raises(ValueError, match="available"):
             ds.scenes.builtin("teapot")
+        with pytest.raises(ValueError, match="unknown level"):
+            ds.scenes.builtin("floor", level=2)
