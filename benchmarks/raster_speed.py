@@ -1,0 +1,199 @@
+"""Speed and peak memory of the pure-JAX primary-visibility rasterizer (``diffshade._raster``).
+
+For films of 128^2, 256^2 and 512^2 pixels and geodesic spheres of about 1k,
+10k and 50k triangles (an icosahedron with each face cut into n^2 triangles,
+n = 7, 22, 50), filling much of the view, this times ``rasterize`` (median of
+3 calls after a warm-up call that compiles; the first call's time is reported
+separately) in float32 and float64, and reads the process's peak resident
+memory (``VmHWM`` in ``/proc/self/status``: XLA's buffers are invisible to
+tracemalloc). Each configuration runs in its own process so that the peaks do
+not mix. ``first_call_peak`` is the peak up to the end of the compiling call
+(Python, JAX, the mesh, XLA's compiler); ``peak`` the peak during the 3 timed
+calls (VmHWM is reset after the warm-up through ``/proc/self/clear_refs``), and
+``peak_over_baseline`` what a call adds to the resident memory it starts from.
+
+Results go to ``benchmarks/results/raster_speed.json``; a table is printed.
+
+    python benchmarks/raster_speed.py             # all configurations
+    python benchmarks/raster_speed.py --quick     # 128^2 and 256^2 only
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+RESOLUTIONS = (128, 256, 512)
+FREQUENCIES = (7, 22, 50)  # 20 n^2 faces: 980, 9680, 50000
+DTYPES = ("float32", "float64")
+RESULTS = Path(__file__).resolve().parent / "results" / "raster_speed.json"
+
+
+def geodesic_sphere(n):
+    """Unit sphere: an icosahedron with each face cut into ``n**2`` triangles, vertices merged."""
+    import numpy as np
+
+    g = (1 + 5**0.5) / 2
+    corner = np.array(
+        [[-1, g, 0], [1, g, 0], [-1, -g, 0], [1, -g, 0], [0, -1, g], [0, 1, g],
+         [0, -1, -g], [0, 1, -g], [g, 0, -1], [g, 0, 1], [-g, 0, -1], [-g, 0, 1]]
+    )  # fmt: skip
+    corner = corner / np.linalg.norm(corner, axis=1, keepdims=True)
+    ico = np.array(
+        [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6],
+         [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10],
+         [8, 6, 7], [9, 8, 1]]
+    )  # fmt: skip
+    ii, jj = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
+    keep = ii + jj <= n
+    ii, jj = ii[keep], jj[keep]
+    index = -np.ones((n + 1, n + 1), np.int64)
+    index[ii, jj] = np.arange(ii.size)
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    up, down = i + j <= n - 1, i + j <= n - 2
+    tri = np.concatenate(
+        [
+            np.stack([index[i[up], j[up]], index[i[up] + 1, j[up]], index[i[up], j[up] + 1]], axis=1),
+            np.stack(
+                [index[i[down] + 1, j[down]], index[i[down] + 1, j[down] + 1], index[i[down], j[down] + 1]], axis=1
+            ),
+        ]
+    )
+    a, b, c = (corner[ico[:, k]][:, None, :] for k in range(3))
+    p = ((n - ii - jj)[None, :, None] * a + ii[None, :, None] * b + jj[None, :, None] * c) / n
+    p = (p / np.linalg.norm(p, axis=-1, keepdims=True)).reshape(-1, 3)
+    faces = (tri[None] + (np.arange(20) * ii.size)[:, None, None]).reshape(-1, 3)
+    _, first, inverse = np.unique(np.round(p * 1e9).astype(np.int64), axis=0, return_index=True, return_inverse=True)
+    return p[first], inverse.reshape(-1)[faces]
+
+
+def _status_mb(field):
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) / 1024.0  # kB -> MiB
+    return float("nan")
+
+
+def _reset_peak():
+    """Reset VmHWM to the current RSS (Linux >= 4.0: write 5 to clear_refs); False if not allowed."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+        return True
+    except OSError:
+        return False
+
+
+def run_one(resolution, frequency, dtype):
+    """One configuration, in this process; returns a dict of measurements."""
+    import jax
+
+    if dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    import numpy as np
+
+    from diffshade._raster import rasterize
+    from diffshade.camera import Camera
+
+    vertices, faces = geodesic_sphere(frequency)
+    camera = Camera.look_at((0.0, 0.5, 3.0), (0.0, 0.0, 0.0), fov=45.0, width=resolution, height=resolution)
+    baseline = _status_mb("VmRSS")
+
+    t0 = time.perf_counter()
+    frags = rasterize(camera, vertices, faces, dtype=dtype)
+    jax.block_until_ready(frags)
+    first = time.perf_counter() - t0
+    first_peak = _status_mb("VmHWM")
+    del frags
+    steady_baseline = _status_mb("VmRSS")
+    reset = _reset_peak()
+    times = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        frags = rasterize(camera, vertices, faces, dtype=dtype)
+        jax.block_until_ready(frags)
+        times.append(time.perf_counter() - t0)
+    peak = _status_mb("VmHWM")
+    return {
+        "pixels": resolution * resolution,
+        "width": resolution,
+        "height": resolution,
+        "faces": int(len(faces)),
+        "dtype": dtype,
+        "seconds_median": float(np.median(times)),
+        "seconds_all": times,
+        "first_call_seconds": first,
+        "coverage": float(np.mean(np.asarray(frags.face_id) >= 0)),
+        "baseline_rss_mib": baseline,
+        "first_call_peak_rss_mib": first_peak,
+        "peak_rss_mib": peak if reset else first_peak,
+        "peak_over_baseline_mib": (peak - steady_baseline) if reset else (first_peak - baseline),
+        "peak_is_steady_state": reset,
+    }
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="only 128^2 and 256^2")
+    parser.add_argument("--dtype", choices=DTYPES, action="append", help="float32 and/or float64 (default both)")
+    parser.add_argument("--one", nargs=3, metavar=("RES", "N", "DTYPE"), help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.one:
+        print(json.dumps(run_one(int(args.one[0]), int(args.one[1]), args.one[2])))
+        return
+
+    resolutions = RESOLUTIONS[:2] if args.quick else RESOLUTIONS
+    rows = []
+    for dtype in args.dtype or DTYPES:
+        for res in resolutions:
+            for n in FREQUENCIES:
+                out = subprocess.run(
+                    [sys.executable, __file__, "--one", str(res), str(n), dtype],
+                    check=True, capture_output=True, text=True,
+                )  # fmt: skip
+                row = json.loads(out.stdout.strip().splitlines()[-1])
+                rows.append(row)
+                print(
+                    f"{dtype:8s} {res:4d}^2 x {row['faces']:6d} tris: {row['seconds_median'] * 1e3:8.1f} ms"
+                    f"  (first call {row['first_call_seconds']:5.2f} s)"
+                    f"  peak RSS {row['peak_rss_mib']:7.1f} MiB (+{row['peak_over_baseline_mib']:6.1f};"
+                    f" first call {row['first_call_peak_rss_mib']:7.1f})",
+                    flush=True,
+                )
+    import jax
+
+    meta = {
+        "what": "diffshade._raster.rasterize: median of 3 calls after a compiling warm-up call",
+        "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count()},
+        "jax": jax.__version__,
+        "camera": "look_at((0, 0.5, 3), (0, 0, 0)), fov_x 45 deg; unit geodesic sphere",
+        "memory": (
+            "VmHWM (peak resident set), a fresh process per configuration: first_call_peak includes compiling;"
+            " peak is over the 3 timed calls (VmHWM reset after warm-up); peak_over_baseline = peak - VmRSS before them"
+        ),
+        "load_average_at_start": os.getloadavg(),
+    }
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps({"meta": meta, "results": rows}, indent=2) + "\n")
+
+    print()
+    print(
+        f"{'dtype':8s} {'pixels':>8s} {'faces':>7s} {'median ms':>10s} {'min ms':>8s} {'first s':>8s}"
+        f" {'peak MiB':>9s} {'+MiB':>7s} {'1st-call peak':>14s}"
+    )
+    for r in rows:
+        print(
+            f"{r['dtype']:8s} {r['width']:>4d}^2   {r['faces']:7d} {r['seconds_median'] * 1e3:10.1f}"
+            f" {min(r['seconds_all']) * 1e3:8.1f} {r['first_call_seconds']:8.2f} {r['peak_rss_mib']:9.1f}"
+            f" {r['peak_over_baseline_mib']:7.1f} {r['first_call_peak_rss_mib']:14.1f}"
+        )
+    print(f"\nwritten to {RESULTS}")
+
+
+if __name__ == "__main__":
+    main()
