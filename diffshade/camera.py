@@ -72,6 +72,11 @@ class Camera(eqx.Module):
             raise ValueError(f"Camera: fov must be in (0, 180) degrees, got {fov}")
         if int(width) < 1 or int(height) < 1:
             raise ValueError(f"Camera: film must be at least 1 x 1, got {width} x {height}")
+        frame = np.array([left, up, direction], dtype=np.float64)
+        if frame.shape != (3, 3) or not np.all(np.isfinite(frame)) or not np.all(np.isfinite(np.asarray(origin, float))):
+            raise ValueError("Camera: origin, left, up and direction must be finite 3-vectors")
+        if np.abs(frame @ frame.T - np.eye(3)).max() > 1e-6:
+            raise ValueError("Camera: (left, up, direction) must be orthonormal (no scale or shear in the camera frame)")
         self.origin = tuple(float(x) for x in origin)
         self.left = tuple(float(x) for x in left)
         self.up = tuple(float(x) for x in up)
@@ -91,13 +96,17 @@ class Camera(eqx.Module):
     def from_to_world(cls, matrix, **kwargs):
         """Camera from a 4x4 camera-to-world matrix as Mitsuba stores it.
 
-        Columns 0-2 are (left, up, dir) and column 3 the origin; a scale in the
-        matrix is normalised away, as Mitsuba's perspective sensor does.
+        Columns 0-2 are (left, up, dir) and column 3 the origin. Like Mitsuba's
+        perspective sensor, a matrix with scale factors is refused (ValueError).
+
+        Mitsuba starts each camera ray on its near plane (``near_clip``, default
+        0.01); these rays start at the pinhole, so surfaces closer than the near
+        plane are seen here but not by Mitsuba.
         """
         m = np.asarray(matrix, dtype=np.float64)
         if m.shape != (4, 4):
             raise ValueError(f"Camera.from_to_world: expected a 4x4 matrix, got shape {m.shape}")
-        return cls(m[:3, 3], _normalize(m[:3, 0]), _normalize(m[:3, 1]), _normalize(m[:3, 2]), **kwargs)
+        return cls(m[:3, 3], m[:3, 0], m[:3, 1], m[:3, 2], **kwargs)
 
     @property
     def aspect(self) -> float:
