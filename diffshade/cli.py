@@ -95,11 +95,14 @@ def _block(x):
 class _Timed:
     """One shading algorithm on one scene: the renderer, its image and what each stage cost."""
 
-    def __init__(self, scene, shading: str, supersample: int, repeats: int):
+    def __init__(self, scene, shading: str, supersample: int, repeats: int, geometry_of=None):
         from .render import prepare
 
         t0 = time.perf_counter()
-        self.renderer = _block(prepare(scene, shading=shading, supersample=supersample))
+        if geometry_of is None:
+            self.renderer = _block(prepare(scene, shading=shading, supersample=supersample))
+        else:  # reuse another algorithm's geometry stage: it does not depend on the shading
+            self.renderer = geometry_of.renderer.with_shading(shading)
         self.geometry_s = time.perf_counter() - t0
 
         params = scene.params
@@ -187,9 +190,9 @@ def _demo_figure(path, scene_name, timed, components, components_s):
     axes = fig.subplots(2, 3)
     for ax, t in zip(axes[0], timed):
         ax.imshow(to_srgb8(t.image), interpolation="nearest")
+        geometry = f"geometry {t.geometry_s:.2f} s" if t is timed[0] else "geometry shared"
         ax.set_title(
-            f"{t.shading} shading\ngeometry {t.geometry_s:.2f} s, compile {t.compile_s:.2f} s, "
-            f"{t.shade_s * 1e3:.1f} ms/frame",
+            f"{t.shading} shading\n{geometry}, compile {t.compile_s:.2f} s, {t.shade_s * 1e3:.1f} ms/frame",
             fontsize=9,
         )
     for ax, name, image in zip(axes[1], ("ambient", "diffuse", "specular"), components):
@@ -216,7 +219,7 @@ def _cmd_demo(args) -> int:
 
     timed = []
     for shading in SHADINGS:
-        t = _Timed(scene, shading, args.supersample, repeats=args.repeats)
+        t = _Timed(scene, shading, args.supersample, repeats=args.repeats, geometry_of=timed[0] if timed else None)
         timed.append(t)
         for ext in (".png", ".exr"):
             _write(os.path.join(out, f"render_{shading}{ext}"), t.image)
@@ -238,7 +241,7 @@ def _cmd_demo(args) -> int:
     for t in timed:
         print(f"{t.shading:<9} {t.geometry_s:>12.3f} {t.compile_s:>12.3f} {t.shade_s * 1e3:>19.2f}")
     print(f"components (ambient, diffuse, specular): {components_s:.3f} s incl. compilation")
-    print(f"(shading: median of {args.repeats} warm calls; the first geometry stage includes compiling the rasteriser)")
+    print(f"(shading: median of {args.repeats} warm calls; the geometry stage runs once, for {timed[0].shading}, and is shared)")
     print(f"wrote {figure} and render_{{{','.join(SHADINGS)}}}.{{png,exr}} in {out}")
     return 0
 

@@ -501,10 +501,26 @@ def icosphere(center=(0.0, 0.0, 0.0), radius=1.0, level=4, *, analytic_normals=F
     return _sphere_mesh(unit, faces, center, radius, analytic_normals)
 
 
-def rectangle(to_world=None):
-    """Mitsuba's ``rectangle``: the square ``[-1, 1]^2`` at z = 0, normal +z, then ``to_world``."""
-    vertices = np.array([(-1.0, -1.0, 0.0), (1.0, -1.0, 0.0), (1.0, 1.0, 0.0), (-1.0, 1.0, 0.0)])
-    mesh = Mesh(vertices, np.array([(0, 1, 2), (0, 2, 3)]))
+def rectangle(to_world=None, resolution=1):
+    """Mitsuba's ``rectangle``: the square ``[-1, 1]^2`` at z = 0, normal +z, then ``to_world``.
+
+    ``resolution = k`` splits it into a ``k x k`` grid of quads (``2 k^2``
+    triangles), which changes nothing for Phong shading but gives Gouraud and flat
+    shading vertices and faces to evaluate at (a two-triangle floor under a point
+    light is all one colour under Gouraud). ``resolution = 1`` is Mitsuba's two
+    triangles.
+    """
+    k = _positive_int(resolution, 1, "resolution", "rectangle")
+    if k == 1:  # Mitsuba's own vertex order
+        mesh = Mesh(np.array([(-1.0, -1.0, 0.0), (1.0, -1.0, 0.0), (1.0, 1.0, 0.0), (-1.0, 1.0, 0.0)]), np.array([(0, 1, 2), (0, 2, 3)]))
+        return mesh if to_world is None else mesh.transformed(_affine(to_world, "rectangle"))
+    s = np.linspace(-1.0, 1.0, k + 1)
+    x, y = np.meshgrid(s, s, indexing="xy")
+    vertices = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=-1)
+    idx = np.arange((k + 1) ** 2).reshape(k + 1, k + 1)  # idx[row (y), column (x)]
+    v00, v10, v11, v01 = idx[:-1, :-1], idx[:-1, 1:], idx[1:, 1:], idx[1:, :-1]
+    faces = np.concatenate([np.stack([v00, v10, v11], -1).reshape(-1, 3), np.stack([v00, v11, v01], -1).reshape(-1, 3)])
+    mesh = Mesh(vertices, faces)
     return mesh if to_world is None else mesh.transformed(_affine(to_world, "rectangle"))
 
 

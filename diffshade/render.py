@@ -13,6 +13,8 @@ scene.py (``effects``).
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -61,6 +63,12 @@ class Renderer(eqx.Module):
     @property
     def dtype(self):
         return self.eye.dtype
+
+    def with_shading(self, shading: str) -> "Renderer":
+        """The same geometry stage shaded with another algorithm (no re-rasterisation)."""
+        if shading not in SHADING_ALGORITHMS:
+            raise ValueError(f"unknown shading algorithm {shading!r}; choose one of {SHADING_ALGORITHMS}")
+        return dataclasses.replace(self, shading=shading)
 
     def components(self, params: ShadingParams):
         """``(ambient, diffuse, specular)`` images; the depth cue's fog colour is in none of them."""

@@ -30,9 +30,18 @@ __all__ = ["builtin", "NAMES", "DEFAULT_SPHERE_LEVEL"]
 #: pixels (docs/benchmarks.md).
 DEFAULT_SPHERE_LEVEL = 5
 
+#: Floors are ``rectangle``s split into this many quads per side, so that Gouraud and
+#: flat shading have vertices and faces to evaluate the lighting at.
+FLOOR_RESOLUTION = 32
+
 
 def _camera(width, height, origin=(0.0, 0.0, 4.0), target=(0.0, 0.0, 0.0), fov=40.0):
     return Camera.look_at(origin, target, (0.0, 1.0, 0.0), fov=fov, width=width, height=height)
+
+
+def _floor():
+    """An 8 x 8 floor at y = -1, facing up."""
+    return rectangle(translate((0.0, -1.0, 0.0)) @ rotate((1.0, 0.0, 0.0), -90.0) @ scale(4.0), resolution=FLOOR_RESOLUTION)
 
 
 def _sphere_scene(width=256, height=256, level=DEFAULT_SPHERE_LEVEL, form="classic", n=50.0):
@@ -46,7 +55,7 @@ def _sphere_scene(width=256, height=256, level=DEFAULT_SPHERE_LEVEL, form="class
 
 
 def _floor_scene(width=256, height=256):
-    floor = rectangle(translate((0.0, -1.0, 0.0)) @ rotate((1.0, 0.0, 0.0), -90.0) @ scale(4.0))
+    floor = _floor()
     return Scene(
         camera=_camera(width, height, origin=(0.0, 2.5, 5.0), target=(0.0, -1.0, 0.0), fov=50.0),
         shapes=[Shape(floor, lambertian((0.6, 0.6, 0.6)), name="floor")],
@@ -55,7 +64,7 @@ def _floor_scene(width=256, height=256):
 
 
 def _three_lights_scene(width=256, height=256, level=DEFAULT_SPHERE_LEVEL):
-    floor = rectangle(translate((0.0, -1.0, 0.0)) @ rotate((1.0, 0.0, 0.0), -90.0) @ scale(4.0))
+    floor = _floor()
     ball = Phong(ka=(0.2, 0.4, 0.9), kd=(0.15, 0.35, 0.8), ks=0.5, n=40.0)
     return Scene(
         camera=_camera(width, height, origin=(0.0, 1.5, 5.0), target=(0.0, -0.2, 0.0)),

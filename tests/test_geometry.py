@@ -632,3 +632,15 @@ def test_rectangle_matches_mitsuba(mitsuba_scalar, to_world):
     np.testing.assert_allclose(np.asarray(n), [normal, normal], atol=1e-6)
     np.testing.assert_allclose(ours.normals, np.tile(normal, (4, 1)), atol=1e-6)
     np.testing.assert_allclose(float(np.sum(area)), shape.surface_area(), rtol=1e-5)
+
+
+@pytest.mark.parametrize("k", [2, 5])
+def test_subdivided_rectangle_is_the_same_square(k):
+    """A k x k grid covers [-1, 1]^2 exactly (area 4), outward (+z), with shared vertices."""
+    m = rectangle(resolution=k)
+    assert m.num_vertices == (k + 1) ** 2 and m.num_faces == 2 * k * k
+    n, area = (np.asarray(a) for a in face_normals(m.vertices, m.faces))
+    np.testing.assert_allclose(n, np.tile([0.0, 0.0, 1.0], (2 * k * k, 1)), atol=1e-15)
+    assert np.isclose(area.sum(), 4.0) and np.allclose(area, 4.0 / (2 * k * k))
+    assert np.abs(m.vertices).max() == 1.0
+    np.testing.assert_allclose(m.normals, np.tile([0.0, 0.0, 1.0], (m.num_vertices, 1)), atol=1e-15)

@@ -172,6 +172,16 @@ class TestShadingAlgorithms:
         n /= np.linalg.norm(n, axis=-1, keepdims=True)
         np.testing.assert_allclose(image[front], model(p, n), rtol=1e-10)
 
+    def test_with_shading_reuses_the_geometry_stage(self):
+        scene = sphere_scene(width=24, height=24, level=2)
+        phong = ds.prepare(scene, shading="phong")
+        for shading in ("flat", "gouraud"):
+            np.testing.assert_array_equal(
+                np.asarray(phong.with_shading(shading)(scene.params)), np.asarray(ds.render(scene, shading=shading))
+            )
+        with pytest.raises(ValueError, match="shading"):
+            phong.with_shading("toon")
+
     def test_algorithms_differ_on_coarse_mesh_agree_on_fine(self):
         coarse = [np.asarray(ds.render(sphere_scene(48, 48, level=1), shading=s)) for s in ("flat", "gouraud", "phong")]
         assert np.abs(coarse[0] - coarse[2]).max() > 0.05
