@@ -36,41 +36,11 @@ RESULTS = Path(__file__).resolve().parent / "results" / "raster_speed.json"
 
 
 def geodesic_sphere(n):
-    """Unit sphere: an icosahedron with each face cut into ``n**2`` triangles, vertices merged."""
-    import numpy as np
+    """Unit sphere with ``20 n**2`` faces: ``(vertices, faces)``."""
+    from diffshade.geometry import geodesic_sphere as make
 
-    g = (1 + 5**0.5) / 2
-    corner = np.array(
-        [[-1, g, 0], [1, g, 0], [-1, -g, 0], [1, -g, 0], [0, -1, g], [0, 1, g],
-         [0, -1, -g], [0, 1, -g], [g, 0, -1], [g, 0, 1], [-g, 0, -1], [-g, 0, 1]]
-    )  # fmt: skip
-    corner = corner / np.linalg.norm(corner, axis=1, keepdims=True)
-    ico = np.array(
-        [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6],
-         [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10],
-         [8, 6, 7], [9, 8, 1]]
-    )  # fmt: skip
-    ii, jj = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
-    keep = ii + jj <= n
-    ii, jj = ii[keep], jj[keep]
-    index = -np.ones((n + 1, n + 1), np.int64)
-    index[ii, jj] = np.arange(ii.size)
-    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
-    up, down = i + j <= n - 1, i + j <= n - 2
-    tri = np.concatenate(
-        [
-            np.stack([index[i[up], j[up]], index[i[up] + 1, j[up]], index[i[up], j[up] + 1]], axis=1),
-            np.stack(
-                [index[i[down] + 1, j[down]], index[i[down] + 1, j[down] + 1], index[i[down], j[down] + 1]], axis=1
-            ),
-        ]
-    )
-    a, b, c = (corner[ico[:, k]][:, None, :] for k in range(3))
-    p = ((n - ii - jj)[None, :, None] * a + ii[None, :, None] * b + jj[None, :, None] * c) / n
-    p = (p / np.linalg.norm(p, axis=-1, keepdims=True)).reshape(-1, 3)
-    faces = (tri[None] + (np.arange(20) * ii.size)[:, None, None]).reshape(-1, 3)
-    _, first, inverse = np.unique(np.round(p * 1e9).astype(np.int64), axis=0, return_index=True, return_inverse=True)
-    return p[first], inverse.reshape(-1)[faces]
+    mesh = make(frequency=n)
+    return mesh.vertices, mesh.faces
 
 
 def _status_mb(field):

@@ -50,6 +50,7 @@ __all__ = [
     "concatenate",
     "uv_sphere",
     "icosphere",
+    "geodesic_sphere",
     "rectangle",
     "box",
     "translate",
@@ -499,6 +500,38 @@ def icosphere(center=(0.0, 0.0, 0.0), radius=1.0, level=4, *, analytic_normals=F
         unit, faces = _subdivide(unit, faces)
         unit = _normalize_rows(unit)
     return _sphere_mesh(unit, faces, center, radius, analytic_normals)
+
+
+def geodesic_sphere(center=(0.0, 0.0, 0.0), radius=1.0, frequency=8, *, analytic_normals=False):
+    """A class-I geodesic sphere: every icosahedron face cut into ``frequency**2`` triangles.
+
+    Unlike :func:`icosphere` (``20 * 4**level`` faces) any face count
+    ``20 * frequency**2`` is reachable, which benchmarks that sweep triangle
+    counts want. Vertices are shared (the mesh is closed) and faces outward.
+    """
+    center, radius = _sphere_args(center, radius, "geodesic_sphere")
+    n = _positive_int(frequency, 1, "frequency", "geodesic_sphere")
+    ii, jj = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
+    keep = ii + jj <= n
+    ii, jj = ii[keep], jj[keep]
+    index = -np.ones((n + 1, n + 1), np.int64)
+    index[ii, jj] = np.arange(ii.size)
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    up, down = i + j <= n - 1, i + j <= n - 2
+    tri = np.concatenate(
+        [
+            np.stack([index[i[up], j[up]], index[i[up] + 1, j[up]], index[i[up], j[up] + 1]], axis=1),
+            np.stack([index[i[down] + 1, j[down]], index[i[down] + 1, j[down] + 1], index[i[down], j[down] + 1]], axis=1),
+        ]
+    )
+    corner = _normalize_rows(_ICOSAHEDRON_VERTICES)
+    a, b, c = (corner[_ICOSAHEDRON_FACES[:, k]][:, None, :] for k in range(3))
+    # barycentric grid points of every face; (a, b, c) counter-clockwise keeps the winding
+    p = _normalize_rows(((n - ii - jj)[None, :, None] * a + ii[None, :, None] * b + jj[None, :, None] * c) / n).reshape(-1, 3)
+    faces = (tri[None] + (np.arange(len(_ICOSAHEDRON_FACES)) * ii.size)[:, None, None]).reshape(-1, 3)
+    # the copies of a vertex on an icosahedron edge (made from both faces) become one
+    _, first, inverse = np.unique(np.round(p * 1e9).astype(np.int64), axis=0, return_index=True, return_inverse=True)
+    return _sphere_mesh(p[first], inverse.reshape(-1)[faces], center, radius, analytic_normals)
 
 
 def rectangle(to_world=None, resolution=1):

@@ -51,37 +51,31 @@ def as_float(value):
     return arr
 
 
+def _checked(arr, name: str, shape: tuple, what: str):
+    if arr.shape != shape:
+        raise ValueError(f"{name} must be {what}, got shape {arr.shape}")
+    c = _concrete(arr)
+    if c is not None and not np.all(np.isfinite(c)):
+        raise ValueError(f"{name} must be finite, got {c.tolist()}")
+    return arr
+
+
 def rgb(value, name: str):
     """An RGB triple from a scalar or a length-3 value, as a float array; checked finite."""
     arr = as_float(value)
     if arr.ndim == 0:
         arr = jnp.broadcast_to(arr, (3,))
-    if arr.shape != (3,):
-        raise ValueError(f"{name} must be a scalar or an RGB triple, got shape {arr.shape}")
-    c = _concrete(arr)
-    if c is not None and not np.all(np.isfinite(c)):
-        raise ValueError(f"{name} must be finite, got {c.tolist()}")
-    return arr
+    return _checked(arr, name, (3,), "a scalar or an RGB triple")
 
 
 def vec3(value, name: str):
-    arr = as_float(value)
-    if arr.shape != (3,):
-        raise ValueError(f"{name} must be a 3-vector, got shape {arr.shape}")
-    c = _concrete(arr)
-    if c is not None and not np.all(np.isfinite(c)):
-        raise ValueError(f"{name} must be finite, got {c.tolist()}")
-    return arr
+    """A finite 3-vector as a float array."""
+    return _checked(as_float(value), name, (3,), "a 3-vector")
 
 
 def scalar(value, name: str):
-    arr = as_float(value)
-    if arr.shape != ():
-        raise ValueError(f"{name} must be a scalar, got shape {arr.shape}")
-    c = _concrete(arr)
-    if c is not None and not np.isfinite(c):
-        raise ValueError(f"{name} must be finite, got {float(c)}")
-    return arr
+    """A finite scalar as a float array."""
+    return _checked(as_float(value), name, (), "a scalar")
 
 
 def nonnegative(arr, name: str):

@@ -22,16 +22,6 @@ LOOK_AT = dict(origin=(1.0, 2.0, 3.0), target=(0.0, 0.5, -1.0), up=(0.0, 0.0, 1.
 TO_WORLD = translate((0.5, -1.0, 2.0)) @ rotate((1.0, 2.0, 0.5), 37.0) @ rotate((0.0, 1.0, 0.0), 180.0)
 
 
-@pytest.fixture
-def mitsuba_scalar():
-    """Mitsuba in ``scalar_rgb`` for the test, restoring whatever variant was set before."""
-    previous = mi.variant()
-    mi.set_variant("scalar_rgb")
-    yield mi
-    if previous is not None and previous != "scalar_rgb":
-        mi.set_variant(previous)
-
-
 def _sensor(to_world, fov, fov_axis, width, height, **extra):
     return mi.load_dict(
         {

@@ -39,16 +39,6 @@ CENTER = np.array([0.3, -0.2, 0.5])
 RADIUS = 1.7
 
 
-@pytest.fixture
-def mitsuba_scalar():
-    """Mitsuba in ``scalar_rgb`` for the test, restoring whatever variant was set before."""
-    previous = mi.variant()
-    mi.set_variant("scalar_rgb")
-    yield mi
-    if previous is not None and previous != "scalar_rgb":
-        mi.set_variant(previous)
-
-
 # Cached, and with analytic normals, so that tests of positions and topology compile
 # no vertex-normal kernels; tests of the normal rules compute them explicitly.
 @functools.lru_cache(maxsize=None)
@@ -644,3 +634,16 @@ def test_subdivided_rectangle_is_the_same_square(k):
     assert np.isclose(area.sum(), 4.0) and np.allclose(area, 4.0 / (2 * k * k))
     assert np.abs(m.vertices).max() == 1.0
     np.testing.assert_allclose(m.normals, np.tile([0.0, 0.0, 1.0], (m.num_vertices, 1)), atol=1e-15)
+
+
+@pytest.mark.parametrize("n", [1, 3, 8])
+def test_geodesic_sphere_is_closed_outward_on_the_sphere(n):
+    m = g.geodesic_sphere(CENTER, RADIUS, frequency=n)
+    assert m.num_faces == 20 * n * n and m.num_vertices == 10 * n * n + 2  # closed: V - E + F = 2
+    np.testing.assert_allclose(np.linalg.norm(m.vertices - CENTER, axis=1), RADIUS, rtol=1e-14)
+    fn, _ = g.face_normals(m.vertices, m.faces)
+    centroid = m.vertices[m.faces].mean(axis=1)
+    assert np.all(np.sum(np.asarray(fn) * (centroid - CENTER), axis=1) > 0)
+    edges = np.sort(np.concatenate([m.faces[:, [0, 1]], m.faces[:, [1, 2]], m.faces[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    assert np.all(counts == 2)

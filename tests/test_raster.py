@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from diffshade import geometry
 from diffshade._raster import T_MIN_REL_EPS, Fragments, rasterize
 from diffshade.camera import Camera
 
@@ -21,49 +22,10 @@ from diffshade.camera import Camera
 # Scenes
 # ----------------------------------------------------------------------------
 
-_ICO_V = np.array(
-    [[-1, 1.618033988749895, 0], [1, 1.618033988749895, 0], [-1, -1.618033988749895, 0], [1, -1.618033988749895, 0],
-     [0, -1, 1.618033988749895], [0, 1, 1.618033988749895], [0, -1, -1.618033988749895], [0, 1, -1.618033988749895],
-     [1.618033988749895, 0, -1], [1.618033988749895, 0, 1], [-1.618033988749895, 0, -1], [-1.618033988749895, 0, 1]]
-)  # fmt: skip
-_ICO_F = np.array(
-    [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6],
-     [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10],
-     [8, 6, 7], [9, 8, 1]]
-)  # fmt: skip
-
-
 def geodesic_sphere(n, radius=1.0, centre=(0.0, 0.0, 0.0)):
-    """Icosahedron with each face cut into ``n**2`` triangles, pushed onto the sphere.
-
-    Returns ``(vertices (V, 3), faces (20 n**2, 3))``, a closed mesh with shared
-    vertices and consistently oriented faces.
-    """
-    ii, jj = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
-    keep = ii + jj <= n
-    ii, jj = ii[keep], jj[keep]
-    index = -np.ones((n + 1, n + 1), np.int64)
-    index[ii, jj] = np.arange(ii.size)
-    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
-    up = i + j <= n - 1
-    down = i + j <= n - 2
-    tri = np.concatenate(
-        [
-            np.stack([index[i[up], j[up]], index[i[up] + 1, j[up]], index[i[up], j[up] + 1]], axis=1),
-            np.stack(
-                [index[i[down] + 1, j[down]], index[i[down] + 1, j[down] + 1], index[i[down], j[down] + 1]], axis=1
-            ),
-        ]
-    )
-    corner = _ICO_V / np.linalg.norm(_ICO_V, axis=1, keepdims=True)
-    a, b, c = (corner[_ICO_F[:, k]][:, None, :] for k in range(3))
-    p = ((n - ii - jj)[None, :, None] * a + ii[None, :, None] * b + jj[None, :, None] * c) / n
-    p = (p / np.linalg.norm(p, axis=-1, keepdims=True)).reshape(-1, 3)
-    faces = (tri[None] + (np.arange(20) * ii.size)[:, None, None]).reshape(-1, 3)
-    # Merge the copies of vertices on the icosahedron's edges (same point, made
-    # from different faces), so that the mesh is closed.
-    _, first, inverse = np.unique(np.round(p * 1e9).astype(np.int64), axis=0, return_index=True, return_inverse=True)
-    return p[first] * radius + np.asarray(centre), inverse.reshape(-1)[faces]
+    """``(vertices, faces)`` of a closed geodesic sphere with ``20 n**2`` faces."""
+    mesh = geometry.geodesic_sphere(centre, radius, frequency=n)
+    return mesh.vertices, mesh.faces
 
 
 def quad(corner, e1, e2):
