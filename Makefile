@@ -1,14 +1,18 @@
 # The two set-up commands: `make demo` and `make test`. Each creates .venv,
-# installs diffshade with its test extras (and libllvm19 for Mitsuba's llvm
-# variants where it is missing), then runs.
+# installs diffshade with its test extras and libllvm19 (for Mitsuba's llvm
+# variants) where it is missing, then runs.
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
+LLVM   := $(VENV)/llvm-path
 
-.PHONY: demo test setup llvm bench clean
+# Dr.Jit finds libLLVM by itself; naming it keeps it off the older system LLVM 15.
+RUN = DRJIT_LIBLLVM_PATH="$${DRJIT_LIBLLVM_PATH:-$$(cat $(LLVM))}"
 
-setup: $(STAMP) llvm
+.PHONY: demo test setup bench clean
+
+setup: $(STAMP) $(LLVM)
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -17,18 +21,19 @@ $(STAMP): pyproject.toml
 	$(PY) -m ipykernel install --sys-prefix --name python3 >/dev/null
 	touch $(STAMP)
 
-# Mitsuba's llvm_ad_* variants abort on LLVM 15 ("Cannot select ... fminimum").
-llvm:
-	@bash scripts/ensure_llvm.sh
+$(LLVM): scripts/ensure_llvm.sh | $(STAMP)
+	bash scripts/ensure_llvm.sh > $(LLVM).tmp && mv $(LLVM).tmp $(LLVM)
 
 demo: setup
-	$(PY) -m diffshade.cli demo --out out/demo
+	$(RUN) $(PY) -m diffshade.cli demo --out out/demo
 
 test: setup
-	$(PY) -m pytest -q
+	$(RUN) $(PY) -m pytest -q
 
 bench: setup
-	$(PY) benchmarks/shading_accuracy.py
+	$(RUN) $(PY) benchmarks/shading_accuracy.py
+	$(RUN) $(PY) benchmarks/perf_shading.py
+	$(RUN) $(PY) benchmarks/raster_speed.py
 
 clean:
 	rm -rf $(VENV) out

@@ -14,6 +14,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 __all__ = [
+    "dot3",
     "tiny",
     "safe_sqrt",
     "safe_norm",
@@ -45,6 +46,24 @@ def tiny(x):
     return jnp.finfo(_float_dtype(x)).tiny
 
 
+def dot3(a, b):
+    """``a . b`` over a trailing axis of length 3, written out as three products.
+
+    Not singular, but here because every cosine goes through it: XLA's CPU
+    back-end runs a length-3 reduction (``jnp.sum(a * b, -1)``, ``jnp.dot`` under
+    ``vmap``) about 5x slower than the written-out sum, which made the shading
+    stage ~2x slower than a bare expression (docs/benchmarks.md).
+    """
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def _sum_sq(v, axis, keepdims):
+    if v.shape[axis] == 3 and axis in (-1, v.ndim - 1):
+        sq = dot3(v, v)
+        return sq[..., None] if keepdims else sq
+    return jnp.sum(v * v, axis=axis, keepdims=keepdims)
+
+
 def safe_sqrt(x):
     """``sqrt(max(x, 0))`` with a finite gradient (0) at and below 0.
 
@@ -58,7 +77,7 @@ def safe_sqrt(x):
 
 def safe_norm(v, axis=-1, keepdims=False):
     """Euclidean norm along ``axis``; value and gradient 0 for a zero vector."""
-    return safe_sqrt(jnp.sum(v * v, axis=axis, keepdims=keepdims))
+    return safe_sqrt(_sum_sq(jnp.asarray(v), axis, keepdims))
 
 
 def safe_normalize(v, axis=-1):
@@ -68,7 +87,8 @@ def safe_normalize(v, axis=-1):
     every cosine built from it 0, so such a point receives only ambient light,
     instead of NaN spreading through an image and its gradient.
     """
-    sq = jnp.sum(v * v, axis=axis, keepdims=True)
+    v = jnp.asarray(v)
+    sq = _sum_sq(v, axis, True)
     # |v|^2 > tiny^0.6 (~2e-23 in f32, 3e-185 in f64) keeps 1/|v| *and* the
     # derivative of 1/sqrt(|v|^2), which goes as |v|^-3, finite.
     ok = sq > tiny(v) ** 0.6
@@ -123,6 +143,8 @@ def clamped_dot(a, b, axis=-1):
     At exactly 0 JAX's ``maximum`` takes the average of the two one-sided
     slopes, which is also what a central difference gives.
     """
+    if jnp.shape(a)[axis] == 3 and axis == -1:
+        return jnp.maximum(dot3(a, b), 0.0)
     return jnp.maximum(jnp.sum(a * b, axis=axis), 0.0)
 
 

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ._numerics import clamp_min, safe_norm, safe_normalize, safe_pow
+from ._numerics import clamp_min, dot3, safe_norm, safe_normalize, safe_pow
 
 __all__ = ["local_illumination", "specular_lobe", "apply_depth_cue"]
 
@@ -39,10 +39,10 @@ def specular_lobe(form, n_hat, l_hat, v_hat, cos_theta, exponent):
         exponent: the Phong exponent ``n``.
     """
     if form == "blinn":
-        cos_alpha = jnp.dot(n_hat, safe_normalize(l_hat + v_hat))
+        cos_alpha = dot3(n_hat, safe_normalize(l_hat + v_hat))
     else:
         r_hat = 2.0 * cos_theta * n_hat - l_hat
-        cos_alpha = jnp.dot(r_hat, v_hat)
+        cos_alpha = dot3(r_hat, v_hat)
     lobe = safe_pow(clamp_min(cos_alpha, 0.0), exponent)
     if form == "modified":
         lobe = 0.5 * (exponent + 2.0) * lobe * cos_theta
@@ -74,7 +74,7 @@ def local_illumination(p, n_hat, eye, material, lights, ambient, depth_cue, effe
     if want_diffuse or want_specular:
         for light in lights:
             l_hat, intensity = light.illuminate(p)
-            cos_theta = jnp.dot(n_hat, l_hat)
+            cos_theta = dot3(n_hat, l_hat)
             if want_diffuse:
                 diff = diff + intensity * material.kd * clamp_min(cos_theta, 0.0)
             if want_specular:

@@ -21,7 +21,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ._numerics import MIN_LIGHT_DISTANCE, clamp_min, safe_acos, safe_norm, safe_normalize, safe_pow
+from ._numerics import MIN_LIGHT_DISTANCE, clamp_min, dot3, safe_acos, safe_norm, safe_normalize, safe_pow
 
 __all__ = [
     "AmbientLight",
@@ -257,7 +257,7 @@ class SpotLight(AbstractLight):
     def illuminate(self, p):
         to_light = self.position - p
         l = safe_normalize(to_light)
-        cos_gamma = -jnp.dot(l, safe_normalize(self.direction))
+        cos_gamma = -dot3(l, safe_normalize(self.direction))
         f = self.attenuation(safe_norm(to_light)) * self.falloff(cos_gamma)
         return l, f * self.intensity
 

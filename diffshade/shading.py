@@ -78,7 +78,9 @@ def _interpolate_vertices(values, gbuf, geometry):
     """Per-pixel barycentric interpolation of a per-vertex quantity."""
     fid = jnp.maximum(gbuf.face_id, 0)
     tri = geometry.faces[fid]  # (H, W, 3)
-    return jnp.einsum("hwk,hwkc->hwc", gbuf.barycentric, values[tri])
+    w = gbuf.barycentric
+    # written out rather than an einsum over k: see _numerics.dot3
+    return w[..., 0:1] * values[tri[..., 0]] + w[..., 1:2] * values[tri[..., 1]] + w[..., 2:3] * values[tri[..., 2]]
 
 
 def shade_components(gbuf, geometry, params, eye, *, shading, effects):
