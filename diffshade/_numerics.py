@@ -51,8 +51,8 @@ def dot3(a, b):
 
     Not singular, but here because every cosine goes through it: XLA's CPU
     back-end runs a length-3 reduction (``jnp.sum(a * b, -1)``, ``jnp.dot`` under
-    ``vmap``) about 5x slower than the written-out sum, which made the shading
-    stage ~2x slower than a bare expression (docs/benchmarks.md).
+    ``vmap``) 3-5x slower than the written-out sum; with reductions the shading
+    stage was 3.2x a bare expression, with ``dot3`` 1.6x (docs/benchmarks.md).
     """
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 

@@ -1,0 +1,899 @@
+#!/usr/bin/env python
+"""Regenerate the tables of docs/benchmarks.md from the benchmark results, so the docs cannot drift.
+
+Reads ``benchmarks/results/{shading_accuracy,perf_shading,raster_speed}.json``
+(written by the three benchmark scripts) and rewrites, in ``docs/benchmarks.md``,
+everything between marker comments:
+
+    <!-- table:NAME -->
+    ...generated markdown table...
+    <!-- /table -->
+
+and, inline in the prose, single numbers:
+
+    ... runs in <!-- value:NAME -->128<!-- /value --> ms ...
+
+The narrative around the markers stays hand-written; it should speak of what the
+tables show (ratios, trends), and take any number it quotes from a ``value``
+marker. ``TABLES`` and ``VALUES`` below list the names; a marker with an unknown
+name is an error.
+
+    python benchmarks/report.py            # rewrite docs/benchmarks.md in place
+    python benchmarks/report.py --check    # exit 1 (and show a diff) if it is out of date
+
+Standard library only (no JAX), so ``--check`` is cheap enough for a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import difflib
+import json
+import re
+import statistics
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "benchmarks" / "results"
+DOC = ROOT / "docs" / "benchmarks.md"
+FILES = {"acc": "shading_accuracy.json", "perf": "perf_shading.json", "raster": "raster_speed.json"}
+
+TABLE_RE = re.compile(r"(<!-- table:(?P<name>[A-Za-z][\w.-]*) -->\n)(?P<body>.*?)(<!-- /table -->)", re.S)
+VALUE_RE = re.compile(r"(<!-- value:(?P<name>[A-Za-z][\w.-]*) -->)(?P<body>[^\n]*?)(<!-- /value -->)")
+OPEN_TABLE_RE = re.compile(r"<!-- table:[A-Za-z][\w.-]* -->")
+OPEN_VALUE_RE = re.compile(r"<!-- value:[A-Za-z][\w.-]* -->")
+
+
+# ----------------------------------------------------------------------------------
+# Formatting
+# ----------------------------------------------------------------------------------
+
+
+def ms(x):
+    """A time in ms: 2 decimals below 100 ms, 1 above."""
+    return "–" if x is None else (f"{x:.2f}" if x < 100 else f"{x:.1f}")
+
+
+def sec(x):
+    return "–" if x is None else f"{x:.2f}"
+
+
+def sci(x, digits=2):
+    """``1.23e-04`` style (``0`` for an exact zero)."""
+    if x is None:
+        return "–"
+    return "0" if x == 0 else f"{x:.{digits}e}"
+
+
+def short(x):
+    """``3.6e-5`` style, for small differences."""
+    if x is None:
+        return "–"
+    if x == 0:
+        return "0"
+    m, e = f"{x:.1e}".split("e")
+    return f"{m}e{int(e)}"
+
+
+def ratio(x, digits=2):
+    return "–" if x is None else f"{x:.{digits}f}"
+
+
+def table(header, rows, align=None):
+    """A markdown table; ``align`` is one of 'l'/'r' per column (default: first left, rest right)."""
+    align = align or ("l" + "r" * (len(header) - 1))
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" if a == "l" else "---:" for a in align) + "|"]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def slashed(values, fmt):
+    return " / ".join(fmt(v) for v in values)
+
+
+def goal_text(r, goal, met):
+    return f"**{r:.2f}, {'met' if met else 'not met'}**"
+
+
+# ----------------------------------------------------------------------------------
+# shading_accuracy.json
+# ----------------------------------------------------------------------------------
+
+
+def _exponents(acc):
+    return [float(n) for n in acc["config"]["exponents"]]
+
+
+def _default_level(acc):
+    return acc["default_sphere_level"]["DEFAULT_SPHERE_LEVEL"]
+
+
+def _tess(acc, family=None, shading=None, n=None, knob=None):
+    return [
+        r
+        for r in acc["tessellation"]
+        if (family is None or r["family"] == family)
+        and (shading is None or r["shading"] == shading)
+        and (n is None or r["n"] == n)
+        and (knob is None or r["knob"] == knob)
+    ]
+
+
+def _meshes(acc, families=("icosphere", "uv_sphere")):
+    """(label, family, knob, shading) -> {n: row}, in the JSON's order."""
+    out = {}
+    for r in acc["tessellation"]:
+        if r["family"] in families:
+            out.setdefault((r["label"], r["family"], _knob(r["knob"]), r["shading"]), {})[r["n"]] = r
+    return out
+
+
+def _knob(k):
+    return tuple(k) if isinstance(k, list) else k
+
+
+def t_tessellation(R):
+    acc = R["acc"]
+    exps = _exponents(acc)
+    default = _default_level(acc)
+    rows = []
+    for (label, family, knob, shading), by_n in _meshes(acc).items():
+        r = next(iter(by_n.values()))
+        is_default = family == "icosphere" and knob == default
+        bold = is_default and shading == "phong"
+        err = [sci(by_n[n]["rel_rmse"]) for n in exps]
+        if bold:
+            err = [f"**{e}**" for e in err]
+        mid = by_n.get(50.0, r)
+        rows.append(
+            [
+                f"**{label}**" if is_default else label,
+                r["faces"],
+                f"{r['h_mean_edge']:.4f}",
+                f"**{shading}**" if bold else shading,
+                *err,
+                sci(mid["max_abs_error"]),
+                ms(r["ms_per_frame_float32"]),
+                ms(r["ms_per_frame_float64"]),
+                sec(r["prepare_s"]),
+            ]
+        )
+    header = ["mesh", "faces", "h (mean edge)", "shading"]
+    header += [f"rel RMSE n={int(exps[0])}"] + [f"n={int(n)}" for n in exps[1:]]
+    header += ["max abs n=50", "ms f32", "ms f64", "prepare s"]
+    return table(header, rows, "lrrl" + "r" * (len(header) - 4))
+
+
+def t_shading_cost(R):
+    """Per shading algorithm: the range of its float32 time over the meshes, and where the extremes are."""
+    acc = R["acc"]
+    rows = []
+    per = {"flat": "face", "gouraud": "vertex (then 3 colour images interpolated per pixel)", "phong": "pixel"}
+    meshes = _meshes(acc)
+    for shading in ("flat", "gouraud", "phong"):
+        sel = [next(iter(v.values())) for (_, _, _, sh), v in meshes.items() if sh == shading]
+        if not sel:
+            continue
+        lo = min(sel, key=lambda r: r["ms_per_frame_float32"])
+        hi = max(sel, key=lambda r: r["ms_per_frame_float32"])
+        rows.append(
+            [
+                shading,
+                per[shading],
+                f"{ms(lo['ms_per_frame_float32'])} ({lo['label']})",
+                f"{ms(hi['ms_per_frame_float32'])} ({hi['label']})",
+            ]
+        )
+    return table(["shading", "model evaluated once per", "fastest, ms f32", "slowest, ms f32"], rows, "llrr")
+
+
+def t_phong_vs_gouraud(R):
+    """Per mesh: Gouraud's error over Phong's at each n, and Phong's time over Gouraud's."""
+    acc = R["acc"]
+    exps = _exponents(acc)
+    meshes = _meshes(acc)
+    rows = []
+    for (label, family, knob, shading), by_n in meshes.items():
+        if shading != "phong":
+            continue
+        g = meshes.get((label, family, knob, "gouraud"))
+        if not g:
+            continue
+        p0, g0 = next(iter(by_n.values())), next(iter(g.values()))
+        rows.append(
+            [
+                label,
+                p0["faces"],
+                slashed([g[n]["rel_rmse"] / by_n[n]["rel_rmse"] for n in exps], lambda x: f"{x:.1f}"),
+                ratio(p0["ms_per_frame_float32"] / g0["ms_per_frame_float32"]),
+            ]
+        )
+    ns = " / ".join(str(int(n)) for n in exps)
+    return table(["mesh", "faces", f"Gouraud rel RMSE / Phong's, n = {ns}", "Phong ms / Gouraud ms (f32)"], rows)
+
+
+def _phong_gouraud_ratios(R):
+    acc = R["acc"]
+    exps = _exponents(acc)
+    meshes = _meshes(acc)
+    err, time = [], []
+    for (label, family, knob, shading), by_n in meshes.items():
+        g = meshes.get((label, family, knob, "gouraud"))
+        if shading != "phong" or not g:
+            continue
+        err += [g[n]["rel_rmse"] / by_n[n]["rel_rmse"] for n in exps]
+        time.append(next(iter(by_n.values()))["ms_per_frame_float32"] / next(iter(g.values()))["ms_per_frame_float32"])
+    return err, time
+
+
+def t_analytic(R):
+    acc = R["acc"]
+    exps = _exponents(acc)
+    rows = []
+    order = {"phong": 0, "gouraud": 1}
+    items = _meshes(acc, families=("icosphere_analytic",))
+    # Levels 3+ for Phong, the two finest for Gouraud: enough to show the slope and the level-5 gain.
+    levels = sorted({k for (_, _, k, _) in items})
+    keep = {"phong": levels[2:] if len(levels) > 3 else levels, "gouraud": levels[-2:]}
+    for (label, _family, knob, shading), by_n in sorted(items.items(), key=lambda kv: (order[kv[0][3]], kv[0][2])):
+        if knob not in keep[shading]:
+            continue
+        r = next(iter(by_n.values()))
+        rows.append([label, r["faces"], shading, *[sci(by_n[n]["rel_rmse"]) for n in exps], sci(by_n[50.0]["max_abs_error"])])
+    header = ["mesh", "faces", "shading", f"rel RMSE n={int(exps[0])}"] + [f"n={int(n)}" for n in exps[1:]] + ["max abs n=50"]
+    return table(header, rows, "lrl" + "r" * (len(header) - 3))
+
+
+def t_convergence(R):
+    acc = R["acc"]
+    groups = {}
+    for c in acc["convergence"]:
+        groups.setdefault((c["family"], c["shading"]), []).append(c)
+    rows = []
+    for (family, shading), cs in groups.items():
+        cs = sorted(cs, key=lambda c: c["n"])
+        f = lambda x: "–" if x is None else f"{x:.2f}"  # noqa: E731
+        rows.append(
+            [
+                family,
+                shading,
+                " / ".join(str(int(c["n"])) for c in cs),
+                " / ".join(f(c["slope_rel_rmse_all"]) for c in cs),
+                " / ".join(f(c["slope_rel_rmse_finest3"]) for c in cs),
+                " / ".join(f(c["slope_max_abs_all"]) for c in cs),
+            ]
+        )
+    return table(
+        ["mesh family", "shading", "n", "slope (all)", "slope (finest 3)", "slope of max abs (all)"], rows, "llrrrr"
+    )
+
+
+def t_default_level(R):
+    acc = R["acc"]
+    tol = acc["config"]["tolerance_rel_rmse"]
+    default = _default_level(acc)
+    below = acc["smallest_icosphere_level_below_tolerance"]
+    below_exact = acc.get("smallest_icosphere_level_below_tolerance_analytic_normals", {})
+    rows = []
+    for n in _exponents(acc):
+        key = f"phong/n={int(n)}"
+        e4 = _tess(acc, "icosphere", "phong", n, default - 1)
+        e5 = _tess(acc, "icosphere", "phong", n, default)
+        x4 = _tess(acc, "icosphere_analytic", "phong", n, default - 1)
+        e4 = e4[0]["rel_rmse"] if e4 else None
+        e5 = e5[0]["rel_rmse"] if e5 else None
+        x4 = x4[0]["rel_rmse"] if x4 else None
+        rows.append(
+            [
+                int(n),
+                sci(e4),
+                ratio(e4 / tol, 1) if e4 else "–",
+                sci(e5),
+                ratio(tol / e5, 1) if e5 else "–",
+                sci(x4),
+                f"**{below.get(key)}**" if below.get(key) is not None else "none tried",
+                below_exact.get(key, "–") if below_exact.get(key) is not None else "none tried",
+            ]
+        )
+    L = default
+    header = [
+        "n",
+        f"level {L - 1}",
+        f"level {L - 1}: error / goal",
+        f"level {L}",
+        f"level {L}: goal / error",
+        f"level {L - 1}, exact normals",
+        "smallest level < 0.1%",
+        "same, exact normals",
+    ]
+    return table(header, rows, "r" * len(header))
+
+
+def t_default_level_cost(R):
+    acc = R["acc"]
+    default = _default_level(acc)
+    rows = []
+    for level in (default - 1, default, default + 1):
+        sel = _tess(acc, "icosphere", "phong", knob=level)
+        if sel:
+            r = sel[0]
+            rows.append([level, r["faces"], ms(r["ms_per_frame_float32"]), ms(r["ms_per_frame_float64"]), sec(r["prepare_s"])])
+    return table(["icosphere level", "faces", "phong ms f32", "phong ms f64", "prepare s"], rows)
+
+
+def _effects(R):
+    return R["acc"]["effects"]["rows"]
+
+
+def t_effects(R):
+    rows_in = _effects(R)
+    base = rows_in[0]["ms_per_frame_float32"]
+    base64 = rows_in[0]["ms_per_frame_float64"]
+    rows = []
+    for k, r in enumerate(rows_in):
+        lights = ", ".join(name.removesuffix("Light").lower() for name in r["lights"])
+        f32 = ms(r["ms_per_frame_float32"])
+        rows.append(
+            [
+                r["case"],
+                ", ".join(r["effects"]),
+                lights,
+                f"**{f32}**" if k == 0 else f32,
+                ratio(r["ms_per_frame_float32"] / base, 1),
+                ms(r["ms_per_frame_float64"]),
+                ratio(r["ms_per_frame_float64"] / base64, 1),
+                "yes" if r["jaxpr_has_pow"] else "no",
+                r.get("jaxpr_lines", "–"),
+            ]
+        )
+    header = ["case", "effects compiled", "lights", "ms/frame f32", "/ row 1", "ms/frame f64", "/ row 1"]
+    header += ["`pow` in jaxpr", "jaxpr lines"]
+    return table(header, rows, "lll" + "rrrr" + "lr")
+
+
+def _supersampling(R):
+    return R["acc"]["supersampling"]["rows"]
+
+
+def t_supersampling(R):
+    ss = _supersampling(R)
+    t1 = ss[0]["ms_per_frame_float32"]
+    t1_64 = ss[0]["ms_per_frame_float64"]
+    rows = [
+        [
+            r["s"],
+            r["samples_per_pixel"],
+            sci(r["rel_rmse_vs_exact_s8"]),
+            f"{r['max_abs_vs_exact_s8']:.3f}",
+            sci(r["exact_s_rel_rmse_vs_exact_s8"]),
+            sci(r["mesh_vs_exact_same_s_rel_rmse"]),
+            ms(r["ms_per_frame_float32"]),
+            ratio(r["ms_per_frame_float32"] / t1, 1),
+            ratio(r["ms_per_frame_float32"] / t1 / r["samples_per_pixel"]),
+            ms(r["ms_per_frame_float64"]),
+            ratio(r["ms_per_frame_float64"] / t1_64 / r["samples_per_pixel"]),
+            sec(r["prepare_s"]),
+        ]
+        for r in ss
+    ]
+    ref = R["acc"]["supersampling"]["reference_s"]
+    header = [
+        "s",
+        "samples/pixel",
+        f"rel RMSE vs exact s={ref}",
+        "max abs",
+        f"exact at s vs exact s={ref}",
+        "mesh vs exact, same s",
+        "ms/frame f32",
+        "f32 time / s=1",
+        "f32 time per sample / s=1",
+        "ms/frame f64",
+        "f64 time per sample / s=1",
+        "prepare s",
+    ]
+    return table(header, rows, "r" * len(header))
+
+
+def t_float32_64(R):
+    acc = R["acc"]
+    fp = acc["float32_vs_float64"]["rows"]
+    groups = {}
+    for r in fp:
+        groups.setdefault(r["shading"], []).append(r)
+    rows = []
+    for shading, rs in groups.items():
+        rs = sorted(rs, key=lambda r: r["n"])
+        r0 = rs[0]
+        rows.append(
+            [
+                shading,
+                " / ".join(str(int(r["n"])) for r in rs),
+                ms(r0["ms_per_frame_float32"]),
+                ms(r0["ms_per_frame_float64"]),
+                ratio(r0["speedup_f32"]),
+                slashed([r["max_rel_diff_f32_vs_f64"] for r in rs], short),
+                slashed([r["rel_rmse_float32"] for r in rs], lambda x: sci(x, 3)),
+                slashed([r["rel_rmse_float64"] for r in rs], lambda x: sci(x, 3)),
+                slashed([abs(r["rel_rmse_float32"] - r["rel_rmse_float64"]) / r["rel_rmse_float64"] for r in rs], short),
+            ]
+        )
+    header = [
+        "shading",
+        "n",
+        "ms f32",
+        "ms f64",
+        "f64 / f32",
+        "max rel diff f32 vs f64 (interior)",
+        "rel RMSE vs exact, f32",
+        "f64",
+        "\\|f32 − f64\\| / f64 of the rel RMSE",
+    ]
+    return table(header, rows, "l" + "r" * (len(header) - 1))
+
+
+def _float_summary(acc):
+    rows = acc["tessellation"]
+    # One time per (mesh, shading): the rows for the three n share it.
+    timed = {(r["label"], r["shading"]): r for r in rows}.values()
+    speed = [r["ms_per_frame_float64"] / r["ms_per_frame_float32"] for r in timed]
+    worst_diff = max(rows, key=lambda r: r["max_rel_diff_f32_vs_f64"])
+    rmse_gap = lambda r: abs(r["rel_rmse_float32"] - r["rel_rmse"]) / r["rel_rmse"]  # noqa: E731
+    worst_gap = max(rows, key=rmse_gap)
+    finest = max(r["knob"] for r in rows if r["family"] == "icosphere")
+    fine = [r for r in rows if r["family"] == "icosphere" and r["knob"] == finest]
+    worst_fine = max(fine, key=lambda r: r["max_rel_diff_f32_vs_f64"])
+    return {
+        "speed": speed,
+        "worst_diff": worst_diff,
+        "worst_gap": worst_gap,
+        "gap": rmse_gap(worst_gap),
+        "finest": finest,
+        "worst_fine": worst_fine,
+    }
+
+
+def t_float_summary(R):
+    s = _float_summary(R["acc"])
+    where = lambda r: f"{r['label']}, {r['shading']}, n = {int(r['n'])}"  # noqa: E731
+    wf = s["worst_fine"]
+    rows = [
+        [
+            "f64 / f32 shading time, over every mesh and shading",
+            f"{min(s['speed']):.2f} to {max(s['speed']):.2f} (median {statistics.median(s['speed']):.2f})",
+            "",
+        ],
+        ["largest max rel diff f32 vs f64 (interior)", short(s["worst_diff"]["max_rel_diff_f32_vs_f64"]), where(s["worst_diff"])],
+        ["largest \\|f32 − f64\\| / f64 of the rel RMSE vs exact", short(s["gap"]), where(s["worst_gap"])],
+        [
+            f"icosphere level {s['finest']}: largest max rel diff f32 vs f64, against that case's rel RMSE",
+            f"{short(wf['max_rel_diff_f32_vs_f64'])} against {sci(wf['rel_rmse'])}",
+            where(wf),
+        ],
+    ]
+    return table(["over the whole tessellation sweep", "value", "where"], rows, "lrl")
+
+
+# ----------------------------------------------------------------------------------
+# perf_shading.json
+# ----------------------------------------------------------------------------------
+
+
+def _runs(R):
+    runs = R["perf"]["runs"]
+    return [runs[k] for k in ("float32", "float64") if k in runs]
+
+
+def t_perf_agreement(R):
+    rows = []
+    for run in _runs(R):
+        a = run["agreement"]
+        for name in ("bare", "bare_sum_axis", "bare_exp_log_pow"):
+            if name in a:
+                rows.append(
+                    [
+                        run["dtype"],
+                        f"`{name}`",
+                        f"{a['peak']:.2f}",
+                        short(a[name]["max_abs_diff"]),
+                        short(a[name]["max_abs_diff_rel_to_peak"]),
+                        short(a["tolerance_rel_to_peak"]),
+                        "yes" if a[name]["agrees"] else "**no**",
+                    ]
+                )
+    header = ["dtype", "variant", "image peak", "max abs diff vs diffshade", "relative to peak", "tolerance", "agrees"]
+    return table(header, rows, "ll" + "r" * 4 + "l")
+
+
+def t_perf_shading(R):
+    rows = []
+    for run in _runs(R):
+        s = run["shading"]
+        label = run["dtype"] + (" (default)" if run["dtype"] == "float32" else "")
+        rows.append(
+            [
+                label,
+                ms(s["diffshade_ms"]),
+                ms(s["diffshade_inside_jit_ms"]),
+                ms(s["bare_ms"]),
+                goal_text(s["ratio"], s["goal"], s["meets_goal"]),
+                ratio(s["ratio_min"]),
+                ratio(s["diffshade_inside_jit_ms"] / s["bare_ms"]),
+                ms(s["bare_sum_axis_ms"]),
+                ratio(s["ratio_vs_bare_sum_axis"]),
+                ms(s["bare_exp_log_pow_ms"]),
+            ]
+        )
+    goal = _runs(R)[0]["shading"]["goal"]
+    header = [
+        "dtype",
+        "diffshade ms",
+        "inside `filter_jit` ms",
+        "bare ms",
+        f"**ratio (goal ≤ {goal:g})**",
+        "ratio of minima",
+        "inside `filter_jit` / bare",
+        "bare_sum_axis ms",
+        "diffshade / bare_sum_axis",
+        "bare_exp_log_pow ms",
+    ]
+    return table(header, rows)
+
+
+def t_jacobian(R):
+    rows = []
+    for run in _runs(R):
+        j = run["jacobian"]
+        fd = j["finite_difference_rel_error"]
+        rows.append(
+            [
+                run["dtype"],
+                ms(j["forward_ms"]),
+                ms(j["forward_and_jacobian_ms"]),
+                goal_text(j["ratio"], j["goal"], j["meets_goal"]),
+                ratio(j["ratio_min"]),
+                short(fd.get("kd_r")),
+                short(fd.get("n")),
+            ]
+        )
+    goal = _runs(R)[0]["jacobian"]["goal"]
+    n_params = 8
+    header = [
+        "dtype",
+        "forward ms",
+        f"forward + Jacobian ({n_params} params) ms",
+        f"**ratio (goal ≤ {goal:g})**",
+        "ratio of minima",
+        "FD rel error, k_d red",
+        "FD rel error, n",
+    ]
+    return table(header, rows)
+
+
+OP_LABELS = {
+    "multiply_add": "`x * 1.5 + 0.5`",
+    "sqrt": "`sqrt`",
+    "power(x, n)": "`power(x, 40)`",
+    "exp(n log x)": "`exp(40 log x)`",
+    "arccos": "`arccos`",
+    "cos": "`cos`",
+    "dot3 as sum(a * b, axis=-1)": "3-vector dot as `sum(a * b, axis=-1)`",
+    "dot3 as vmap(jnp.dot)": "3-vector dot as `vmap(jnp.dot)`",
+    "dot3 as x x + y y + z z": "3-vector dot as `x x' + y y' + z z'` (`dot3`)",
+}
+
+
+def t_single_ops(R):
+    runs = _runs(R)
+    keys = list(runs[0]["elementwise_ms"])
+    rows = [[OP_LABELS.get(k, f"`{k}`"), *[ms(run["elementwise_ms"].get(k)) for run in runs]] for k in keys]
+    return table(["op", *[f"{run['dtype']} ms" for run in runs]], rows)
+
+
+# ----------------------------------------------------------------------------------
+# raster_speed.json
+# ----------------------------------------------------------------------------------
+
+
+def _raster(R):
+    """(width, height, faces) -> {dtype: row}."""
+    out = {}
+    for r in R["raster"]["results"]:
+        out.setdefault((r["width"], r["height"], r["faces"]), {})[r["dtype"]] = r
+    return out
+
+
+def t_raster(R):
+    rows = []
+    for (w, h, faces), by in _raster(R).items():
+        f32, f64 = by.get("float32"), by.get("float64")
+        g = lambda r, k, f: f(r[k]) if r else "–"  # noqa: E731
+        mib = lambda x: f"{x:.0f}"  # noqa: E731
+        rows.append(
+            [
+                f"{w} x {h}",
+                f"{faces:,}",
+                g(f32, "seconds_median", lambda s: f"**{ms(1e3 * s)}**" if (w, faces) == (512, 50000) else ms(1e3 * s)),
+                g(f64, "seconds_median", lambda s: ms(1e3 * s)),
+                g(f32, "first_call_seconds", sec),
+                g(f32, "baseline_rss_mib", mib),
+                g(f32, "first_call_peak_rss_mib", mib),
+                g(f32, "peak_rss_mib", mib),
+                g(f32, "peak_over_baseline_mib", lambda x: f"{x:.1f}"),
+                g(f64, "peak_rss_mib", mib),
+                g(f64, "peak_over_baseline_mib", lambda x: f"{x:.1f}"),
+            ]
+        )
+    header = [
+        "pixels",
+        "triangles",
+        "ms f32",
+        "ms f64",
+        "first call s (f32)",
+        "RSS before, MiB (f32)",
+        "first-call peak (f32)",
+        "peak, timed calls (f32)",
+        "+ MiB (f32)",
+        "peak (f64)",
+        "+ MiB (f64)",
+    ]
+    return table(header, rows)
+
+
+def _raster_ratio(R, a, b, dtype="float32"):
+    """float32 time of configuration ``a = (width, faces)`` over that of ``b``."""
+    return f"{_raster_row(R, *a, dtype)['seconds_median'] / _raster_row(R, *b, dtype)['seconds_median']:.1f}"
+
+
+def _raster_row(R, width, faces, dtype="float32"):
+    by = _raster(R).get((width, width, faces), {})
+    if dtype not in by:
+        raise KeyError(f"raster_speed.json has no {width}x{width} x {faces} {dtype} row")
+    return by[dtype]
+
+
+# ----------------------------------------------------------------------------------
+# Machine
+# ----------------------------------------------------------------------------------
+
+
+def t_machine(R):
+    acc, perf, raster = R["acc"], R["perf"], R["raster"]
+    one = lambda la: "–" if not la else f"{la[0]:.1f}"  # noqa: E731
+    rows = [
+        [
+            "`shading_accuracy.json`",
+            acc["machine"].get("cpu_model", acc["machine"].get("processor", "–")),
+            acc["machine"]["cpu_count"],
+            acc["machine"]["jax"],
+            one(acc["machine"].get("loadavg_at_start")),
+            one(acc["machine"].get("loadavg_at_end")),
+            f"{acc['total_seconds']:.0f}" if "total_seconds" in acc else "–",
+        ],
+        [
+            "`perf_shading.json`",
+            perf["machine"].get("cpu_model", perf["machine"].get("processor", "–")),
+            perf["machine"]["cpu_count"],
+            perf["machine"]["jax"],
+            one(perf["machine"].get("loadavg_at_start")),
+            one(perf.get("loadavg_at_end")),
+            "–",
+        ],
+        [
+            "`raster_speed.json`",
+            raster["meta"]["machine"].get("processor") or "–",
+            raster["meta"]["machine"].get("cpus", "–"),
+            raster["meta"].get("jax", "–"),
+            one(raster["meta"].get("load_average_at_start")),
+            "–",
+            "–",
+        ],
+    ]
+    header = ["results", "CPU", "cores", "JAX", "load avg (1 min) at start", "at end", "run s"]
+    return table(header, rows, "llrlrrr")
+
+
+TABLES = {
+    "machine": t_machine,
+    "tessellation": t_tessellation,
+    "shading-cost": t_shading_cost,
+    "phong-vs-gouraud": t_phong_vs_gouraud,
+    "analytic": t_analytic,
+    "convergence": t_convergence,
+    "default-level": t_default_level,
+    "default-level-cost": t_default_level_cost,
+    "effects": t_effects,
+    "supersampling": t_supersampling,
+    "float32-64": t_float32_64,
+    "float-summary": t_float_summary,
+    "perf-agreement": t_perf_agreement,
+    "perf-shading": t_perf_shading,
+    "jacobian": t_jacobian,
+    "single-ops": t_single_ops,
+    "raster": t_raster,
+}
+
+
+# ----------------------------------------------------------------------------------
+# Single numbers quoted in the prose
+# ----------------------------------------------------------------------------------
+
+
+def _f32(R):
+    return R["perf"]["runs"]["float32"]
+
+
+def _ops(R, dtype="float32"):
+    return R["perf"]["runs"][dtype]["elementwise_ms"]
+
+
+def _range(xs, digits=1):
+    return f"{min(xs):.{digits}f} to {max(xs):.{digits}f}"
+
+
+def _verdict(R, part):
+    """'met in float32 and float64', 'met in float32, not in float64', ... for a goal of perf_shading."""
+    met = [run["dtype"] for run in _runs(R) if run[part]["meets_goal"]]
+    missed = [run["dtype"] for run in _runs(R) if not run[part]["meets_goal"]]
+    if not missed:
+        return "met in " + " and ".join(met)
+    if not met:
+        return "**not met** in " + " or ".join(missed)
+    return f"met in {' and '.join(met)}, **not met** in {' or '.join(missed)}"
+
+
+def _design_8ms(R, target=8.0):
+    """The 8 ms for 3 Phong lights at 512^2 of DESIGN.md, against the float32 medians."""
+    s = _f32(R)["shading"]
+    d, b = s["diffshade_ms"], s["bare_ms"]
+    d_min = s["timings"]["diffshade"]["min_ms"]
+    who = lambda x: "met" if x <= target else "not met"  # noqa: E731
+    return (
+        f"is {who(b)} by the bare expression ({b:.1f} ms median) and {who(d)} by diffshade "
+        f"({d:.1f} ms median, {d_min:.1f} ms at best)"
+    )
+
+
+def _effect_step(R, k, dtype="float32"):
+    """What row k of the effects table adds to row k - 1, in ms."""
+    rows = _effects(R)
+    return rows[k][f"ms_per_frame_{dtype}"] - rows[k - 1][f"ms_per_frame_{dtype}"]
+
+
+def _div(a, b, digits=1):
+    return f"{a / b:.{digits}f}"
+
+
+def _sh(R):
+    return _f32(R)["shading"]
+
+
+DOT_SUM, DOT_WRITTEN = "dot3 as sum(a * b, axis=-1)", "dot3 as x x + y y + z z"
+
+
+def _f64_over_f32(R, width, faces):
+    return _raster_row(R, width, faces, "float64")["seconds_median"] / _raster_row(R, width, faces)["seconds_median"]
+
+
+def _max_added(R, dtype):
+    return f"{max(r['peak_over_baseline_mib'] for r in R['raster']['results'] if r['dtype'] == dtype):.0f}"
+
+
+VALUES = {
+    # accuracy
+    "acc.phong_ms_range": lambda R: _range(
+        [next(iter(v.values()))["ms_per_frame_float32"] for k, v in _meshes(R["acc"]).items() if k[3] == "phong"]
+    ),
+    "acc.phong_gouraud_err_ratio": lambda R: _range(_phong_gouraud_ratios(R)[0], 1),
+    "acc.phong_gouraud_time_ratio_max": lambda R: f"{max(_phong_gouraud_ratios(R)[1]):.1f}",
+    "acc.flat_best_rel_rmse": lambda R: f"{min(r['rel_rmse'] for r in _tess(R['acc'], shading='flat')):.1%}",
+    "acc.exact_normals_gain_level5": lambda R: _div(
+        _tess(R["acc"], "icosphere", "phong", 50.0, 5)[0]["rel_rmse"],
+        _tess(R["acc"], "icosphere_analytic", "phong", 50.0, 5)[0]["rel_rmse"],
+    ),
+    # effects
+    "effects.size": lambda R: str(R["acc"]["effects"]["size"]),
+    "effects.forced_over_specialised": lambda R: _div(*(r["ms_per_frame_float32"] for r in _effects(R)[1::-1])),
+    "effects.forced_over_specialised_f64": lambda R: _div(*(r["ms_per_frame_float64"] for r in _effects(R)[1::-1])),
+    "effects.forced_max_abs_diff": lambda R: str(_effects(R)[1].get("max_abs_diff_vs_specialised", "–")),
+    "effects.point_step_f32": lambda R: f"{_effect_step(R, 3):.1f}",
+    "effects.spot_step_f32": lambda R: f"{_effect_step(R, 4):.1f}",
+    "effects.point_step_f64": lambda R: f"{_effect_step(R, 3, 'float64'):.1f}",
+    "effects.spot_step_f64": lambda R: f"{_effect_step(R, 4, 'float64'):.1f}",
+    # supersampling
+    "ss.error_s1_over_s2": lambda R: _div(*(r["rel_rmse_vs_exact_s8"] for r in _supersampling(R)[:2])),
+    "ss.time_s2_over_s1": lambda R: _div(*(r["ms_per_frame_float32"] for r in _supersampling(R)[1::-1])),
+    # performance
+    "perf.shading_verdict": lambda R: _verdict(R, "shading"),
+    "perf.jacobian_verdict": lambda R: _verdict(R, "jacobian"),
+    "perf.design_8ms": _design_8ms,
+    "perf.f32.inside_jit_ratio": lambda R: f"{_f32(R)['shading']['diffshade_inside_jit_ms'] / _f32(R)['shading']['bare_ms']:.2f}",
+    "perf.f32.call_overhead_ms": lambda R: f"{_sh(R)['diffshade_ms'] - _sh(R)['diffshade_inside_jit_ms']:.1f}",
+    "perf.f32.gap_ms": lambda R: f"{_f32(R)['shading']['diffshade_ms'] - _f32(R)['shading']['bare_ms']:.1f}",
+    "perf.f32.exp_log_over_bare": lambda R: f"{_f32(R)['shading']['bare_exp_log_pow_ms'] / _f32(R)['shading']['bare_ms']:.2f}",
+    "perf.f32.prepare_s": lambda R: f"{_f32(R)['prepare_s']:.1f}",
+    "perf.f32.dot_sum_over_written": lambda R: _div(*(_ops(R)[k] for k in (DOT_SUM, DOT_WRITTEN))),
+    "perf.f64.dot_sum_over_written": lambda R: _div(*(_ops(R, "float64")[k] for k in (DOT_SUM, DOT_WRITTEN))),
+    "perf.f32.pow_over_exp_log": lambda R: f"{_ops(R)['power(x, n)'] / _ops(R)['exp(n log x)']:.1f}",
+    # geometry stage
+    "raster.512.50k.f32_ms": lambda R: f"{1e3 * _raster_row(R, 512, 50000)['seconds_median']:.0f}",
+    "raster.512.50k.f64_ms": lambda R: f"{1e3 * _raster_row(R, 512, 50000, 'float64')['seconds_median']:.0f}",
+    "raster.tri_ratio_128": lambda R: _raster_ratio(R, (128, 50000), (128, 980)),
+    "raster.tri_ratio_512": lambda R: _raster_ratio(R, (512, 50000), (512, 980)),
+    "raster.pix_ratio_50k": lambda R: _raster_ratio(R, (512, 50000), (128, 50000)),
+    "raster.pix_ratio_1k": lambda R: _raster_ratio(R, (512, 980), (128, 980)),
+    "raster.first_call_range": lambda R: _range([r["first_call_seconds"] for r in R["raster"]["results"]]),
+    "raster.f64_over_f32_512_max": lambda R: f"{max(_f64_over_f32(R, 512, f) for f in (980, 9680, 50000)):.1f}",
+    "raster.baseline_rss": lambda R: f"{statistics.median(r['baseline_rss_mib'] for r in R['raster']['results']):.0f}",
+    "raster.max_over_baseline_f32": lambda R: _max_added(R, "float32"),
+    "raster.max_over_baseline_f64": lambda R: _max_added(R, "float64"),
+}
+
+
+# ----------------------------------------------------------------------------------
+
+
+def load(results_dir: Path) -> dict:
+    R = {}
+    for key, name in FILES.items():
+        path = results_dir / name
+        if not path.exists():
+            raise SystemExit(f"report.py: {path} is missing; run the benchmark that writes it (make bench)")
+        R[key] = json.loads(path.read_text())
+    return R
+
+
+def render(text: str, R: dict) -> str:
+    """``text`` with every marked table and value regenerated from ``R``."""
+    unknown = [m["name"] for m in TABLE_RE.finditer(text) if m["name"] not in TABLES]
+    unknown += [m["name"] for m in VALUE_RE.finditer(text) if m["name"] not in VALUES]
+    if unknown:
+        raise SystemExit(f"report.py: unknown marker name(s) {unknown}; known tables {sorted(TABLES)}, values {sorted(VALUES)}")
+    if len(OPEN_TABLE_RE.findall(text)) != len(TABLE_RE.findall(text)):
+        raise SystemExit("report.py: a '<!-- table:NAME -->' marker has no matching '<!-- /table -->'")
+    if len(OPEN_VALUE_RE.findall(text)) != len(VALUE_RE.findall(text)):
+        raise SystemExit("report.py: a '<!-- value:NAME -->' marker has no matching '<!-- /value -->' on its line")
+
+    def make(kind, name, fn):
+        try:
+            return fn(R)
+        except (KeyError, IndexError, TypeError, ValueError, ZeroDivisionError) as e:
+            raise SystemExit(f"report.py: cannot make {kind} {name!r} from the results: {type(e).__name__}: {e}") from e
+
+    text = TABLE_RE.sub(lambda m: f"{m[1]}\n{make('table', m['name'], TABLES[m['name']])}\n\n{m[4]}", text)
+    return VALUE_RE.sub(lambda m: f"{m[1]}{make('value', m['name'], VALUES[m['name']])}{m[4]}", text)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--check", action="store_true", help="do not write; exit 1 if the doc is out of date")
+    ap.add_argument("--results", type=Path, default=RESULTS, help=f"folder of the JSON results ({RESULTS.relative_to(ROOT)})")
+    ap.add_argument("--doc", type=Path, default=DOC, help=f"the markdown file to update ({DOC.relative_to(ROOT)})")
+    args = ap.parse_args(argv)
+
+    R = load(args.results)
+    old = args.doc.read_text()
+    new = render(old, R)
+    used = {m["name"] for m in TABLE_RE.finditer(new)}
+    unused = sorted(set(TABLES) - used)
+    if args.check:
+        if new == old:
+            print(f"{args.doc}: up to date with {args.results}")
+            return 0
+        sys.stdout.writelines(
+            difflib.unified_diff(old.splitlines(True), new.splitlines(True), str(args.doc), "regenerated", n=1)
+        )
+        print(f"\n{args.doc} is out of date with {args.results}: run python benchmarks/report.py", file=sys.stderr)
+        return 1
+    if new != old:
+        args.doc.write_text(new)
+        print(f"updated {args.doc}")
+    else:
+        print(f"{args.doc}: already up to date")
+    if unused:
+        print(f"note: tables not placed in the doc: {unused}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
