@@ -20,7 +20,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-__all__ = ["time_call", "time_interleaved", "time_once", "machine_info", "load_average", "write_json", "cast_floats"]
+__all__ = ["time_call", "time_interleaved", "time_once", "machine_info", "load_average", "write_json"]
 
 
 def time_once(fn, *args, **kwargs):
@@ -89,18 +89,6 @@ def load_average():
         return list(os.getloadavg())
     except OSError:
         return None
-
-
-def cast_floats(tree, dtype):
-    """Every floating array leaf of ``tree`` cast to ``dtype`` (integers and bools kept)."""
-    import jax.numpy as jnp  # noqa: PLC0415
-
-    def cast(x):
-        if isinstance(x, (jax.Array, np.ndarray)) and jnp.issubdtype(x.dtype, jnp.floating):
-            return jnp.asarray(x, dtype=dtype)
-        return x
-
-    return jax.tree_util.tree_map(cast, tree)
 
 
 def machine_info() -> dict:

@@ -62,11 +62,12 @@ import numpy as np  # noqa: E402
 
 import diffshade as ds  # noqa: E402
 from diffshade.geometry import icosphere, uv_sphere  # noqa: E402
+from diffshade.render import cast_floats  # noqa: E402
 from diffshade.scene import EFFECTS  # noqa: E402
 from diffshade.visibility import sphere_gbuffer  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import cast_floats, load_average, machine_info, time_interleaved, time_once, write_json  # noqa: E402
+from common import load_average, machine_info, time_interleaved, time_once, write_json  # noqa: E402
 
 F64, F32 = jnp.float64, jnp.float32
 SHADINGS = ("flat", "gouraud", "phong")

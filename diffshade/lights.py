@@ -73,6 +73,15 @@ def vec3(value, name: str):
     return _checked(as_float(value), name, (3,), "a 3-vector")
 
 
+def direction3(value, name: str):
+    """A finite, non-zero 3-vector (a direction; its length does not matter)."""
+    arr = vec3(value, name)
+    c = _concrete(arr)
+    if c is not None and np.linalg.norm(c) == 0.0:
+        raise ValueError(f"{name} must be non-zero")
+    return arr
+
+
 def scalar(value, name: str):
     """A finite scalar as a float array."""
     return _checked(as_float(value), name, (), "a scalar")
@@ -148,11 +157,7 @@ class DirectionalLight(AbstractLight):
     intensity: jnp.ndarray
 
     def __init__(self, direction=(0.0, 0.0, -1.0), intensity=1.0):
-        d = vec3(direction, "DirectionalLight.direction")
-        c = _concrete(d)
-        if c is not None and np.linalg.norm(c) == 0.0:
-            raise ValueError("DirectionalLight.direction must be non-zero")
-        self.direction = d
+        self.direction = direction3(direction, "DirectionalLight.direction")
         self.intensity = nonnegative(rgb(intensity, "DirectionalLight.intensity"), "DirectionalLight.intensity")
 
     def illuminate(self, p):
@@ -222,11 +227,7 @@ class SpotLight(AbstractLight):
         if profile not in _SPOT_PROFILES:
             raise ValueError(f"SpotLight.profile must be one of {_SPOT_PROFILES}, got {profile!r}")
         self.position = vec3(position, "SpotLight.position")
-        d = vec3(direction, "SpotLight.direction")
-        c = _concrete(d)
-        if c is not None and np.linalg.norm(c) == 0.0:
-            raise ValueError("SpotLight.direction must be non-zero")
-        self.direction = d
+        self.direction = direction3(direction, "SpotLight.direction")
         self.intensity = nonnegative(rgb(intensity, "SpotLight.intensity"), "SpotLight.intensity")
         self.attenuation = Attenuation() if attenuation is None else attenuation
         self.profile = profile

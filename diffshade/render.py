@@ -24,12 +24,14 @@ from .scene import EFFECTS, Scene, ShadingParams, effects as scene_effects
 from .shading import SHADING_ALGORITHMS, shade_components
 from .visibility import GBuffer, SceneGeometry, gbuffer, scene_geometry
 
-__all__ = ["Renderer", "prepare", "render", "METHODS"]
+__all__ = ["Renderer", "prepare", "render", "cast_floats", "METHODS"]
 
 METHODS = ("raster", "raytrace", "radiosity")
 
 
-def _cast_floats(tree, dtype):
+def cast_floats(tree, dtype):
+    """Every floating array leaf of ``tree`` cast to ``dtype`` (integers and bools kept)."""
+
     def cast(x):
         if isinstance(x, (jax.Array, np.ndarray)) and jnp.issubdtype(x.dtype, jnp.floating):
             return jnp.asarray(x, dtype=dtype)
@@ -72,15 +74,15 @@ class Renderer(eqx.Module):
 
     def components(self, params: ShadingParams):
         """``(ambient, diffuse, specular)`` images; the depth cue's fog colour is in none of them."""
-        a, d, s, _ = _shade(self, _cast_floats(params, self.dtype))
+        a, d, s, _ = _shade(self, cast_floats(params, self.dtype))
         return a, d, s
 
     def __call__(self, params: ShadingParams):
-        return _shade_total(self, _cast_floats(params, self.dtype))
+        return _shade_total(self, cast_floats(params, self.dtype))
 
     def jaxpr(self, params: ShadingParams):
         """The traced shading stage (for inspecting what was compiled in)."""
-        return jax.make_jaxpr(lambda p: _shade_total_impl(self, p))(_cast_floats(params, self.dtype))
+        return jax.make_jaxpr(lambda p: _shade_total_impl(self, p))(cast_floats(params, self.dtype))
 
 
 def _shade_impl(renderer: Renderer, params):
@@ -137,7 +139,7 @@ def prepare(
     dtype = jnp.dtype(dtype) if dtype is not None else jnp.result_type(float)
     geometry = scene_geometry(scene.shapes)
     gbuf = gbuffer(scene.camera, geometry, supersample=supersample, backend=backend, dtype=dtype)
-    geometry_j = _cast_floats(jax.tree_util.tree_map(jnp.asarray, geometry), dtype)
+    geometry_j = cast_floats(jax.tree_util.tree_map(jnp.asarray, geometry), dtype)
     return Renderer(
         gbuffer=gbuf,
         geometry=geometry_j,
