@@ -32,8 +32,11 @@ METHODS = ("raster", "raytrace", "radiosity")
 def cast_floats(tree, dtype):
     """Every floating array leaf of ``tree`` cast to ``dtype`` (integers and bools kept)."""
 
+    dtype = jnp.dtype(dtype)
+
     def cast(x):
-        if isinstance(x, (jax.Array, np.ndarray)) and jnp.issubdtype(x.dtype, jnp.floating):
+        # leaves already of the right dtype pass untouched: this runs on every renderer call
+        if isinstance(x, (jax.Array, np.ndarray)) and x.dtype != dtype and jnp.issubdtype(x.dtype, jnp.floating):
             return jnp.asarray(x, dtype=dtype)
         return x
 
