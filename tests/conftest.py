@@ -16,3 +16,25 @@ def mitsuba_scalar():
     yield mi
     if previous is not None and previous != "scalar_rgb":
         mi.set_variant(previous)
+
+
+# A skipped test is a hole in the cross-validation, not a pass (Mitsuba and the
+# notebooks must run for real): any skip fails the session.
+_skipped = []
+
+
+def pytest_runtest_logreport(report):
+    if report.skipped:
+        _skipped.append(report.nodeid)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if _skipped and exitstatus == 0:
+        session.exitstatus = 1
+
+
+def pytest_terminal_summary(terminalreporter):
+    if _skipped:
+        terminalreporter.write_line(f"FAILED: {len(_skipped)} test(s) skipped; skips are not allowed here:", red=True)
+        for nodeid in _skipped[:20]:
+            terminalreporter.write_line(f"  {nodeid}", red=True)
