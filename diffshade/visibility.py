@@ -21,6 +21,8 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from .geometry import _normalize_rows, concatenate
+
 __all__ = ["GBuffer", "SceneGeometry", "scene_geometry", "gbuffer", "sphere_gbuffer"]
 
 
@@ -45,31 +47,18 @@ class SceneGeometry(eqx.Module):
 
 def scene_geometry(shapes) -> SceneGeometry:
     """Concatenate the shapes' meshes; material index = position in ``shapes``."""
-    verts, normals, faces, fmat, vmat = [], [], [], [], []
-    offset = 0
-    for k, shape in enumerate(shapes):
-        m = shape.mesh
-        v = np.asarray(m.vertices, dtype=np.float64)
-        verts.append(v)
-        normals.append(np.asarray(m.normals, dtype=np.float64))
-        faces.append(np.asarray(m.faces, dtype=np.int64) + offset)
-        fmat.append(np.full(len(m.faces), k, dtype=np.int32))
-        vmat.append(np.full(len(v), k, dtype=np.int32))
-        offset += len(v)
-    v = np.concatenate(verts)
-    f = np.concatenate(faces).astype(np.int32)
-    tri = v[f]
-    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    length = np.linalg.norm(cross, axis=-1, keepdims=True)
-    face_normals = np.where(length > 0, cross / np.where(length > 0, length, 1.0), 0.0)
+    meshes = [shape.mesh for shape in shapes]
+    merged, _ = concatenate(meshes)
+    k = np.arange(len(meshes))
+    tri = merged.vertices[merged.faces]
     return SceneGeometry(
-        vertices=v,
-        vertex_normals=np.concatenate(normals),
-        faces=f,
-        face_normals=face_normals,
+        vertices=merged.vertices,
+        vertex_normals=merged.normals,
+        faces=merged.faces,
+        face_normals=_normalize_rows(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])),
         face_centroids=tri.mean(axis=1),
-        face_material=np.concatenate(fmat),
-        vertex_material=np.concatenate(vmat),
+        face_material=np.repeat(k, [m.num_faces for m in meshes]).astype(np.int32),
+        vertex_material=np.repeat(k, [m.num_vertices for m in meshes]).astype(np.int32),
     )
 
 
@@ -104,11 +93,6 @@ class GBuffer(eqx.Module):
     @property
     def shape(self):
         return self.face_id.shape
-
-
-def _normalize_rows(v):
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
-    return np.where(n > 0, v / np.where(n > 0, n, 1.0), 0.0)
 
 
 def _float_dtype(dtype):
