@@ -1,8 +1,8 @@
 #!/usr/bin/env python
 """The geometry stage's two back-ends, timed: JAX (z-buffer, brute force) vs Mitsuba/Dr.Jit (BVH).
 
-1. **Primary visibility.** ``diffshade._raster.rasterize`` (float64, as the
-   G-buffer uses it under x64) against ``diffshade._drjit_backend.trace_primary``
+1. **Primary visibility.** ``diffshade.visibility._raster.rasterize`` (float64, as the
+   G-buffer uses it under x64) against ``diffshade.visibility._mitsuba.trace_primary``
    on unit icospheres of levels 0..7 (20 .. 327,680 triangles) seen from
    ``(0, 0.5, 3)`` with fov 45 (the sphere covers ~55% of the film), on films of
    64^2, 256^2 and 512^2. Both produce the same ``Fragments``; the number of
@@ -13,7 +13,7 @@
    pays. ``cast_ms`` is Mitsuba's cast alone (``_cast_primary``, float32 hits,
    no float64 refinement), to show where the rest of ``trace_primary`` goes.
 2. **Shadow rays.** ``_drjit_backend.occluded`` against the brute-force JAX
-   ``diffshade._rays.occluded`` (when that module exists; same signature), for
+   ``diffshade.visibility._jax_rays.occluded`` (when that module exists; same signature), for
    N rays from points on a floor under the sphere toward a point light, with
    tmax the distance to the light, over N x F.
 
@@ -62,10 +62,10 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import load_average, machine_info, time_interleaved, write_json  # noqa: E402
 
-from diffshade import _drjit_backend as drjit_backend  # noqa: E402
+from diffshade.visibility import _mitsuba as drjit_backend  # noqa: E402
 from diffshade import geometry  # noqa: E402
-from diffshade._raster import rasterize  # noqa: E402
-from diffshade.camera import Camera  # noqa: E402
+from diffshade.visibility._raster import rasterize  # noqa: E402
+from diffshade.scene.camera import Camera  # noqa: E402
 
 LEVELS = (0, 1, 2, 3, 4, 5, 6, 7)  # icosphere: 20 * 4**level triangles, 20 .. 327,680
 FILMS = (64, 256, 512)
@@ -94,7 +94,7 @@ def build_ms(vertices, faces, repeats=3):
 def jax_occluded():
     """C's brute-force JAX ``occluded`` if ``diffshade/_rays.py`` has one, else None."""
     try:
-        from diffshade import _rays  # noqa: PLC0415
+        from diffshade.visibility import _jax_rays as _rays  # noqa: PLC0415
     except ImportError:
         return None
     return getattr(_rays, "occluded", None)

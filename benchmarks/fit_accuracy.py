@@ -53,7 +53,7 @@ import equinox as eqx  # noqa: E402
 import mitsuba as mi  # noqa: E402
 
 import diffshade as ds  # noqa: E402
-from diffshade.metrics import scene_interior_mask  # noqa: E402
+from diffshade.io.metrics import scene_interior_mask  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import load_average, machine_info, write_json  # noqa: E402

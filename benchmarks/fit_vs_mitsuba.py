@@ -113,7 +113,7 @@ import mitsuba as mi  # noqa: E402
 
 import diffshade as ds  # noqa: E402
 import diffshade.mitsuba  # noqa: E402,F401  (registers the phong plugin)
-from diffshade.metrics import scene_interior_mask  # noqa: E402
+from diffshade.io.metrics import scene_interior_mask  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import _jsonable, load_average, machine_info  # noqa: E402

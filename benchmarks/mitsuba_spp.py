@@ -53,7 +53,7 @@ import mitsuba as mi  # noqa: E402
 
 import diffshade as ds  # noqa: E402
 import diffshade.mitsuba  # noqa: E402,F401  (registers the phong plugin)
-from diffshade.metrics import image_errors, interior_mask, scene_interior_mask  # noqa: E402
+from diffshade.io.metrics import image_errors, interior_mask, scene_interior_mask  # noqa: E402
 from diffshade.visibility import sphere_gbuffer  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """The shading stage's performance goals, measured.
 
-Scene: ``diffshade.scenes.builtin("three_lights", width=512, height=512)`` (a
+Scene: ``diffshade.scene.builtin.builtin("three_lights", width=512, height=512)`` (a
 classic-Phong sphere on a Lambertian floor under a point, a directional and a
 spot light, plus ambient), renderer from ``diffshade.prepare`` with the scene's
 effects less ``"shadows"`` (the bare expression below has no visibility

@@ -126,7 +126,7 @@ def _modules():
     mi.set_variant("llvm_ad_rgb")
     import diffshade as ds
     import diffshade.radiosity as rad
-    from diffshade.metrics import image_errors, scene_interior_mask
+    from diffshade.io.metrics import image_errors, scene_interior_mask
 
     sys.path.insert(0, str(HERE))
     from common import load_average, machine_info, time_call, write_json

@@ -1,4 +1,4 @@
-"""Speed and peak memory of the pure-JAX primary-visibility rasterizer (``diffshade._raster``).
+"""Speed and peak memory of the pure-JAX primary-visibility rasterizer (``diffshade.visibility._raster``).
 
 For films of 128^2, 256^2 and 512^2 pixels and geodesic spheres of about 1k,
 10k and 50k triangles (an icosahedron with each face cut into n^2 triangles,
@@ -37,7 +37,7 @@ RESULTS = Path(__file__).resolve().parent / "results" / "raster_speed.json"
 
 def geodesic_sphere(n):
     """Unit sphere with ``20 n**2`` faces: ``(vertices, faces)``."""
-    from diffshade.geometry import geodesic_sphere as make
+    from diffshade.scene.mesh import geodesic_sphere as make
 
     mesh = make(frequency=n)
     return mesh.vertices, mesh.faces
@@ -67,8 +67,8 @@ def run_one(resolution, frequency, dtype):
         jax.config.update("jax_enable_x64", True)
     import numpy as np
 
-    from diffshade._raster import rasterize
-    from diffshade.camera import Camera
+    from diffshade.visibility._raster import rasterize
+    from diffshade.scene.camera import Camera
 
     vertices, faces = geodesic_sphere(frequency)
     camera = Camera.look_at((0.0, 0.5, 3.0), (0.0, 0.0, 0.0), fov=45.0, width=resolution, height=resolution)

@@ -61,7 +61,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import diffshade as ds  # noqa: E402
-from diffshade.geometry import icosphere, uv_sphere  # noqa: E402
+from diffshade.scene.mesh import icosphere, uv_sphere  # noqa: E402
 from diffshade.render import cast_floats  # noqa: E402
 from diffshade.scene import EFFECTS  # noqa: E402
 from diffshade.visibility import sphere_gbuffer  # noqa: E402

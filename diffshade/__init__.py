@@ -14,25 +14,28 @@ See DESIGN.md for the architecture and the public contract.
 """
 
 from . import color as color
-from . import geometry as geometry
-from . import imageio as imageio
-from . import metrics as metrics
 from . import radiosity as radiosity
-from . import scenes as scenes
-from .camera import Camera as Camera
 from .fit import FitResult as FitResult, fit as fit
-from .lights import (
+from .io import images as imageio, metrics as metrics
+from .render import Renderer as Renderer, prepare as prepare, render as render
+from .scene import (
     AmbientLight as AmbientLight,
     AreaLight as AreaLight,
     Attenuation as Attenuation,
+    Camera as Camera,
     DepthCue as DepthCue,
     DirectionalLight as DirectionalLight,
+    Phong as Phong,
     PointLight as PointLight,
+    Scene as Scene,
+    ShadingParams as ShadingParams,
+    Shape as Shape,
     SpotLight as SpotLight,
+    builtin as scenes,
+    effects as effects,
+    lambertian as lambertian,
+    mesh as geometry,
 )
-from .materials import Phong as Phong, lambertian as lambertian
-from .render import Renderer as Renderer, prepare as prepare, render as render
-from .scene import Scene as Scene, ShadingParams as ShadingParams, Shape as Shape, effects as effects
 
 __version__ = "0.1.0"
 

@@ -40,7 +40,7 @@ def json_ready(x):
 
 def write_json(path: str, data: dict) -> None:
     """``data`` as JSON at ``path``, written atomically."""
-    from diffshade.imageio import atomic_output
+    from diffshade.io.images import atomic_output
 
     with atomic_output(path) as tmp, open(tmp, "w") as f:
         json.dump(json_ready(data), f, indent=2)

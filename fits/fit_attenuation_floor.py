@@ -107,7 +107,8 @@ def main(argv=None) -> dict:
     jax.config.update("jax_enable_x64", True)  # the 1e-6 recovery of synthetic targets is a float64 claim
 
     import diffshade as ds
-    from diffshade import fitplots, metrics
+    from diffshade import metrics
+    from diffshade.fit import plots as fitplots
 
     os.makedirs(args.out, exist_ok=True)
     truth_scene = ds.scenes.builtin("floor", width=size, height=size)

@@ -93,7 +93,7 @@ def main(argv=None) -> dict:
 
     jax.config.update("jax_enable_x64", True)
     import diffshade as ds
-    from diffshade import fitplots
+    from diffshade.fit import plots as fitplots
 
     size = args.size or (32 if args.quick else 64)
     spp = args.spp or (512 if args.quick else 1024)

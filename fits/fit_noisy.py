@@ -122,7 +122,7 @@ def _z_figure(path, z, labels, coverage, draws, sigma, size):
     """Pooled z-score histogram against N(0, 1) | per-parameter histograms | coverage per coordinate."""
     from matplotlib.figure import Figure
 
-    from diffshade.imageio import write_figure
+    from diffshade.io.images import write_figure
 
     fig = Figure(figsize=(15.0, 4.4), dpi=100, layout="constrained")
     ax_all, ax_par, ax_cov = fig.subplots(1, 3)
@@ -169,7 +169,7 @@ def main(argv=None) -> dict:
     jax.config.update("jax_enable_x64", True)
 
     import diffshade as ds
-    from diffshade import fitplots
+    from diffshade.fit import plots as fitplots
 
     os.makedirs(args.out, exist_ok=True)
     truth_scene = ds.scenes.builtin("sphere", width=size, height=size)

@@ -127,7 +127,7 @@ def main(argv=None) -> dict:
     jax.config.update("jax_enable_x64", True)
 
     import diffshade as ds
-    from diffshade import fitplots
+    from diffshade.fit import plots as fitplots
 
     os.makedirs(args.out, exist_ok=True)
     scene_a = ds.scenes.builtin("sphere", width=size, height=size)

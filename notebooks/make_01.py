@@ -39,7 +39,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 import diffshade as ds
-from diffshade.illumination import local_illumination, specular_lobe
+from diffshade.shading.illumination import local_illumination, specular_lobe
 
 %config InlineBackend.figure_formats = ["png"]
 plt.rcParams.update({"figure.dpi": 80, "axes.grid": True, "grid.alpha": 0.3})

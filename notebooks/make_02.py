@@ -51,7 +51,7 @@ import numpy as np
 
 import diffshade as ds
 import diffshade.mitsuba as dsm
-from diffshade.metrics import image_errors, interior_mask
+from diffshade.io.metrics import image_errors, interior_mask
 
 %config InlineBackend.figure_formats = ["png"]
 plt.rcParams.update({"figure.dpi": 80})

@@ -61,7 +61,7 @@ import numpy as np
 import diffshade as ds
 import diffshade.mitsuba  # noqa: F401  (ds.mitsuba.reference: Mitsuba renders in diffshade's units)
 from diffshade.fit import SCAN_EXPONENTS
-from diffshade.metrics import scene_interior_mask
+from diffshade.io.metrics import scene_interior_mask
 
 %config InlineBackend.figure_formats = ["png"]
 plt.rcParams.update({"figure.dpi": 80})

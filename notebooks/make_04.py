@@ -69,7 +69,7 @@ import numpy as np
 
 import diffshade as ds
 import diffshade.radiosity as rad
-from diffshade.geometry import Mesh, box
+from diffshade.scene.mesh import Mesh, box
 
 %config InlineBackend.figure_formats = ["png"]
 plt.rcParams.update({"figure.dpi": 80})

@@ -13,7 +13,7 @@ import pytest
 import diffshade as ds
 from diffshade import _numerics as nm
 from diffshade import geometry
-from diffshade.illumination import lambert_polygon, local_illumination
+from diffshade.shading.illumination import lambert_polygon, local_illumination
 from helpers import all_finite, central_difference
 
 SQUARE_DOWN = np.array([(-1.0, -1.0, 1.0), (-1.0, 1.0, 1.0), (1.0, 1.0, 1.0), (1.0, -1.0, 1.0)])  # at z = 1, emits to -z

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import diffshade as ds
-from diffshade import visibility
+from diffshade.visibility import _gbuffer as visibility
 from diffshade.visibility import gbuffer, scene_geometry
 
 
@@ -67,7 +67,8 @@ def test_auto_picks_by_size(monkeypatch):
     scene = _scene(16, 12)
     geometry = scene_geometry(scene.shapes)
     calls = []
-    from diffshade import _drjit_backend, _raster
+    from diffshade.visibility import _raster
+    from diffshade.visibility import _mitsuba as _drjit_backend
 
     orig_raster, orig_trace = _raster.rasterize, _drjit_backend.trace_primary
     monkeypatch.setattr(_raster, "rasterize", lambda *a, **k: calls.append("jax") or orig_raster(*a, **k))
@@ -81,7 +82,7 @@ def test_auto_picks_by_size(monkeypatch):
 def test_auto_falls_back_to_jax_with_a_warning(monkeypatch):
     scene = _scene(16, 12)
     geometry = scene_geometry(scene.shapes)
-    from diffshade import _drjit_backend
+    from diffshade.visibility import _mitsuba as _drjit_backend
 
     def broken(*args):
         raise RuntimeError("llvm_ad_rgb unavailable")

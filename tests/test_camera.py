@@ -13,8 +13,8 @@ import mitsuba as mi
 import numpy as np
 import pytest
 
-from diffshade.camera import Camera, look_at
-from diffshade.geometry import look_at_matrix, rectangle, rotate, scale, translate
+from diffshade.scene.camera import Camera, look_at
+from diffshade.scene.mesh import look_at_matrix, rectangle, rotate, scale, translate
 
 FILMS = [(8, 8), (12, 5), (5, 12)]
 FOV_AXES = ["x", "y", "smaller", "larger"]

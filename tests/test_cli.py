@@ -217,7 +217,7 @@ def test_render_and_compare_a_mitsuba_file(tmp_path, capsys):
     wrote, recomputed here from the files (float32 on disk: the printed 3
     significant digits agree to 1 %).
     """
-    from diffshade.metrics import image_errors, scene_interior_mask
+    from diffshade.io.metrics import image_errors, scene_interior_mask
 
     xml = DATA / "basic.xml"
     assert main(["render", str(xml), "-o", str(tmp_path / "basic.npy")]) == 0

@@ -28,7 +28,7 @@ import pytest
 import diffshade as ds
 from diffshade import imageio
 from diffshade.cli import main
-from diffshade.materials import Phong
+from diffshade.scene.materials import Phong
 
 DATA = Path(__file__).resolve().parent / "data"
 XML = DATA / "basic.xml"
@@ -306,7 +306,7 @@ def _history_result():
 
 
 def test_relative_changes_of_a_known_history():
-    from diffshade.fitplots import relative_changes
+    from diffshade.fit.plots import relative_changes
 
     labels, steps, changes = relative_changes(_history_result())
     assert labels == ["kd[r]", "kd[g]", "kd[b]", "n"]
@@ -321,7 +321,7 @@ def test_relative_changes_of_a_known_history():
 
 
 def test_residual_gain_is_the_power_of_ten_that_shows_the_residual():
-    from diffshade.fitplots import residual_gain
+    from diffshade.fit.plots import residual_gain
 
     target = np.ones((10, 10, 3))
     residual = np.full((10, 10, 3), 0.002)  # 99th percentile 0.002 of a peak of 1: 500 -> 100
@@ -335,7 +335,7 @@ def test_residual_gain_is_the_power_of_ten_that_shows_the_residual():
 def test_fit_figures_of_a_known_history_are_written(tmp_path):
     from matplotlib.image import imread
 
-    from diffshade.fitplots import convergence_figure, demo_figure, residual_figure
+    from diffshade.fit.plots import convergence_figure, demo_figure, residual_figure
 
     result = _history_result()
     convergence_figure(result, tmp_path / "c.png")  # a zero loss must not break the log axis

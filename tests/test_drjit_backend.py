@@ -1,4 +1,4 @@
-"""Tests of the Mitsuba/Dr.Jit geometry back-end (``diffshade._drjit_backend``) and of the camera's near/far clip.
+"""Tests of the Mitsuba/Dr.Jit geometry back-end (``diffshade.visibility._mitsuba``) and of the camera's near/far clip.
 
 References, all independent of the code under test:
 
@@ -30,9 +30,9 @@ import numpy as np
 import pytest
 
 from diffshade import geometry
-from diffshade._drjit_backend import RAY_EPSILON, _cast_primary, _scene, _scenes, build_scene, occluded, trace_primary
-from diffshade._raster import rasterize
-from diffshade.camera import Camera
+from diffshade.visibility._mitsuba import RAY_EPSILON, _cast_primary, _scene, _scenes, build_scene, occluded, trace_primary
+from diffshade.visibility._raster import rasterize
+from diffshade.scene.camera import Camera
 
 EPS32 = float(np.finfo(np.float32).eps)
 C_T = 8.0  # see the module docstring

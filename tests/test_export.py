@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 import diffshade as ds
-from diffshade.geometry import icosphere, rectangle, rotate, scale, translate
+from diffshade.scene.mesh import icosphere, rectangle, rotate, scale, translate
 
 from helpers import tree_allclose
 

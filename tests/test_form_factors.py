@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from diffshade.geometry import Mesh, box, rectangle, rotate, translate
+from diffshade.scene.mesh import Mesh, box, rectangle, rotate, translate
 from diffshade.radiosity._form_factors import DEFAULT_TOL, form_factor, form_factor_matrix, point_to_polygon
 from diffshade.radiosity._hemicube import first_hit, hemicube_pixels
 from diffshade.radiosity._patches import make_patches
@@ -518,7 +518,7 @@ def test_first_hit_back_ends_agree():
 def test_lean_mitsuba_segments_match_the_geometry_back_end():
     # _segments_blocked_mitsuba rebuilds _drjit_backend.occluded's rays without its
     # argument checks; on the same segments both must answer the same
-    from diffshade import _drjit_backend
+    from diffshade.visibility import _mitsuba as _drjit_backend
     from diffshade.radiosity._form_factors import _segments_blocked_mitsuba
     from diffshade.visibility import SHADOW_TMAX_SHRINK
 

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from diffshade import geometry as g
-from diffshade.geometry import (
+from diffshade.scene.mesh import (
     Mesh,
     box,
     concatenate,

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from diffshade import AmbientLight, Attenuation, DepthCue, DirectionalLight, Phong, PointLight, SpotLight
-from diffshade.illumination import local_illumination
+from diffshade.shading.illumination import local_illumination
 from diffshade.scene import EFFECTS
 from helpers import central_difference
 

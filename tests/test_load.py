@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 import diffshade as ds
-from diffshade.geometry import look_at_matrix, rotate, scale, translate
+from diffshade.scene.mesh import look_at_matrix, rotate, scale, translate
 
 from helpers import tree_allclose
 

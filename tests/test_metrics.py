@@ -7,7 +7,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from diffshade.metrics import image_errors, interior_mask
+from diffshade.io.metrics import image_errors, interior_mask
 
 
 def _gbuffer(material, front):
@@ -107,7 +107,7 @@ def test_wrong_size_reference_and_empty_mask_are_errors():
 
 def test_scene_interior_mask_is_the_prepared_gbuffers_mask():
     import diffshade as ds
-    from diffshade.metrics import scene_interior_mask
+    from diffshade.io.metrics import scene_interior_mask
 
     scene = ds.scenes.builtin("three_lights", width=24, height=20)
     expected = interior_mask(ds.prepare(scene).gbuffer)

@@ -40,7 +40,7 @@ import pytest
 
 import diffshade as ds
 from diffshade.mitsuba import load
-from diffshade.metrics import image_errors, interior_mask, scene_interior_mask
+from diffshade.io.metrics import image_errors, interior_mask, scene_interior_mask
 
 import mitsuba as mi
 

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from diffshade._numerics import safe_normalize, safe_unit3
-from diffshade.geometry import Mesh, box, icosphere, rectangle, scale, translate
+from diffshade.scene.mesh import Mesh, box, icosphere, rectangle, scale, translate
 from diffshade.radiosity._patches import locate, make_patches, vertex_average
 
 
@@ -135,7 +135,7 @@ def test_default_count(cornell):
 def test_degenerate_faces_dropped_with_a_warning():
     v = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [2.0, 0.0, 0.0]])
     mesh = Mesh(v, np.array([[0, 1, 2], [0, 1, 3]]))  # the second face is a line: zero area
-    from diffshade.materials import lambertian
+    from diffshade.scene.materials import lambertian
     from diffshade.scene import Shape
 
     with pytest.warns(UserWarning, match=r"shape 0 \('flat'\): dropped 1 degenerate"):

@@ -19,7 +19,7 @@ import pytest
 
 import diffshade as ds
 from diffshade import radiosity as rad
-from diffshade.geometry import box, scale
+from diffshade.scene.mesh import box, scale
 
 WALLS = ("floor", "ceiling", "back", "green-wall", "red-wall")
 

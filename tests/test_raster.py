@@ -1,4 +1,4 @@
-"""Tests of the tiled z-buffer (``diffshade._raster``) against independent references.
+"""Tests of the tiled z-buffer (``diffshade.visibility._raster``) against independent references.
 
 1. A brute-force reference written here: every pixel ray against every triangle
    with textbook Moller-Trumbore in float64 numpy.
@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from diffshade import geometry
-from diffshade._raster import T_MIN_REL_EPS, Fragments, rasterize
-from diffshade.camera import Camera
+from diffshade.visibility._raster import T_MIN_REL_EPS, Fragments, rasterize
+from diffshade.scene.camera import Camera
 
 # ----------------------------------------------------------------------------
 # Scenes

@@ -10,7 +10,7 @@ import pytest
 
 import diffshade as ds
 from diffshade import geometry
-from diffshade.scenes import DEFAULT_SPHERE_LEVEL
+from diffshade.scene.builtin import DEFAULT_SPHERE_LEVEL
 from helpers import all_finite
 
 

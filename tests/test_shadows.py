@@ -13,8 +13,10 @@ import numpy as np
 import pytest
 
 import diffshade as ds
-from diffshade import _rays, geometry, visibility
-from diffshade.illumination import local_illumination
+from diffshade import geometry
+from diffshade.visibility import _jax_rays as _rays
+from diffshade.visibility import _gbuffer as visibility
+from diffshade.shading.illumination import local_illumination
 from diffshade.scene import mesh_is_convex
 from diffshade.shading import shading_points
 from diffshade.visibility import scene_geometry, shadow_visibility
@@ -371,14 +373,14 @@ def test_shadow_backend_dispatch(monkeypatch):
     # queries use diffshade._drjit_backend.occluded (a stand-in module here, so this checks the
     # dispatch whatever the real back-end's state).
     calls = []
-    fake = types.ModuleType("diffshade._drjit_backend")
+    fake = types.ModuleType("diffshade.visibility._mitsuba")
 
     def fake_occluded(origins, directions, tmax, vertices, faces):
         calls.append(len(origins))
         return np.zeros(len(origins), dtype=bool)
 
     fake.occluded = fake_occluded
-    monkeypatch.setitem(sys.modules, "diffshade._drjit_backend", fake)
+    monkeypatch.setitem(sys.modules, "diffshade.visibility._mitsuba", fake)
     ray = (np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]), np.ones(1), np.eye(3), np.array([[0, 1, 2]]))
     assert visibility._occlusion_function("jax", 1e12) is _rays.occluded
     assert visibility._occlusion_function("auto", visibility.JAX_SHADOW_RAY_LIMIT) is _rays.occluded

@@ -16,7 +16,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..metrics import ImageErrors, image_errors, interior_mask, scene_interior_mask
+from ..io import ImageErrors, image_errors, interior_mask, scene_interior_mask
 from ..render import prepare
 
 __all__ = ["Comparison", "compare", "comparison_figure", "error_table"]
@@ -88,7 +88,7 @@ def comparison_figure(comparison: Comparison, path, title: str = "") -> None:
     """diffshade | Mitsuba | signed difference (diverging colours) | interior mask, as a PNG at ``path``."""
     from matplotlib.figure import Figure
 
-    from ..imageio import to_srgb8, write_figure
+    from ..io import to_srgb8, write_figure
 
     c = comparison
     H, W = c.image.shape[:2]

@@ -27,8 +27,8 @@ import math
 
 import numpy as np
 
-from ..lights import AreaLight, Attenuation, DirectionalLight, PointLight, SpotLight, _concrete
-from ..materials import Phong
+from ..scene import AreaLight, Attenuation, DirectionalLight, PointLight, SpotLight, concrete
+from ..scene import Phong
 from ..scene import Scene
 from ._load import _mitsuba_variant
 from ._plugins import register
@@ -211,7 +211,7 @@ def _check_scene(scene):
 
 def _values(x, what):
     """Concrete float64 values of ``x`` (a JAX or numpy array), or a clear error for a traced one."""
-    c = _concrete(x)
+    c = concrete(x)
     if c is None:
         raise ValueError(f"to_mitsuba: {what} is a traced JAX value; Mitsuba needs concrete numbers")
     return c

@@ -47,12 +47,12 @@ import warnings
 
 import numpy as np
 
-from ..camera import Camera
-from ..geometry import Mesh, icosphere, rectangle
-from ..lights import AmbientLight, AreaLight, Attenuation, DirectionalLight, PointLight, SpotLight
-from ..materials import Phong, lambertian
+from ..scene import Camera
+from ..scene import Mesh, icosphere, rectangle
+from ..scene import AmbientLight, AreaLight, Attenuation, DirectionalLight, PointLight, SpotLight
+from ..scene import Phong, lambertian
 from ..scene import Scene, Shape
-from ..scenes import DEFAULT_SPHERE_LEVEL
+from ..scene import DEFAULT_SPHERE_LEVEL
 from ._plugins import register
 
 __all__ = ["load", "LOAD_VARIANT", "SHAPE_TYPES", "BSDF_TYPES", "EMITTER_TYPES", "SENSOR_TYPES"]

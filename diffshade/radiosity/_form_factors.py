@@ -814,7 +814,7 @@ def _segment_rays(start, end):
 
 def _segments_blocked_jax(start, end, vertices, faces):
     """Whether a triangle lies on each segment (3, n) -> (n,) bool: ``_rays.occluded``, stopped short of ``end``."""
-    from .._rays import occluded  # noqa: PLC0415
+    from ..visibility import occluded  # noqa: PLC0415
     from ..visibility import SHADOW_TMAX_SHRINK  # noqa: PLC0415
 
     d, length = _segment_rays(start, end)
@@ -833,7 +833,7 @@ def _segments_blocked_mitsuba(start, end, vertices, faces):
     """
     from ..visibility import SHADOW_TMAX_SHRINK  # noqa: PLC0415
 
-    dj = importlib.import_module("diffshade._drjit_backend")
+    dj = importlib.import_module("diffshade.visibility._mitsuba")
     v, f = dj._validate_mesh(vertices, faces, "radiosity visibility")
     n = start.shape[1]
     if n == 0 or f.shape[0] == 0:

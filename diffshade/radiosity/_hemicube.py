@@ -110,7 +110,7 @@ def hemicube_pixels(resolution: int):
 @jax.jit
 def _nearest_block(origins, directions, tris):
     """Index of the nearest triangle hit (or -1) per ray, ``tris`` of shape (chunks, fields, T)."""
-    from .._rays import BARY_EPS  # noqa: PLC0415
+    from ..visibility import BARY_EPS  # noqa: PLC0415
 
     ox, oy, oz = (origins[:, k : k + 1] for k in range(3))
     dx, dy, dz = (directions[:, k : k + 1] for k in range(3))
@@ -140,7 +140,7 @@ def _nearest_block(origins, directions, tris):
 
 def _first_hit_jax(origins, directions, vertices, faces):
     """Brute-force nearest hit in JAX (float64): ``_rays.py``'s two-sided test, nearest ``t > 0``."""
-    from .._rays import RAY_BLOCK, TRIANGLE_CHUNK, _FIELDS, _triangle_fields  # noqa: PLC0415
+    from ..visibility import RAY_BLOCK, TRIANGLE_CHUNK, _FIELDS, _triangle_fields  # noqa: PLC0415
 
     o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
     d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
@@ -169,7 +169,7 @@ def _first_hit_jax(origins, directions, vertices, faces):
 
 def _first_hit_mitsuba(origins, directions, vertices, faces):
     """Nearest hit by Mitsuba's BVH (float32 rays; its scene cache shared with the shadow rays)."""
-    dj = importlib.import_module("diffshade._drjit_backend")
+    dj = importlib.import_module("diffshade.visibility._mitsuba")
     o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
     d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
     v, f = dj._validate_mesh(vertices, faces, "hemicube first hits")

@@ -274,7 +274,7 @@ def _shape_patches(vertices, faces, m):
 
 def _shape_list(scene):
     """``[(name, mesh)]`` from a ``Scene``, or a sequence of ``Shape``s or ``Mesh``es."""
-    from ..geometry import Mesh  # noqa: PLC0415
+    from ..scene import Mesh  # noqa: PLC0415
     from ..scene import Scene, Shape  # noqa: PLC0415
 
     if isinstance(scene, Scene):

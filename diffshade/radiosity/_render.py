@@ -36,8 +36,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..lights import AreaLight
-from ..render import _box_filter, cast_floats
+from ..scene import AreaLight
+from ..render import box_filter, cast_floats
 from ..scene import Scene
 from ..visibility import GBuffer, gbuffer, scene_geometry
 from ._form_factors import form_factor_matrix
@@ -149,7 +149,7 @@ class RadiosityRenderer(eqx.Module):
         else:
             image = L[patch]
         image = jnp.where(seen[..., None], image, 0.0)
-        return _box_filter(image, self.supersample)
+        return box_filter(image, self.supersample)
 
     def __call__(self, params):
         B, _ = self.radiosities(params)

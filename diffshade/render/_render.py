@@ -27,12 +27,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .lights import AreaLight
-from .scene import EFFECTS, Scene, ShadingParams, effects as scene_effects
-from .shading import SHADING_ALGORITHMS, shade_components, shading_points
-from .visibility import GEOMETRY_BACKENDS, GBuffer, SceneGeometry, gbuffer, scene_geometry, shadow_visibility
+from ..scene import AreaLight
+from ..scene import EFFECTS, Scene, ShadingParams, effects as scene_effects
+from ..shading import SHADING_ALGORITHMS, shade_components, shading_points
+from ..visibility import GEOMETRY_BACKENDS, GBuffer, SceneGeometry, gbuffer, scene_geometry, shadow_visibility
 
-__all__ = ["Renderer", "prepare", "render", "cast_floats", "METHODS"]
+__all__ = [
+    "Renderer",
+    "prepare",
+    "render",
+    "cast_floats",
+    "METHODS",
+    "box_filter",
+]
 
 METHODS = ("raster", "raytrace", "radiosity")
 
@@ -51,7 +58,7 @@ def cast_floats(tree, dtype):
     return jax.tree_util.tree_map(cast, tree)
 
 
-def _box_filter(image, s):
+def box_filter(image, s):
     if s == 1:
         return image
     H, W = image.shape[0] // s, image.shape[1] // s
@@ -150,7 +157,7 @@ def _shade_impl(renderer: Renderer, params):
         emitters=renderer.emitters,
     )
     k = renderer.supersample
-    return tuple(_box_filter(x, k) for x in terms)
+    return tuple(box_filter(x, k) for x in terms)
 
 
 def _shade_total_impl(renderer: Renderer, params):
@@ -257,7 +264,7 @@ def render(
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
     if method == "radiosity":
-        from .radiosity import prepare as prepare_radiosity  # noqa: PLC0415 (radiosity imports render)
+        from ..radiosity import prepare as prepare_radiosity  # noqa: PLC0415 (radiosity imports render)
 
         shading = "gouraud" if shading is None else shading
         if shading not in ("flat", "gouraud"):

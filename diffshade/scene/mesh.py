@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._numerics import safe_acos, safe_norm, safe_normalize
+from .._numerics import safe_acos, safe_norm, safe_normalize
 from .camera import look_at as _look_at_frame
 
 __all__ = [
@@ -57,6 +57,7 @@ __all__ = [
     "scale",
     "rotate",
     "look_at_matrix",
+    "normalize_rows",
 ]
 
 #: The vertex-normal rules understood by :func:`vertex_normals`.
@@ -110,7 +111,7 @@ def _affine(matrix, where):
     return m
 
 
-def _normalize_rows(v):
+def normalize_rows(v):
     """Row-wise ``v / |v|`` in numpy, the zero vector where ``|v| = 0``."""
     n = np.linalg.norm(v, axis=-1, keepdims=True)
     return np.divide(v, n, out=np.zeros_like(v), where=n > 0)
@@ -322,7 +323,7 @@ class Mesh(eqx.Module):
             bad = ~np.all(np.isfinite(normals), axis=1)
             if bad.any():
                 raise ValueError(f"Mesh: normals contain non-finite values (NaN or inf) at rows {np.flatnonzero(bad)[:10].tolist()}")
-            normals = _normalize_rows(normals)
+            normals = normalize_rows(normals)
         self.vertices = _frozen(vertices)
         self.faces = _frozen(faces)
         self.normals = _frozen(normals)
@@ -351,7 +352,7 @@ class Mesh(eqx.Module):
         m = _affine(matrix, "Mesh.transformed")
         a = m[:3, :3]
         vertices = self.vertices @ a.T + m[:3, 3]
-        normals = _normalize_rows(self.normals @ np.linalg.inv(a))  # rows: (A^-T n)^T = n^T A^-1
+        normals = normalize_rows(self.normals @ np.linalg.inv(a))  # rows: (A^-T n)^T = n^T A^-1
         faces = self.faces[:, [0, 2, 1]] if np.linalg.det(a) < 0 else self.faces
         return Mesh(vertices, faces, normals)
 
@@ -399,7 +400,7 @@ def _sphere_args(center, radius, where):
 
 def _sphere_mesh(unit_vertices, faces, center, radius, analytic_normals):
     vertices = center + radius * unit_vertices
-    normals = _normalize_rows(unit_vertices) if analytic_normals else None
+    normals = normalize_rows(unit_vertices) if analytic_normals else None
     return Mesh(vertices, faces, normals)
 
 
@@ -494,11 +495,11 @@ def icosphere(center=(0.0, 0.0, 0.0), radius=1.0, level=4, *, analytic_normals=F
     """
     center, radius = _sphere_args(center, radius, "icosphere")
     level = _positive_int(level, 0, "level", "icosphere")
-    unit = _normalize_rows(_ICOSAHEDRON_VERTICES)
+    unit = normalize_rows(_ICOSAHEDRON_VERTICES)
     faces = _ICOSAHEDRON_FACES
     for _ in range(level):
         unit, faces = _subdivide(unit, faces)
-        unit = _normalize_rows(unit)
+        unit = normalize_rows(unit)
     return _sphere_mesh(unit, faces, center, radius, analytic_normals)
 
 
@@ -524,10 +525,10 @@ def geodesic_sphere(center=(0.0, 0.0, 0.0), radius=1.0, frequency=8, *, analytic
             np.stack([index[i[down] + 1, j[down]], index[i[down] + 1, j[down] + 1], index[i[down], j[down] + 1]], axis=1),
         ]
     )
-    corner = _normalize_rows(_ICOSAHEDRON_VERTICES)
+    corner = normalize_rows(_ICOSAHEDRON_VERTICES)
     a, b, c = (corner[_ICOSAHEDRON_FACES[:, k]][:, None, :] for k in range(3))
     # barycentric grid points of every face; (a, b, c) counter-clockwise keeps the winding
-    p = _normalize_rows(((n - ii - jj)[None, :, None] * a + ii[None, :, None] * b + jj[None, :, None] * c) / n).reshape(-1, 3)
+    p = normalize_rows(((n - ii - jj)[None, :, None] * a + ii[None, :, None] * b + jj[None, :, None] * c) / n).reshape(-1, 3)
     faces = (tri[None] + (np.arange(len(_ICOSAHEDRON_FACES)) * ii.size)[:, None, None]).reshape(-1, 3)
     # the copies of a vertex on an icosahedron edge (made from both faces) become one
     _, first, inverse = np.unique(np.round(p * 1e9).astype(np.int64), axis=0, return_index=True, return_inverse=True)

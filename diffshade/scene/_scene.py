@@ -38,10 +38,19 @@ import equinox as eqx
 import numpy as np
 
 from .camera import Camera
-from .lights import AbstractLight, AmbientLight, AreaLight, DepthCue, _concrete
+from .lights import AbstractLight, AmbientLight, AreaLight, DepthCue, concrete
 from .materials import Phong
 
-__all__ = ["Scene", "Shape", "ShadingParams", "effects", "EFFECTS", "mesh_is_convex", "CONVEXITY_RTOL"]
+__all__ = [
+    "Scene",
+    "Shape",
+    "ShadingParams",
+    "effects",
+    "EFFECTS",
+    "mesh_is_convex",
+    "CONVEXITY_RTOL",
+    "can_occlude",
+]
 
 EFFECTS = frozenset({"ambient", "diffuse", "specular", "attenuation", "spot", "depth_cue", "area", "shadows"})
 
@@ -151,7 +160,7 @@ class Scene(eqx.Module):
 
 
 def _nonzero(x) -> bool:
-    c = _concrete(x)
+    c = concrete(x)
     return c is None or bool(np.any(c != 0.0))
 
 

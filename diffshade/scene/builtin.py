@@ -18,10 +18,10 @@ from __future__ import annotations
 import inspect
 
 from .camera import Camera
-from .geometry import icosphere, rectangle, rotate, scale, translate
+from .mesh import icosphere, rectangle, rotate, scale, translate
 from .lights import AmbientLight, Attenuation, DirectionalLight, PointLight, SpotLight
 from .materials import Phong, lambertian
-from .scene import Scene, Shape
+from ._scene import Scene, Shape
 
 __all__ = ["builtin", "NAMES", "DEFAULT_SPHERE_LEVEL"]
 

@@ -34,8 +34,8 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from .geometry import _normalize_rows, concatenate
-from .lights import AreaLight, DirectionalLight, PointLight, SpotLight
+from ..scene import normalize_rows, concatenate
+from ..scene import AreaLight, DirectionalLight, PointLight, SpotLight
 
 __all__ = [
     "GBuffer",
@@ -85,7 +85,7 @@ def _backend_function(backend: str, work: float, limit: float, what: str, jax_fn
         if callable(mitsuba_name):
             return mitsuba_name(*args)
         # imported only when asked for (Mitsuba starts then), through sys.modules
-        backend_module = importlib.import_module("diffshade._drjit_backend")
+        backend_module = importlib.import_module("diffshade.visibility._mitsuba")
         return getattr(backend_module, mitsuba_name)(*args)
 
     if backend == "mitsuba":
@@ -142,7 +142,7 @@ def scene_geometry(shapes) -> SceneGeometry:
         vertices=merged.vertices,
         vertex_normals=merged.normals,
         faces=merged.faces,
-        face_normals=_normalize_rows(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])),
+        face_normals=normalize_rows(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])),
         face_centroids=tri.mean(axis=1),
         face_material=np.repeat(k, [m.num_faces for m in meshes]).astype(np.int32),
         vertex_material=np.repeat(k, [m.num_vertices for m in meshes]).astype(np.int32),
@@ -226,7 +226,7 @@ def gbuffer(camera, geometry: SceneGeometry, *, supersample: int = 1, backend: s
     bary = np.where(hit[..., None], np.asarray(frag.barycentric, dtype=np.float64), 0.0)
     tri = geometry.faces[fid]  # (H, W, 3) vertex indices
     position = np.einsum("hwk,hwkc->hwc", bary, geometry.vertices[tri])
-    n_shade = _normalize_rows(np.einsum("hwk,hwkc->hwc", bary, geometry.vertex_normals[tri]))
+    n_shade = normalize_rows(np.einsum("hwk,hwkc->hwc", bary, geometry.vertex_normals[tri]))
     n_geo = geometry.face_normals[fid]
     _, dirs = cam.rays(np.float64)
     hit3 = hit[..., None]
@@ -301,7 +301,7 @@ def shadow_ray_offset(vertices) -> float:
 
 
 def _occlusion_function(backend: str, work: float):
-    from ._rays import occluded  # noqa: PLC0415
+    from ._jax_rays import occluded  # noqa: PLC0415
 
     return _backend_function(backend, work, JAX_SHADOW_RAY_LIMIT, "shadow rays", occluded, "occluded")
 

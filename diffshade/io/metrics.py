@@ -92,7 +92,7 @@ def interior_mask(gbuffer, border: int = 1, crease_angle: float | None = CREASE_
 
 def scene_interior_mask(scene, border: int = 1, crease_angle: float | None = CREASE_ANGLE) -> np.ndarray:
     """``interior_mask`` of ``scene``'s camera view: primary visibility only (no shadow rays, no shading)."""
-    from .visibility import gbuffer, scene_geometry  # noqa: PLC0415 (metrics itself needs only numpy)
+    from ..visibility import gbuffer, scene_geometry  # noqa: PLC0415 (metrics itself needs only numpy)
 
     return interior_mask(gbuffer(scene.camera, scene_geometry(scene.shapes)), border, crease_angle)
 

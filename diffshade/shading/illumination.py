@@ -43,8 +43,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ._numerics import angle_over_sin, clamp_min, cross3, dot3, safe_div, safe_norm, safe_normalize, safe_pow
-from .lights import AreaLight
+from .._numerics import angle_over_sin, clamp_min, cross3, dot3, safe_div, safe_norm, safe_normalize, safe_pow
+from ..scene import AreaLight
 
 __all__ = ["local_illumination", "specular_lobe", "apply_depth_cue", "lambert_polygon"]
 

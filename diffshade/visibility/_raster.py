@@ -62,7 +62,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["Fragments", "rasterize", "T_MIN_REL_EPS", "NEAR_PLANE_REL"]
+__all__ = [
+    "Fragments",
+    "rasterize",
+    "T_MIN_REL_EPS",
+    "NEAR_PLANE_REL",
+    "validate_mesh",
+    "edge_records",
+]
 
 #: ``t_min`` of a face is this many machine epsilons (of the compute dtype) times
 #: the largest distance from the camera origin to one of its vertices.

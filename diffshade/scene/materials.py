@@ -16,7 +16,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from .lights import _concrete, nonnegative, rgb, scalar
+from .lights import concrete, nonnegative, rgb, scalar
 
 __all__ = ["Phong", "lambertian", "PHONG_FORMS"]
 
@@ -48,7 +48,7 @@ class Phong(eqx.Module):
         self.ka = nonnegative(rgb(self.kd if ka is None else ka, "Phong.ka"), "Phong.ka")
         self.ks = nonnegative(rgb(ks, "Phong.ks"), "Phong.ks")
         self.n = scalar(n, "Phong.n")
-        c = _concrete(self.n)
+        c = concrete(self.n)
         if c is not None and c < 1.0:
             raise ValueError(f"Phong.n must be >= 1, got {float(c)}")
         self.form = form
@@ -56,7 +56,7 @@ class Phong(eqx.Module):
     @property
     def has_specular(self) -> bool:
         """False only when ks is concretely zero (a traced ks counts as present)."""
-        c = _concrete(self.ks)
+        c = concrete(self.ks)
         return c is None or bool(np.any(c != 0.0))
 
 

@@ -27,7 +27,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ._numerics import MIN_LIGHT_DISTANCE, clamp_min, cross3, dot3, safe_acos, safe_norm, safe_normalize, safe_pow
+from .._numerics import MIN_LIGHT_DISTANCE, clamp_min, cross3, dot3, safe_acos, safe_norm, safe_normalize, safe_pow
 
 __all__ = [
     "AmbientLight",
@@ -39,10 +39,16 @@ __all__ = [
     "DepthCue",
     "AbstractLight",
     "rgb",
+    "concrete",
+    "as_float",
+    "vec3",
+    "direction3",
+    "scalar",
+    "nonnegative",
 ]
 
 
-def _concrete(x):
+def concrete(x):
     """``np.asarray(x)`` if ``x`` holds concrete values, else None (a tracer)."""
     try:
         return np.asarray(x, dtype=np.float64)
@@ -61,7 +67,7 @@ def as_float(value):
 def _checked(arr, name: str, shape: tuple, what: str):
     if arr.shape != shape:
         raise ValueError(f"{name} must be {what}, got shape {arr.shape}")
-    c = _concrete(arr)
+    c = concrete(arr)
     if c is not None and not np.all(np.isfinite(c)):
         raise ValueError(f"{name} must be finite, got {c.tolist()}")
     return arr
@@ -83,7 +89,7 @@ def vec3(value, name: str):
 def direction3(value, name: str):
     """A finite, non-zero 3-vector (a direction; its length does not matter)."""
     arr = vec3(value, name)
-    c = _concrete(arr)
+    c = concrete(arr)
     if c is not None and np.linalg.norm(c) == 0.0:
         raise ValueError(f"{name} must be non-zero")
     return arr
@@ -95,7 +101,7 @@ def scalar(value, name: str):
 
 
 def nonnegative(arr, name: str):
-    c = _concrete(arr)
+    c = concrete(arr)
     if c is not None and np.any(c < 0):
         raise ValueError(f"{name} must be non-negative, got {c.tolist()}")
     return arr
@@ -121,7 +127,7 @@ class Attenuation(eqx.Module):
         self.c = nonnegative(scalar(c, "Attenuation.c"), "Attenuation.c")
         self.l = nonnegative(scalar(l, "Attenuation.l"), "Attenuation.l")
         self.q = nonnegative(scalar(q, "Attenuation.q"), "Attenuation.q")
-        vals = [_concrete(x) for x in (self.c, self.l, self.q)]
+        vals = [concrete(x) for x in (self.c, self.l, self.q)]
         if all(v is not None for v in vals) and all(float(v) == 0.0 for v in vals):
             raise ValueError("Attenuation: c, l and q are all zero; f_att = 1/(c + l d + q d^2) would be infinite")
 
@@ -252,7 +258,7 @@ class SpotLight(AbstractLight):
         bw = 0.75 * self.cutoff_angle if beam_width is None else beam_width
         self.beam_width = scalar(bw, "SpotLight.beam_width")
         self.exponent = nonnegative(scalar(exponent, "SpotLight.exponent"), "SpotLight.exponent")
-        co, bwc = _concrete(self.cutoff_angle), _concrete(self.beam_width)
+        co, bwc = concrete(self.cutoff_angle), concrete(self.beam_width)
         if co is not None and not (0.0 < co <= 90.0):
             raise ValueError(f"SpotLight.cutoff_angle must be in (0, 90] degrees, got {float(co)}")
         if co is not None and bwc is not None and profile == "mitsuba" and not (0.0 <= bwc < co):
@@ -325,7 +331,7 @@ class AreaLight(AbstractLight):
         v = as_float(vertices)
         if v.shape != (4, 3):
             raise ValueError(f"AreaLight.vertices must be 4 corners of shape (4, 3), got shape {v.shape}")
-        c = _concrete(v)
+        c = concrete(v)
         if c is not None:
             if not np.all(np.isfinite(c)):
                 raise ValueError(f"AreaLight.vertices must be finite, got {c.tolist()}")
@@ -443,11 +449,11 @@ class DepthCue(eqx.Module):
         self.alpha_near = scalar(alpha_near, "DepthCue.alpha_near")
         self.alpha_far = scalar(alpha_far, "DepthCue.alpha_far")
         self.color = nonnegative(rgb(color, "DepthCue.color"), "DepthCue.color")
-        n, f = _concrete(self.near), _concrete(self.far)
+        n, f = concrete(self.near), concrete(self.far)
         if n is not None and f is not None and not (0.0 <= n < f):
             raise ValueError(f"DepthCue: need 0 <= near < far, got near={float(n)}, far={float(f)}")
         for name in ("alpha_near", "alpha_far"):
-            a = _concrete(getattr(self, name))
+            a = concrete(getattr(self, name))
             if a is not None and not (0.0 <= a <= 1.0):
                 raise ValueError(f"DepthCue.{name} must be in [0, 1], got {float(a)}")
 

@@ -100,10 +100,10 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
-from ._numerics import safe_sqrt
-from .lights import PointLight, SpotLight
-from .render import cast_floats, prepare
-from .scene import Scene
+from .._numerics import safe_sqrt
+from ..scene import PointLight, SpotLight
+from ..render import cast_floats, prepare
+from ..scene import Scene
 
 __all__ = ["fit", "FitResult", "PARAMETERS", "SOLVERS", "SCAN_EXPONENTS", "DEFAULT_BOUNDS"]
 
@@ -860,7 +860,7 @@ def fit(
             for s in scenes
         ]
     elif method == "radiosity":
-        from .radiosity import prepare as prepare_radiosity  # noqa: PLC0415
+        from ..radiosity import prepare as prepare_radiosity  # noqa: PLC0415
 
         if shading not in (None, "flat", "gouraud"):
             raise ValueError(f"radiosity fits use 'flat' or 'gouraud' shading, got {shading!r}")

@@ -104,11 +104,11 @@ def _positive_int(text: str) -> int:
 
 def _scene(name: str, width=None, height=None):
     """A built-in scene by name, or a Mitsuba scene file (``.xml``) through ``diffshade.load``."""
-    from . import scenes
+    from ..scene import builtin as scenes
 
     if name.lower().endswith(".xml"):
-        from . import load
-        from .scene import Scene
+        from .. import load
+        from ..scene import Scene
 
         try:
             scene = load(name)
@@ -141,7 +141,7 @@ def _make_folder(folder: str) -> None:
 
 
 def _write(path: str, image) -> None:
-    from .imageio import write_image
+    from ..io import write_image
 
     try:
         write_image(path, image)
@@ -159,7 +159,7 @@ class _Timed:
     """One shading algorithm on one scene: the renderer, its image and what each stage cost."""
 
     def __init__(self, scene, shading: str, supersample: int, repeats: int, geometry_of=None):
-        from .render import prepare
+        from ..render import prepare
 
         t0 = time.perf_counter()
         if geometry_of is None:
@@ -196,13 +196,13 @@ def _device_line() -> str:
 
 
 def _cmd_render(args) -> int:
-    from .imageio import check_extension
+    from ..io import check_extension
 
     check_extension(args.output)  # before any work: a typo costs nothing
     scene = _scene(args.name, args.width, args.height)
     _make_folder(os.path.dirname(args.output))
 
-    from .render import prepare
+    from ..render import prepare
 
     t0 = time.perf_counter()
     renderer = _block(prepare(scene, shading=args.shading, supersample=args.supersample))
@@ -269,7 +269,7 @@ def _quantisation(x: float) -> float:
     The stored level is ``round(255 sRGB(x))``: at most half a level (0.5/255) from
     the encoded value, so the decoded value lies in ``decode(sRGB(x) +- 0.5/255)``.
     """
-    from .imageio import srgb_decode, srgb_encode
+    from ..io import srgb_decode, srgb_encode
 
     v = float(srgb_encode(x))
     half = 0.5 / 255.0
@@ -297,7 +297,7 @@ def _png_note(path: str, target) -> str:
 
 def _read_target(path: str):
     """The target image (linear), or a one-line error naming the file; PNG: the quantisation warning."""
-    from .imageio import read_image
+    from ..io import read_image
 
     with warnings.catch_warnings():
         # read_image's generic PNG warning is replaced by _png_note's, which quantifies it
@@ -320,7 +320,7 @@ def _mask(spec: str, scene):
     if spec == "covered":
         return None
     if spec == "interior":
-        from .metrics import scene_interior_mask
+        from ..io import scene_interior_mask
 
         return scene_interior_mask(scene)
     if not spec.lower().endswith(".npy"):
@@ -377,7 +377,7 @@ def _json_ready(x):
 
 
 def _write_json(path: str, data: dict) -> None:
-    from .imageio import atomic_output
+    from ..io import atomic_output
 
     text = json.dumps(_json_ready(data), indent=2, allow_nan=False)
     try:
@@ -390,7 +390,7 @@ def _write_json(path: str, data: dict) -> None:
 
 def _run_fit(scene, target, names, **options):
     """``diffshade.fit`` with its ValueErrors as user errors and its warnings as stderr lines."""
-    from .fit import fit
+    from ..fit import fit
 
     caught = []
     try:
@@ -421,7 +421,7 @@ def _covered(renderer, supersample: int):
 
 def _fitted_render(result, shading: str, supersample: int, dtype=None):
     """The render at the fitted values, and the pixels it covers."""
-    from .render import prepare
+    from ..render import prepare
 
     scene = result.scene
     renderer = prepare(scene, shading=shading, supersample=supersample, dtype=dtype)
@@ -484,7 +484,7 @@ def _cmd_fit(args) -> int:
 
     written = [args.out]
     if args.plot:
-        from .fitplots import convergence_figure, residual_figure
+        from ..fit import convergence_figure, residual_figure
 
         image, covered = _fitted_render(result, args.shading, args.supersample, dtype)
         shown = covered if mask is None else mask
@@ -528,7 +528,7 @@ def _shading_figure(path, scene_name, timed, components, components_s):
     import numpy as np
     from matplotlib.figure import Figure  # no pyplot: no global backend state, Agg canvas
 
-    from .imageio import to_srgb8, write_figure
+    from ..io import to_srgb8, write_figure
 
     H, W = timed[0].image.shape[:2]
     aspect = H / W
@@ -589,7 +589,7 @@ def _demo_table(truth: dict, start: dict, result) -> list:
     """Rows ``label, true, start, fitted, stderr, relative error`` of every fitted coordinate."""
     import numpy as np
 
-    from .fitplots import coordinates
+    from ..fit import coordinates
 
     labels, fitted = coordinates(result.params)
     _, err = coordinates(result.stderr)
@@ -608,10 +608,10 @@ def _cmd_demo(args) -> int:
 
     import numpy as np
 
-    from . import scenes
-    from .materials import Phong
-    from .metrics import image_errors, scene_interior_mask
-    from .mitsuba import reference
+    from ..scene import builtin as scenes
+    from ..scene import Phong
+    from ..io import image_errors, scene_interior_mask
+    from ..mitsuba import reference
 
     width = args.width or DEMO_SIZE
     height = args.height or DEMO_SIZE
@@ -670,7 +670,7 @@ def _cmd_demo(args) -> int:
         f"solve {s['solve']:.3f}, start scan {s['init']:.2f}); Mitsuba {mitsuba_s:.2f} s"
     )
 
-    from .fitplots import demo_figure
+    from ..fit import demo_figure
 
     figure = os.path.join(out, "demo.png")
     title = (
@@ -705,7 +705,7 @@ def _cmd_demo(args) -> int:
 
 def _scene_summaries() -> dict:
     """One-line descriptions of the built-in scenes, from scenes.py's docstring."""
-    from . import scenes
+    from ..scene import builtin as scenes
 
     doc = scenes.__doc__ or ""
     found = {}
@@ -715,7 +715,7 @@ def _scene_summaries() -> dict:
 
 
 def _cmd_scenes(args) -> int:
-    from . import scenes
+    from ..scene import builtin as scenes
 
     summaries = _scene_summaries()
     width = max(len(n) for n in scenes.NAMES)
@@ -741,7 +741,7 @@ def _cmd_compare(args) -> int:
     out = args.out or os.path.join("out", "compare", _scene_label(args.scene))
     _make_folder(out)
 
-    from .mitsuba import compare, comparison_figure, error_table
+    from ..mitsuba import compare, comparison_figure, error_table
 
     c = compare(scene, spp=args.spp, shading=args.shading, supersample=args.supersample, variant=args.variant)
     figure = os.path.join(out, "comparison.png")
@@ -785,7 +785,7 @@ fitting work where it can be.
 
 
 def _parser() -> argparse.ArgumentParser:
-    from . import __version__
+    from .. import __version__
 
     parser = argparse.ArgumentParser(
         prog="diffshade",

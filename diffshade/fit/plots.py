@@ -146,7 +146,7 @@ def convergence_figure(result, path, *, reference: dict | None = None, title: st
     """
     from matplotlib.figure import Figure
 
-    from .imageio import write_figure
+    from ..io import write_figure
 
     fig = Figure(figsize=(11.0, 4.2), dpi=100, layout="constrained")
     ax_loss, ax_change = fig.subplots(1, 2)
@@ -201,7 +201,7 @@ def residual_figure(targets, renders, path, *, masks=None, titles=None, title: s
     """
     from matplotlib.figure import Figure
 
-    from .imageio import to_srgb8, write_figure
+    from ..io import to_srgb8, write_figure
 
     targets = list(targets) if isinstance(targets, (list, tuple)) else [targets]
     renders = list(renders) if isinstance(renders, (list, tuple)) else [renders]
@@ -266,7 +266,7 @@ def demo_figure(target, fitted, result, path, *, mask=None, truth=None, gain=Non
     """
     from matplotlib.figure import Figure
 
-    from .imageio import to_srgb8, write_figure
+    from ..io import to_srgb8, write_figure
 
     target, fitted = np.asarray(target, np.float64), np.asarray(fitted, np.float64)
     H, W = target.shape[:2]

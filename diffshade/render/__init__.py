@@ -1,0 +1,15 @@
+"""Rendering: ``prepare`` runs the geometry stage once and returns a ``Renderer`` of the parameters.
+
+``render`` is ``prepare`` then one call. Other methods (``radiosity``, and the
+ray tracer, volumes to come) are siblings of this package and are reached
+through ``render(method=...)``.
+"""
+
+from ._render import (
+    METHODS as METHODS,
+    Renderer as Renderer,
+    box_filter as box_filter,
+    cast_floats as cast_floats,
+    prepare as prepare,
+    render as render,
+)
