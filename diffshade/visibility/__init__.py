@@ -24,4 +24,4 @@ from ._gbuffer import (
     sphere_gbuffer as sphere_gbuffer,
 )
 from ._jax_rays import BARY_EPS as BARY_EPS, RAY_BLOCK as RAY_BLOCK, TRIANGLE_CHUNK as TRIANGLE_CHUNK, _FIELDS as _FIELDS, _triangle_fields as _triangle_fields, occluded as occluded
-from ._raster import Fragments as Fragments, edge_records as edge_records, rasterize as rasterize, validate_mesh as validate_mesh
+from ._raster import Fragments as Fragments, edge_records as edge_records, rasterize as rasterize

@@ -54,7 +54,8 @@ from collections import OrderedDict
 
 import numpy as np
 
-from ._raster import Fragments, edge_records, validate_mesh
+from .._validate import validate_mesh
+from ._raster import Fragments, edge_records
 
 __all__ = ["trace_primary", "occluded", "build_scene", "VARIANT", "RAY_EPSILON"]
 

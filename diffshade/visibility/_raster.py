@@ -62,12 +62,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._validate import validate_mesh
+
 __all__ = [
     "Fragments",
     "rasterize",
     "T_MIN_REL_EPS",
     "NEAR_PLANE_REL",
-    "validate_mesh",
     "edge_records",
 ]
 
@@ -116,32 +117,6 @@ def _compute_dtype(dtype):
     if dtype == np.float64 and default != np.float64:
         raise ValueError("rasterize: dtype=float64 needs jax_enable_x64 (JAX would silently compute in float32)")
     return dtype
-
-
-def validate_mesh(vertices, faces, where):
-    """``(vertices (V, 3) float64, faces (F, 3) int64)``, or a ValueError naming ``where`` and the problem."""
-    v = np.asarray(vertices)
-    f = np.asarray(faces)
-    if f.size == 0:  # `[]` is float64 to numpy; an empty list of faces is still a list of faces
-        f = np.zeros((0, 3), np.int64)
-    if f.ndim != 2 or f.shape[1] != 3:
-        raise ValueError(f"{where}: faces must have shape (F, 3), got {f.shape}")
-    if not np.issubdtype(f.dtype, np.integer):  # bools are not integers to numpy
-        raise ValueError(f"{where}: faces must be integer vertex indices, got dtype {f.dtype}")
-    if v.size == 0 and f.shape[0] == 0:
-        v = v.reshape(0, 3)
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise ValueError(f"{where}: vertices must have shape (V, 3), got {v.shape}")
-    if not (np.issubdtype(v.dtype, np.floating) or np.issubdtype(v.dtype, np.integer)):
-        raise ValueError(f"{where}: vertices must be real numbers, got dtype {v.dtype}")
-    v = v.astype(np.float64)
-    if not np.all(np.isfinite(v)):
-        bad = int(np.flatnonzero(~np.all(np.isfinite(v), axis=1))[0])
-        raise ValueError(f"{where}: vertices must be finite; vertex {bad} is {v[bad].tolist()}")
-    if f.shape[0] and (f.min() < 0 or f.max() >= v.shape[0]):
-        bad = int(f.min()) if f.min() < 0 else int(f.max())
-        raise ValueError(f"{where}: face index {bad} out of range for {v.shape[0]} vertices")
-    return v, f.astype(np.int64)
 
 
 def _cross(a, b):

@@ -1,0 +1,82 @@
+"""Input validators shared by every package: each raises a ``ValueError`` that names the problem.
+
+One home for the checks that several packages need (counts, meshes, JSON-ready
+values), so that the same input gets the same message wherever it enters.
+Value checks that belong to one object (a light's fields, a material's
+coefficients) stay with that object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+import numpy as np
+
+__all__ = ["positive_int", "positive_int_arg", "validate_mesh", "json_ready"]
+
+
+def positive_int(x, name: str, *, where: str | None = None, minimum: int = 1) -> int:
+    """``x`` as an ``int`` if it is an integer ``>= minimum`` (bools are not), else a ``ValueError``."""
+    prefix = f"{where}: " if where else ""
+    if isinstance(x, bool) or not isinstance(x, (int, np.integer, float, np.floating)) or int(x) != x:
+        raise ValueError(f"{prefix}{name} must be an integer >= {minimum}, got {x!r}")
+    if int(x) < minimum:
+        raise ValueError(f"{prefix}{name} must be an integer >= {minimum}, got {x!r}")
+    return int(x)
+
+
+def positive_int_arg(text: str) -> int:
+    """argparse ``type=``: an integer >= 1 from the command line."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def validate_mesh(vertices, faces, where: str):
+    """``(vertices (V, 3) float64, faces (F, 3) int64)``, or a ValueError naming ``where`` and the problem."""
+    v = np.asarray(vertices)
+    f = np.asarray(faces)
+    if f.size == 0:  # `[]` is float64 to numpy; an empty list of faces is still a list of faces
+        f = np.zeros((0, 3), np.int64)
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"{where}: faces must have shape (F, 3), got {f.shape}")
+    if not np.issubdtype(f.dtype, np.integer):  # bools are not integers to numpy
+        raise ValueError(f"{where}: faces must be integer vertex indices, got dtype {f.dtype}")
+    if v.size == 0 and f.shape[0] == 0:
+        v = v.reshape(0, 3)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"{where}: vertices must have shape (V, 3), got {v.shape}")
+    if not (np.issubdtype(v.dtype, np.floating) or np.issubdtype(v.dtype, np.integer)):
+        raise ValueError(f"{where}: vertices must be real numbers, got dtype {v.dtype}")
+    v = v.astype(np.float64)
+    if not np.all(np.isfinite(v)):
+        bad = int(np.flatnonzero(~np.all(np.isfinite(v), axis=1))[0])
+        raise ValueError(f"{where}: vertices must be finite; vertex {bad} is {v[bad].tolist()}")
+    if f.shape[0] and (f.min() < 0 or f.max() >= v.shape[0]):
+        bad = int(f.min()) if f.min() < 0 else int(f.max())
+        raise ValueError(f"{where}: face index {bad} out of range for {v.shape[0]} vertices")
+    return v, f.astype(np.int64)
+
+
+def json_ready(x):
+    """``x`` for strict JSON: numpy and JAX values as Python ones, non-finite floats as None, sets sorted."""
+    if isinstance(x, dict):
+        return {str(k): json_ready(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_ready(v) for v in x]
+    if isinstance(x, (set, frozenset)):
+        return sorted(json_ready(v) for v in x)
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, (int, np.integer)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(x) else None
+    if hasattr(x, "__array__") and not isinstance(x, str):
+        return json_ready(np.asarray(x).tolist())
+    return x
