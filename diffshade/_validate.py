@@ -13,7 +13,15 @@ import math
 
 import numpy as np
 
-__all__ = ["positive_int", "positive_int_arg", "validate_mesh", "json_ready"]
+__all__ = [
+    "positive_int",
+    "positive_int_arg",
+    "check_mesh_shapes",
+    "face_index_array",
+    "check_face_range",
+    "validate_mesh",
+    "json_ready",
+]
 
 
 def positive_int(x, name: str, *, where: str | None = None, minimum: int = 1) -> int:
@@ -37,29 +45,49 @@ def positive_int_arg(text: str) -> int:
     return value
 
 
-def validate_mesh(vertices, faces, where: str):
-    """``(vertices (V, 3) float64, faces (F, 3) int64)``, or a ValueError naming ``where`` and the problem."""
-    v = np.asarray(vertices)
+def check_mesh_shapes(vertices, faces, where: str) -> None:
+    """A ValueError unless ``vertices`` is ``(V, 3)`` and ``faces`` is ``(F, 3)``.
+
+    Reads only the arrays' static shapes, so it holds for JAX tracers too (the
+    differentiable vertex normals take traced vertices and faces).
+    """
+    if faces.ndim != 2 or faces.shape[-1] != 3:
+        raise ValueError(f"{where}: faces must have shape (F, 3), got {tuple(faces.shape)}")
+    if vertices.ndim != 2 or vertices.shape[-1] != 3:
+        raise ValueError(f"{where}: vertices must have shape (V, 3), got {tuple(vertices.shape)}")
+
+
+def face_index_array(faces, where: str) -> np.ndarray:
+    """``faces`` as a numpy integer array, or a ValueError naming a non-integer dtype (shape unchecked)."""
     f = np.asarray(faces)
     if f.size == 0:  # `[]` is float64 to numpy; an empty list of faces is still a list of faces
         f = np.zeros((0, 3), np.int64)
-    if f.ndim != 2 or f.shape[1] != 3:
-        raise ValueError(f"{where}: faces must have shape (F, 3), got {f.shape}")
     if not np.issubdtype(f.dtype, np.integer):  # bools are not integers to numpy
-        raise ValueError(f"{where}: faces must be integer vertex indices, got dtype {f.dtype}")
-    if v.size == 0 and f.shape[0] == 0:
+        raise ValueError(f"{where}: faces must be an integer array of vertex indices, got dtype {f.dtype}")
+    return f
+
+
+def check_face_range(faces: np.ndarray, num_vertices: int, where: str) -> None:
+    """A ValueError naming the first vertex index of ``faces`` outside ``[0, num_vertices)``."""
+    if faces.size and (faces.min() < 0 or faces.max() >= num_vertices):
+        bad = int(faces.min()) if faces.min() < 0 else int(faces.max())
+        raise ValueError(f"{where}: face index {bad} out of range for {num_vertices} vertices")
+
+
+def validate_mesh(vertices, faces, where: str):
+    """``(vertices (V, 3) float64, faces (F, 3) int64)``, or a ValueError naming ``where`` and the problem."""
+    f = face_index_array(faces, where)
+    v = np.asarray(vertices)
+    if v.size == 0 and f.ndim == 2 and f.shape[0] == 0:
         v = v.reshape(0, 3)
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise ValueError(f"{where}: vertices must have shape (V, 3), got {v.shape}")
+    check_mesh_shapes(v, f, where)
     if not (np.issubdtype(v.dtype, np.floating) or np.issubdtype(v.dtype, np.integer)):
-        raise ValueError(f"{where}: vertices must be real numbers, got dtype {v.dtype}")
+        raise ValueError(f"{where}: vertices must be a real numeric array, got dtype {v.dtype}")
     v = v.astype(np.float64)
     if not np.all(np.isfinite(v)):
         bad = int(np.flatnonzero(~np.all(np.isfinite(v), axis=1))[0])
         raise ValueError(f"{where}: vertices must be finite; vertex {bad} is {v[bad].tolist()}")
-    if f.shape[0] and (f.min() < 0 or f.max() >= v.shape[0]):
-        bad = int(f.min()) if f.min() < 0 else int(f.max())
-        raise ValueError(f"{where}: face index {bad} out of range for {v.shape[0]} vertices")
+    check_face_range(f, v.shape[0], where)
     return v, f.astype(np.int64)
 
 

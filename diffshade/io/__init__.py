@@ -1,6 +1,7 @@
-"""Input and output around the renderer: image files (``images``, ``ds.imageio``) and error measures (``metrics``, ``ds.metrics``)."""
+"""Input and output around the renderer: image files (``images``, ``ds.imageio``), error measures
+(``metrics``, ``ds.metrics``) and JSON result files (``results``)."""
 
-from . import images as images, metrics as metrics
+from . import images as images, metrics as metrics, results as results
 from .images import (
     EXTENSIONS as EXTENSIONS,
     atomic_output as atomic_output,
@@ -13,3 +14,4 @@ from .images import (
     write_image as write_image,
 )
 from .metrics import ImageErrors as ImageErrors, image_errors as image_errors, interior_mask as interior_mask, scene_interior_mask as scene_interior_mask
+from .results import json_ready as json_ready, write_json as write_json

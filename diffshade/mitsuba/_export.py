@@ -27,9 +27,8 @@ import math
 
 import numpy as np
 
-from ..scene import AreaLight, Attenuation, DirectionalLight, PointLight, SpotLight, concrete
-from ..scene import Phong
-from ..scene import Scene
+from .._validate import positive_int
+from ..scene import AreaLight, Attenuation, DirectionalLight, PointLight, SpotLight, Phong, Scene, concrete
 from ._load import _mitsuba_variant
 from ._plugins import register
 
@@ -98,7 +97,8 @@ def reference_passes(scene: Scene, spp: int = 64, *, variant: str = REFERENCE_VA
     is ``reference(scene, ...)``. Arguments as for ``reference``.
     """
     _check_scene(scene)
-    spp, seed = _positive_int(spp, "spp"), _seed(seed)
+    spp = positive_int(spp, "spp", where="reference")
+    seed = positive_int(seed, "seed", where="reference", minimum=0)
     if passes not in PASS_MODES:
         raise ValueError(f"reference: passes must be one of {PASS_MODES}, got {passes!r}")
     register(variant)
@@ -186,17 +186,6 @@ def _pass_seed(seed, i, n):
         raise ValueError(f"reference: seed {seed} is too large for {n} passes (Mitsuba seeds are 32-bit)")
     return s
 
-
-def _positive_int(x, name):
-    if isinstance(x, bool) or int(x) != x or int(x) < 1:
-        raise ValueError(f"reference: {name} must be a positive integer, got {x!r}")
-    return int(x)
-
-
-def _seed(x):
-    if isinstance(x, bool) or int(x) != x or int(x) < 0:
-        raise ValueError(f"reference: seed must be a non-negative integer, got {x!r}")
-    return int(x)
 
 
 # --------------------------------------------------------------------------- the dict

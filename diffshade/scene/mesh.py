@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._numerics import safe_acos, safe_norm, safe_normalize
+from .._validate import check_face_range, check_mesh_shapes, face_index_array, positive_int, validate_mesh
 from .camera import look_at as _look_at_frame
 
 __all__ = [
@@ -65,34 +66,8 @@ WEIGHTINGS = ("mean", "area", "angle")
 
 
 # ----------------------------------------------------------------------------------
-# Validation helpers
+# Validation helpers (the mesh checks themselves live in diffshade/_validate.py)
 # ----------------------------------------------------------------------------------
-
-
-def _check_shapes(vertices, faces, where):
-    """Shape checks that also work on tracers (shapes are static)."""
-    if vertices.ndim != 2 or vertices.shape[-1] != 3:
-        raise ValueError(f"{where}: vertices must have shape (V, 3), got {tuple(vertices.shape)}")
-    if faces.ndim != 2 or faces.shape[-1] != 3:
-        raise ValueError(f"{where}: faces must have shape (F, 3), got {tuple(faces.shape)}")
-
-
-def _check_face_indices(faces, num_vertices, where):
-    """Index-range check; ``faces`` must be concrete (numpy)."""
-    if faces.size == 0:
-        return
-    lo, hi = int(faces.min()), int(faces.max())
-    if lo < 0:
-        raise ValueError(f"{where}: faces contain the negative vertex index {lo}")
-    if hi >= num_vertices:
-        raise ValueError(f"{where}: faces index vertex {hi} but there are only {num_vertices} vertices")
-
-
-def _as_index_array(faces, where):
-    faces = np.asarray(faces)
-    if faces.dtype == np.bool_ or not np.issubdtype(faces.dtype, np.integer):
-        raise ValueError(f"{where}: faces must be an integer array, got dtype {faces.dtype}")
-    return faces
 
 
 def _affine(matrix, where):
@@ -136,11 +111,11 @@ def _prepare(vertices, faces, where):
     v = _float_vertices(vertices)
     if isinstance(faces, jax.core.Tracer):
         f = faces.astype(jnp.int32)
-        _check_shapes(v, f, where)
+        check_mesh_shapes(v, f, where)
     else:
-        f = _as_index_array(faces, where)
-        _check_shapes(v, f, where)
-        _check_face_indices(f, v.shape[0], where)
+        f = face_index_array(faces, where)
+        check_mesh_shapes(v, f, where)
+        check_face_range(f, v.shape[0], where)
         f = f.astype(np.int32)
     return v, f
 
@@ -301,18 +276,9 @@ class Mesh(eqx.Module):
     normals: np.ndarray
 
     def __init__(self, vertices, faces, normals=None):
-        vertices = np.asarray(vertices)
-        if not np.issubdtype(vertices.dtype, np.number) or np.iscomplexobj(vertices):
-            raise ValueError(f"Mesh: vertices must be a real numeric array, got dtype {vertices.dtype}")
-        vertices = vertices.astype(np.float64)
-        faces = _as_index_array(faces, "Mesh")
-        _check_shapes(vertices, faces, "Mesh")
-        bad = ~np.all(np.isfinite(vertices), axis=1)
-        if bad.any():
-            raise ValueError(f"Mesh: vertices contain non-finite values (NaN or inf) at rows {np.flatnonzero(bad)[:10].tolist()}")
+        vertices, faces = validate_mesh(vertices, faces, "Mesh")
         if vertices.shape[0] > np.iinfo(np.int32).max:
             raise ValueError(f"Mesh: too many vertices for int32 indices ({vertices.shape[0]})")
-        _check_face_indices(faces, vertices.shape[0], "Mesh")
         faces = faces.astype(np.int32)
         if normals is None:
             normals = _vertex_normals_f64(vertices, faces, "mean")
@@ -404,12 +370,6 @@ def _sphere_mesh(unit_vertices, faces, center, radius, analytic_normals):
     return Mesh(vertices, faces, normals)
 
 
-def _positive_int(x, minimum, name, where):
-    if isinstance(x, bool) or int(x) != x or int(x) < minimum:
-        raise ValueError(f"{where}: {name} must be an integer >= {minimum}, got {x!r}")
-    return int(x)
-
-
 def uv_sphere(center=(0.0, 0.0, 0.0), radius=1.0, rings=32, segments=64, *, analytic_normals=False):
     """A latitude-longitude sphere with z as the polar axis.
 
@@ -426,8 +386,8 @@ def uv_sphere(center=(0.0, 0.0, 0.0), radius=1.0, rings=32, segments=64, *, anal
             benchmarks measure the classic Gouraud rule).
     """
     center, radius = _sphere_args(center, radius, "uv_sphere")
-    rings = _positive_int(rings, 2, "rings", "uv_sphere")
-    segments = _positive_int(segments, 3, "segments", "uv_sphere")
+    rings = positive_int(rings, "rings", where="uv_sphere", minimum=2)
+    segments = positive_int(segments, "segments", where="uv_sphere", minimum=3)
     theta = np.pi * np.arange(1, rings) / rings
     phi = 2.0 * np.pi * np.arange(segments) / segments
     st, ct = np.sin(theta)[:, None], np.cos(theta)[:, None]
@@ -494,7 +454,7 @@ def icosphere(center=(0.0, 0.0, 0.0), radius=1.0, level=4, *, analytic_normals=F
     (more uniform than ``uv_sphere``). ``analytic_normals`` as in :func:`uv_sphere`.
     """
     center, radius = _sphere_args(center, radius, "icosphere")
-    level = _positive_int(level, 0, "level", "icosphere")
+    level = positive_int(level, "level", where="icosphere", minimum=0)
     unit = normalize_rows(_ICOSAHEDRON_VERTICES)
     faces = _ICOSAHEDRON_FACES
     for _ in range(level):
@@ -511,7 +471,7 @@ def geodesic_sphere(center=(0.0, 0.0, 0.0), radius=1.0, frequency=8, *, analytic
     counts want. Vertices are shared (the mesh is closed) and faces outward.
     """
     center, radius = _sphere_args(center, radius, "geodesic_sphere")
-    n = _positive_int(frequency, 1, "frequency", "geodesic_sphere")
+    n = positive_int(frequency, "frequency", where="geodesic_sphere", minimum=1)
     ii, jj = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
     keep = ii + jj <= n
     ii, jj = ii[keep], jj[keep]
@@ -544,7 +504,7 @@ def rectangle(to_world=None, resolution=1):
     light is all one colour under Gouraud). ``resolution = 1`` is Mitsuba's two
     triangles.
     """
-    k = _positive_int(resolution, 1, "resolution", "rectangle")
+    k = positive_int(resolution, "resolution", where="rectangle", minimum=1)
     if k == 1:  # Mitsuba's own vertex order
         mesh = Mesh(np.array([(-1.0, -1.0, 0.0), (1.0, -1.0, 0.0), (1.0, 1.0, 0.0), (-1.0, 1.0, 0.0)]), np.array([(0, 1, 2), (0, 2, 3)]))
         return mesh if to_world is None else mesh.transformed(_affine(to_world, "rectangle"))
