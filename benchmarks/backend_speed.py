@@ -60,7 +60,10 @@ jax.config.update("jax_enable_x64", True)  # the geometry stage in float64, as i
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import load_average, machine_info, time_interleaved, write_json  # noqa: E402
+from common import GEOMETRY_STAGE, load_average, machine_info, time_interleaved, write_json  # noqa: E402
+
+#: The sources whose change could change these figures (recorded and hashed in the JSON).
+MEASURES = GEOMETRY_STAGE
 
 from diffshade.visibility import _mitsuba as drjit_backend  # noqa: E402
 from diffshade import geometry  # noqa: E402
@@ -269,7 +272,7 @@ def main(argv=None):
     once = [c for c in data["crossover"]["primary_once"] if c.get("faces")]
     data["crossover"]["primary_once_faces_x_pixels"] = max(c["faces_x_size"] for c in once) if once else None
     data["crossover"]["primary_once_is_upper_bound"] = bool(once) and all(c["upper_bound"] for c in once)
-    path = write_json(args.out / "backend_speed.json", data)
+    path = write_json(args.out / "backend_speed.json", data, script=__file__, measures=MEASURES)
     print(f"\ncrossover (primary, scene cached): {data['crossover']['primary_steady']}")
     print(f"crossover (primary, build included): {data['crossover']['primary_once']}")
     print(f"crossover (shadow, scene cached): {data['crossover']['shadow_steady']}")

@@ -1,15 +1,23 @@
-"""Shared helpers of the benchmark scripts: timing, machine description, JSON output.
+"""Shared helpers of the benchmark scripts: timing, machine description, JSON output with provenance.
 
 Timing rule used everywhere: the function is called once first (compilation and
 first-call dispatch excluded), then ``repeats`` times, each call ended with
 ``jax.block_until_ready``; we report the median (and the minimum, which is less
 sensitive to other processes on a shared machine) in milliseconds.
 
-Neighbours: shading_accuracy.py, perf_shading.py.
+Every result is written by ``write_json``, which adds a ``provenance`` record: the
+commit, the sources the script declares it measures (its ``MEASURES``), and a
+hash of each of those files, so that ``report.py --check`` can tell when a
+result no longer describes the code. The hashing lives in ``report.py``, which
+must run without JAX.
+
+Neighbours: every ``benchmarks/*.py`` script imports this; ``report.py`` reads
+what they write and regenerates the docs from it.
 """
 
 from __future__ import annotations
 
+import datetime
 import json
 import os
 import platform
@@ -18,9 +26,22 @@ import time
 from pathlib import Path
 
 import jax
-import numpy as np
 
-__all__ = ["time_call", "time_interleaved", "time_once", "machine_info", "load_average", "write_json"]
+from diffshade._validate import json_ready
+from report import ROOT, provenance
+
+__all__ = ["time_call", "time_interleaved", "time_once", "machine_info", "load_average", "write_json",
+           "GEOMETRY_STAGE", "RENDER_PIPELINE"]
+
+#: What a geometry-stage figure measures: scene data, the ray back-ends and the G-buffer,
+#: and the root modules they use (singular maths, the XLA CPU workarounds).
+GEOMETRY_STAGE = ("diffshade/__init__.py", "diffshade/_numerics.py", "diffshade/_xla.py", "diffshade/scene",
+                  "diffshade/visibility")
+#: What any render measures: the geometry stage, the shading stage and the renderer.
+RENDER_PIPELINE = (*GEOMETRY_STAGE, "diffshade/shading", "diffshade/render")
+
+# The scripts import this module first, so this is (near enough) when the run began.
+_STARTED = time.perf_counter()
 
 
 def time_once(fn, *args, **kwargs):
@@ -114,27 +135,50 @@ def machine_info() -> dict:
     return info
 
 
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (frozenset, set)):
-        return sorted(_jsonable(v) for v in x)
-    if isinstance(x, (np.floating, float)):
-        x = float(x)
-        return x if np.isfinite(x) else None
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (np.bool_,)):
-        return bool(x)
-    if isinstance(x, (np.ndarray, jax.Array)):
-        return _jsonable(np.asarray(x).tolist())
-    return x
+def _one_line(data, keys, digits):
+    """``json.dumps(data, indent=2)`` with the values under ``keys`` on one line each, to ``digits`` significant digits."""
+    stash = {}
+
+    def rounded(x):
+        if isinstance(x, list):
+            return [rounded(v) for v in x]
+        if isinstance(x, dict):
+            return {k: rounded(v) for k, v in x.items()}
+        return float(f"{x:.{digits}g}") if digits and isinstance(x, float) and x != 0 else x
+
+    def pull(x):
+        if isinstance(x, dict):
+            return {k: (put(v) if k in keys else pull(v)) for k, v in x.items()}
+        if isinstance(x, list):
+            return [pull(v) for v in x]
+        return x
+
+    def put(v):
+        key = f"@@one-line-{len(stash)}@@"
+        stash[key] = json.dumps(rounded(v), separators=(",", ":"))
+        return key
+
+    text = json.dumps(pull(data), indent=2)
+    for key, value in stash.items():
+        text = text.replace(f'"{key}"', value)
+    return text
 
 
-def write_json(path, data) -> Path:
+def write_json(path, data, *, script, measures, one_line=(), digits=None) -> Path:
+    """Write ``data`` as strict JSON to ``path``, with its ``provenance``; returns the path.
+
+    ``script`` is the benchmark's ``__file__``; ``measures`` the paths (relative to
+    the repository root, files or folders) whose change could change its figures.
+    Both are hashed, with this module (``report.provenance``). Values under the keys
+    in ``one_line`` (long per-iteration histories) are written on one line each,
+    rounded to ``digits`` significant digits when that is given.
+    """
+    record = provenance(ROOT, script, measures)
+    record["finished_utc"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    record["wall_s"] = time.perf_counter() - _STARTED
+    data = json_ready({**data, "provenance": record})
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(_jsonable(data), indent=2) + "\n")
+    text = _one_line(data, set(one_line), digits) if one_line else json.dumps(data, indent=2)
+    path.write_text(text + "\n")
     return path

@@ -56,9 +56,13 @@ import diffshade as ds  # noqa: E402
 from diffshade.io.metrics import scene_interior_mask  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import load_average, machine_info, write_json  # noqa: E402
+from common import RENDER_PIPELINE, load_average, machine_info, write_json  # noqa: E402
 import fit_vs_mitsuba  # noqa: E402
 from fit_vs_mitsuba import PROBLEMS, VARIANT, mitsuba_target, wait_for_quiet  # noqa: E402
+
+#: The sources whose change could change these figures (recorded and hashed in the JSON);
+#: the problems and Mitsuba's targets come from fit_vs_mitsuba.py.
+MEASURES = (*RENDER_PIPELINE, "diffshade/fit", "diffshade/mitsuba", "diffshade/io", "benchmarks/fit_vs_mitsuba.py")
 
 ROOT = Path(__file__).resolve().parent.parent
 SUPERSAMPLE = 2
@@ -145,7 +149,7 @@ def main(argv=None):
         "rows": rows,
         "loadavg_at_end": load_average(),
         "wall_s": time.perf_counter() - t_start,
-    })
+    }, script=__file__, measures=MEASURES)
     log(f"wrote {out} ({time.perf_counter() - t_start:.0f} s)")
 
 

@@ -81,7 +81,6 @@ from __future__ import annotations
 
 import argparse
 import atexit
-import json
 import math
 import os
 import shutil
@@ -116,7 +115,10 @@ import diffshade.mitsuba  # noqa: E402,F401  (registers the phong plugin)
 from diffshade.io.metrics import scene_interior_mask  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import _jsonable, load_average, machine_info  # noqa: E402
+from common import RENDER_PIPELINE, load_average, machine_info, write_json  # noqa: E402
+
+#: The sources whose change could change these figures (recorded and hashed in the JSON).
+MEASURES = (*RENDER_PIPELINE, "diffshade/fit", "diffshade/mitsuba", "diffshade/io")
 
 VARIANT = "llvm_ad_rgb"
 ROOT = Path(__file__).resolve().parent.parent
@@ -540,45 +542,8 @@ def run_problem(problem, cfg):
 
 
 # ----------------------------------------------------------------------------------
-# Output
+# Output (the JSON: common.write_json)
 # ----------------------------------------------------------------------------------
-
-
-def _round(x, digits=5):
-    """Floats to ``digits`` significant digits (the per-iteration histories: a compact JSON)."""
-    if isinstance(x, dict):
-        return {k: _round(v, digits) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_round(v, digits) for v in x]
-    if isinstance(x, float) and math.isfinite(x) and x != 0:
-        return float(f"{x:.{digits}g}")
-    return x
-
-
-def write_results(path, data):
-    """JSON with the per-iteration histories on one line each (they are long; everything else indented)."""
-    data = _jsonable(data)
-    placeholders = {}
-
-    def pull(x):
-        if isinstance(x, dict):
-            return {k: (_stash(v) if k in ("history", "history_err") else pull(v)) for k, v in x.items()}
-        if isinstance(x, list):
-            return [pull(v) for v in x]
-        return x
-
-    def _stash(v):
-        key = f"@@history{len(placeholders)}@@"
-        placeholders[key] = json.dumps(_round(v), separators=(",", ":"))
-        return key
-
-    text = json.dumps(pull(data), indent=2)
-    for key, value in placeholders.items():
-        text = text.replace(f'"{key}"', value)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text + "\n")
-    return path
 
 
 def plot(results, path):
@@ -670,7 +635,9 @@ def main(argv=None):
     results["loadavg_at_end"] = load_average()
     results["wall_s"] = time.perf_counter() - t_start
     stem = "fit_vs_mitsuba_quick" if args.quick else "fit_vs_mitsuba"
-    path = write_results(Path(args.out) / f"{stem}.json", results)
+    # the per-iteration histories are long: one line each, 5 significant digits
+    path = write_json(Path(args.out) / f"{stem}.json", results, script=__file__, measures=MEASURES,
+                      one_line=("history", "history_err"), digits=5)
     png = Path(args.plot) if args.plot else (Path(args.out) / f"{stem}.png" if args.quick else ROOT / "docs" / "fit_vs_mitsuba.png")
     plot(results, png)
     log(f"wrote {path} and {png} ({results['wall_s']:.0f} s)")

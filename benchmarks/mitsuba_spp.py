@@ -57,7 +57,10 @@ from diffshade.io.metrics import image_errors, interior_mask, scene_interior_mas
 from diffshade.visibility import sphere_gbuffer  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine_info, time_call, time_once, write_json  # noqa: E402
+from common import RENDER_PIPELINE, machine_info, time_call, time_once, write_json  # noqa: E402
+
+#: The sources whose change could change these figures (recorded and hashed in the JSON).
+MEASURES = (*RENDER_PIPELINE, "diffshade/mitsuba", "diffshade/io")
 
 VARIANT = "llvm_ad_rgb"
 
@@ -246,7 +249,7 @@ def main(argv=None):
         "sphere": sphere_res,
         "area": area_res,
         "wall_s": time.perf_counter() - t_start,
-    })
+    }, script=__file__, measures=MEASURES)
     log(f"wrote {out} ({time.perf_counter() - t_start:.0f} s)")
 
 

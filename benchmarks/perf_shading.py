@@ -70,7 +70,10 @@ import numpy as np  # noqa: E402
 import diffshade as ds  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import load_average, machine_info, time_interleaved, time_once, write_json  # noqa: E402
+from common import RENDER_PIPELINE, load_average, machine_info, time_interleaved, time_once, write_json  # noqa: E402
+
+#: The sources whose change could change these figures (recorded and hashed in the JSON).
+MEASURES = RENDER_PIPELINE
 
 
 def log(msg):
@@ -356,7 +359,7 @@ def main(args):
         "runs": {r["dtype"]: r for r in runs},
         "loadavg_at_end": load_average(),
     }
-    path = write_json(Path(args.out) / "perf_shading.json", results)
+    path = write_json(Path(args.out) / "perf_shading.json", results, script=__file__, measures=MEASURES)
     log(f"wrote {path}")
     return results
 

@@ -129,11 +129,12 @@ def _modules():
     from diffshade.io.metrics import image_errors, scene_interior_mask
 
     sys.path.insert(0, str(HERE))
-    from common import load_average, machine_info, time_call, write_json
+    from common import RENDER_PIPELINE, load_average, machine_info, time_call, write_json
 
     return types.SimpleNamespace(
         jax=jax, mi=mi, np=np, ds=ds, rad=rad, image_errors=image_errors, scene_interior_mask=scene_interior_mask,
         load_average=load_average, machine_info=machine_info, time_call=time_call, write_json=write_json,
+        measures=(*RENDER_PIPELINE, "diffshade/radiosity", "diffshade/mitsuba", "diffshade/io"),
     )
 
 
@@ -634,7 +635,7 @@ def main(argv=None):
     cfg = QUICK if args.quick else FULL
     results, M = run(cfg)
     name = "radiosity_quick" if args.quick else "radiosity"
-    out = M.write_json(Path(args.out) / f"{name}.json", results)
+    out = M.write_json(Path(args.out) / f"{name}.json", results, script=__file__, measures=M.measures)
     png = plot(results, args.plot or (Path(args.out) / f"{name}.png" if args.quick else ROOT / "docs" / "radiosity.png"))
     for title, text in tables(results).items():
         print(f"\n{title}\n{text}")

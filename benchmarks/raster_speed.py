@@ -148,8 +148,10 @@ def main(argv=None):
         ),
         "load_average_at_start": os.getloadavg(),
     }
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps({"meta": meta, "results": rows}, indent=2) + "\n")
+    # common imports JAX and diffshade: here, after the measurements, which run in child processes
+    from common import GEOMETRY_STAGE, write_json  # noqa: PLC0415
+
+    write_json(RESULTS, {"meta": meta, "results": rows}, script=__file__, measures=GEOMETRY_STAGE)
 
     print()
     print(

@@ -1,43 +1,54 @@
 #!/usr/bin/env python
-"""Regenerate the tables of docs/benchmarks.md from the benchmark results, so the docs cannot drift.
+"""Regenerate the figures of the README and docs/*.md from the benchmark results, and check that the results are current.
 
-Reads ``benchmarks/results/{shading_accuracy,perf_shading,raster_speed,mitsuba_spp,backend_speed,
-fit_vs_mitsuba,fit_accuracy}.json``
-(written by the benchmark scripts) and rewrites, in ``docs/benchmarks.md``,
-everything between marker comments:
+Two checks, so that no figure in the docs can go stale:
 
-    <!-- table:NAME -->
-    ...generated markdown table...
-    <!-- /table -->
+1. **Results against the code.** Every ``benchmarks/results/*.json`` carries a
+   ``provenance`` record, written by ``common.write_json``: the commit it ran at,
+   the sources it measures (the ``diffshade/`` packages and files its script
+   declares in ``MEASURES``, the script itself and ``common.py``), and a SHA-256
+   of each of those files' contents. Contents, not the commit or mtimes: an
+   unrelated commit leaves a result current, an edit to a measured file makes it
+   stale. ``--check`` names each stale JSON and the files that changed.
+2. **Docs against the results.** In ``README.md`` and every ``docs/*.md``,
+   everything between marker comments is regenerated:
 
-and, inline in the prose, single numbers:
+       <!-- table:NAME -->
+       ...generated markdown table...
+       <!-- /table -->
 
-    ... runs in <!-- value:NAME -->128<!-- /value --> ms ...
+   and, inline in the prose, single numbers:
+
+       ... runs in <!-- value:NAME -->128<!-- /value --> ms ...
 
 The narrative around the markers stays hand-written; it should speak of what the
 tables show (ratios, trends), and take any number it quotes from a ``value``
 marker. ``TABLES`` and ``VALUES`` below list the names; a marker with an unknown
 name is an error.
 
-    python benchmarks/report.py            # rewrite docs/benchmarks.md in place
-    python benchmarks/report.py --check    # exit 1 (and show a diff) if it is out of date
+    python benchmarks/report.py                # rewrite the markers of README.md and docs/*.md in place
+    python benchmarks/report.py --check        # exit 1 if a result is stale or a doc out of date (with a diff)
+    python benchmarks/report.py --check-docs   # only the second check (the docs match the JSON as it is)
 
-Standard library only (no JAX), so ``--check`` is cheap enough for a test.
+Standard library only (no JAX), so ``--check`` is cheap enough for a test; that is
+also why the source hashing lives here and ``common.py`` imports it.
 """
 
 from __future__ import annotations
 
 import argparse
 import difflib
+import hashlib
 import json
 import re
 import statistics
+import subprocess
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results"
-DOC = ROOT / "docs" / "benchmarks.md"
+
 FILES = {
     "acc": "shading_accuracy.json",
     "perf": "perf_shading.json",
@@ -47,7 +58,124 @@ FILES = {
     "fvm": "fit_vs_mitsuba.json",
     "facc": "fit_accuracy.json",
     "rad": "radiosity.json",
+    "agree": "mitsuba_agreement.json",
+    "cold": "cold_start.json",
 }
+
+
+def default_docs(root: Path = ROOT) -> list[Path]:
+    """Every document whose markers report.py regenerates (a document may have none)."""
+    return [root / "README.md", *sorted((root / "docs").glob("*.md"))]
+
+
+# ----------------------------------------------------------------------------------
+# Provenance: which sources a result measures, and whether they changed since its run
+# ----------------------------------------------------------------------------------
+
+# Always measured: the timing and JSON helpers every script uses.
+COMMON_SOURCES = ("benchmarks/common.py",)
+
+
+def _skipped(path: Path) -> bool:
+    """Byte code and hidden files are not sources (they come and go without an edit)."""
+    return path.suffix == ".pyc" or any(part == "__pycache__" or part.startswith(".") for part in path.parts)
+
+
+def source_files(root: Path, measures) -> list[str]:
+    """The files that ``measures`` (paths relative to ``root``, files or folders) name, sorted, relative.
+
+    A folder stands for every file below it. A named path that does not exist is an
+    error: a declaration that measures nothing would make a result look current forever.
+    """
+    out = set()
+    for name in measures:
+        path = root / name
+        if path.is_file():
+            out.add(Path(name).as_posix())
+        elif path.is_dir():
+            out.update(f.relative_to(root).as_posix() for f in path.rglob("*")
+                       if f.is_file() and not _skipped(f.relative_to(root)))
+        else:
+            raise ValueError(f"measured source {name!r} does not exist under {root}")
+    return sorted(out)
+
+
+def file_digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+
+
+def source_hashes(root: Path, measures) -> dict[str, str]:
+    """``{relative path: SHA-256 prefix of its contents}`` for every file that ``measures`` names."""
+    return {name: file_digest(root / name) for name in source_files(root, measures)}
+
+
+def _git(root: Path, *args) -> str | None:
+    try:
+        proc = subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, check=True)
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return proc.stdout
+
+
+def provenance(root: Path, script, measures) -> dict:
+    """The ``provenance`` record of a result: commit, measured sources and their content hashes.
+
+    ``script`` is the benchmark's own file and ``measures`` what it declares; both,
+    with ``COMMON_SOURCES``, are hashed. ``uncommitted`` lists the measured files that
+    differ from the commit (the hashes, not the commit, are what ``--check`` compares).
+    """
+    script = Path(script).resolve().relative_to(root.resolve()).as_posix()
+    declared = sorted({script, *COMMON_SOURCES, *(Path(m).as_posix() for m in measures)})
+    hashes = source_hashes(root, declared)
+    status = _git(root, "status", "--porcelain", "--untracked-files=all", "--", *declared)
+    commit = _git(root, "rev-parse", "HEAD")
+    return {
+        "commit": commit.strip() if commit else None,
+        "uncommitted": sorted(line[3:] for line in status.splitlines() if line.strip()) if status else [],
+        "script": script,
+        "measures": declared,
+        "sources": hashes,
+    }
+
+
+def stale_sources(root: Path, record: dict) -> list[str]:
+    """What changed in a result's measured sources since its run: ``["changed X", "added Y", ...]``."""
+    old = record["sources"]
+    try:
+        new = source_hashes(root, record["measures"])
+    except ValueError as e:  # a measured folder or file was removed or moved
+        return [f"missing {m}" for m in record["measures"] if not (root / m).exists()] or [str(e)]
+    out = [f"changed {f}" for f in sorted(old) if f in new and new[f] != old[f]]
+    out += [f"removed {f}" for f in sorted(set(old) - set(new))]
+    out += [f"added {f}" for f in sorted(set(new) - set(old))]
+    return out
+
+
+def result_files(results_dir: Path) -> list[Path]:
+    """The results that must be current: every JSON in ``results_dir`` but ``--quick`` runs' ``*_quick.json``."""
+    return sorted(p for p in results_dir.glob("*.json") if not p.stem.endswith("_quick"))
+
+
+def stale_results(root: Path, results_dir: Path) -> dict[str, str]:
+    """``{JSON path: why it is stale}`` for every result without provenance or with changed sources."""
+    out = {}
+    for path in result_files(results_dir):
+        label = path.relative_to(root).as_posix() if path.is_relative_to(root) else str(path)
+        try:
+            record = json.loads(path.read_text()).get("provenance")
+        except json.JSONDecodeError as e:
+            out[label] = f"not valid JSON ({e})"
+            continue
+        script = f"benchmarks/{path.stem}.py"
+        if not isinstance(record, dict) or not {"commit", "measures", "sources"} <= set(record):
+            out[label] = f"no provenance record (commit and source hashes): rerun {script}"
+            continue
+        changes = stale_sources(root, record)
+        if changes:
+            commit = (record["commit"] or "unknown commit")[:10]
+            out[label] = f"measured sources changed since its run at {commit}: {', '.join(changes)}; rerun {record.get('script', script)}"
+    return out
+
 
 TABLE_RE = re.compile(r"(<!-- table:(?P<name>[A-Za-z][\w.-]*) -->\n)(?P<body>.*?)(<!-- /table -->)", re.S)
 VALUE_RE = re.compile(r"(<!-- value:(?P<name>[A-Za-z][\w.-]*) -->)(?P<body>[^\n]*?)(<!-- /value -->)")
@@ -1049,65 +1177,116 @@ VALUES = {
 # ----------------------------------------------------------------------------------
 
 
-def load(results_dir: Path) -> dict:
-    R = {}
-    for key, name in FILES.items():
-        path = results_dir / name
+class Results(dict):
+    """The results by ``FILES`` key, each JSON read when a marker first asks for it.
+
+    A document can then quote a result that only some checkouts have run, and a
+    missing one is an error naming the file and the script that writes it.
+    """
+
+    def __init__(self, results_dir: Path):
+        super().__init__()
+        self.dir = results_dir
+
+    def __missing__(self, key):
+        path = self.dir / FILES[key]
         if not path.exists():
-            raise SystemExit(f"report.py: {path} is missing; run the benchmark that writes it (make bench)")
-        R[key] = json.loads(path.read_text())
-    return R
+            raise SystemExit(f"report.py: {path} is missing; run benchmarks/{path.stem}.py (make bench)")
+        self[key] = json.loads(path.read_text())
+        return self[key]
 
 
-def render(text: str, R: dict) -> str:
+def load(results_dir: Path) -> Results:
+    return Results(results_dir)
+
+
+def render(text: str, R: dict, where: str = "the document") -> str:
     """``text`` with every marked table and value regenerated from ``R``."""
     unknown = [m["name"] for m in TABLE_RE.finditer(text) if m["name"] not in TABLES]
     unknown += [m["name"] for m in VALUE_RE.finditer(text) if m["name"] not in VALUES]
     if unknown:
-        raise SystemExit(f"report.py: unknown marker name(s) {unknown}; known tables {sorted(TABLES)}, values {sorted(VALUES)}")
+        raise SystemExit(f"report.py: {where}: unknown marker name(s) {unknown}; known tables {sorted(TABLES)}, "
+                         f"values {sorted(VALUES)}")
     if len(OPEN_TABLE_RE.findall(text)) != len(TABLE_RE.findall(text)):
-        raise SystemExit("report.py: a '<!-- table:NAME -->' marker has no matching '<!-- /table -->'")
+        raise SystemExit(f"report.py: {where}: a '<!-- table:NAME -->' marker has no matching '<!-- /table -->'")
     if len(OPEN_VALUE_RE.findall(text)) != len(VALUE_RE.findall(text)):
-        raise SystemExit("report.py: a '<!-- value:NAME -->' marker has no matching '<!-- /value -->' on its line")
+        raise SystemExit(f"report.py: {where}: a '<!-- value:NAME -->' marker has no matching '<!-- /value -->' "
+                         "on its line")
 
     def make(kind, name, fn):
         try:
             return fn(R)
         except (KeyError, IndexError, TypeError, ValueError, ZeroDivisionError) as e:
-            raise SystemExit(f"report.py: cannot make {kind} {name!r} from the results: {type(e).__name__}: {e}") from e
+            raise SystemExit(f"report.py: {where}: cannot make {kind} {name!r} from the results: "
+                             f"{type(e).__name__}: {e}") from e
 
     text = TABLE_RE.sub(lambda m: f"{m[1]}\n{make('table', m['name'], TABLES[m['name']])}\n\n{m[4]}", text)
     return VALUE_RE.sub(lambda m: f"{m[1]}{make('value', m['name'], VALUES[m['name']])}{m[4]}", text)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--check", action="store_true", help="do not write; exit 1 if the doc is out of date")
-    ap.add_argument("--results", type=Path, default=RESULTS, help=f"folder of the JSON results ({RESULTS.relative_to(ROOT)})")
-    ap.add_argument("--doc", type=Path, default=DOC, help=f"the markdown file to update ({DOC.relative_to(ROOT)})")
-    args = ap.parse_args(argv)
+def _label(path: Path, root: Path) -> str:
+    return path.relative_to(root).as_posix() if path.is_relative_to(root) else str(path)
 
-    R = load(args.results)
-    old = args.doc.read_text()
-    new = render(old, R)
-    used = {m["name"] for m in TABLE_RE.finditer(new)}
+
+def check_docs(docs, R, root: Path) -> list[str]:
+    """The documents (labels) whose markers are out of date with ``R``; a diff of each is printed."""
+    out = []
+    for doc in docs:
+        old = doc.read_text()
+        new = render(old, R, _label(doc, root))
+        if new != old:
+            sys.stdout.writelines(difflib.unified_diff(old.splitlines(True), new.splitlines(True), _label(doc, root),
+                                                       "regenerated", n=1))
+            out.append(_label(doc, root))
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    mode = ap.add_mutually_exclusive_group()
+    mode.add_argument("--check", action="store_true",
+                      help="do not write; exit 1 if a result is stale (its measured sources changed) or a doc out of date")
+    mode.add_argument("--check-docs", action="store_true", help="do not write; exit 1 only if a doc is out of date")
+    ap.add_argument("--results", type=Path, default=None, help="folder of the JSON results (ROOT/benchmarks/results)")
+    ap.add_argument("--doc", type=Path, action="append", default=None,
+                    help="a markdown file to regenerate (repeatable; default README.md and docs/*.md)")
+    ap.add_argument("--root", type=Path, default=ROOT, help="the checkout whose sources the results measure")
+    args = ap.parse_args(argv)
+    root = args.root.resolve()
+    results = args.results or root / "benchmarks" / "results"
+    docs = args.doc or default_docs(root)
+
+    R = load(results)
+    if args.check or args.check_docs:
+        failed = False
+        stale = stale_results(root, results) if args.check else {}
+        if stale:
+            failed = True
+            print(f"report.py: {len(stale)} stale result(s) in {_label(results, root)}: "
+                  "rerun each benchmark named, then python benchmarks/report.py", file=sys.stderr)
+            for name, why in stale.items():
+                print(f"  {name}: {why}", file=sys.stderr)
+        outdated = check_docs(docs, R, root)
+        if outdated:
+            failed = True
+            print(f"report.py: out of date with {_label(results, root)}: {', '.join(outdated)}; "
+                  "run python benchmarks/report.py", file=sys.stderr)
+        if not failed:
+            what = "results current and " if args.check else ""
+            print(f"{what}{len(docs)} documents up to date with {_label(results, root)}")
+        return 1 if failed else 0
+
+    used = set()
+    for doc in docs:
+        old = doc.read_text()
+        new = render(old, R, _label(doc, root))
+        used |= {m["name"] for m in TABLE_RE.finditer(new)}
+        if new != old:
+            doc.write_text(new)
+            print(f"updated {_label(doc, root)}")
     unused = sorted(set(TABLES) - used)
-    if args.check:
-        if new == old:
-            print(f"{args.doc}: up to date with {args.results}")
-            return 0
-        sys.stdout.writelines(
-            difflib.unified_diff(old.splitlines(True), new.splitlines(True), str(args.doc), "regenerated", n=1)
-        )
-        print(f"\n{args.doc} is out of date with {args.results}: run python benchmarks/report.py", file=sys.stderr)
-        return 1
-    if new != old:
-        args.doc.write_text(new)
-        print(f"updated {args.doc}")
-    else:
-        print(f"{args.doc}: already up to date")
     if unused:
-        print(f"note: tables not placed in the doc: {unused}", file=sys.stderr)
+        print(f"note: tables placed in no document: {unused}", file=sys.stderr)
     return 0
 
 

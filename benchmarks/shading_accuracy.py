@@ -67,7 +67,10 @@ from diffshade.scene import EFFECTS  # noqa: E402
 from diffshade.visibility import sphere_gbuffer  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import load_average, machine_info, time_interleaved, time_once, write_json  # noqa: E402
+from common import RENDER_PIPELINE, load_average, machine_info, time_interleaved, time_once, write_json  # noqa: E402
+
+#: The sources whose change could change these figures (recorded and hashed in the JSON).
+MEASURES = RENDER_PIPELINE
 
 F64, F32 = jnp.float64, jnp.float32
 SHADINGS = ("flat", "gouraud", "phong")
@@ -578,7 +581,7 @@ def main(argv=None):
     results["machine"]["loadavg_at_end"] = load_average()
     out = Path(args.out)
     stem = "shading_accuracy_quick" if args.quick else "shading_accuracy"  # a quick run never overwrites the full one
-    path = write_json(out / f"{stem}.json", results)
+    path = write_json(out / f"{stem}.json", results, script=__file__, measures=MEASURES)
     plot(results, out / f"{stem}.png")
     log(f"wrote {path} and {out / f'{stem}.png'} in {results['total_seconds']:.0f} s")
     return results

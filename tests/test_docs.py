@@ -9,9 +9,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_benchmark_tables_match_the_results():
-    # docs/benchmarks.md's tables and quoted numbers are generated from benchmarks/results/*.json;
-    # --check fails when someone reruns a benchmark (or edits the doc) without regenerating.
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "report.py"), "--check"], capture_output=True, text=True)
+    # The tables and quoted numbers of README.md and docs/*.md are generated from benchmarks/results/*.json;
+    # --check-docs fails when someone reruns a benchmark (or edits a doc) without regenerating. Whether the
+    # results themselves are current with the code is tests/test_report.py's check.
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "report.py"), "--check-docs"], capture_output=True,
+                          text=True)
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
