@@ -7,8 +7,12 @@ and end with ``nb.main()``:
     python notebooks/make_NN.py --no-run   # build only (no outputs)
 
 Notebooks are executed with nbclient in this interpreter's own kernel (the
-kernelspec under ``sys.prefix``, as ``tests/test_notebooks.py`` does), working
-directory ``notebooks/``, so the saved copy shows its figures when browsed.
+kernelspec under ``sys.prefix``), working directory ``notebooks/``, so the saved
+copy shows its figures when browsed. ``execute`` is also what
+``tests/test_notebooks.py`` runs: it starts one kernel per notebook and shuts it
+down afterwards, checking that its process is gone (nbclient leaves running a
+kernel that it was handed rather than started, and each one holds 1 to 1.5 GB
+of JAX and Mitsuba state).
 """
 
 from __future__ import annotations
@@ -16,12 +20,61 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import nbformat
+from jupyter_client.kernelspec import KernelSpecManager
+from jupyter_client.manager import AsyncKernelManager
+from jupyter_core.utils import run_sync
+from nbclient import NotebookClient
 from nbformat.v4 import new_code_cell, new_markdown_cell, new_notebook
 
 HERE = Path(__file__).resolve().parent
+KERNEL_NAME = "python3"
+#: Per cell; the tutorials are sized to run in well under a minute in total.
+CELL_TIMEOUT_S = 300
+
+
+def kernel_manager() -> AsyncKernelManager:
+    """A kernel manager that can only start this interpreter's ``python3`` kernel.
+
+    Only the kernelspec under ``sys.prefix`` is looked up (where ``make`` installs
+    the venv's kernel; ipykernel's built-in spec, which also runs
+    ``sys.executable``, is the fallback), never the user's or the system's
+    Jupyter directories, where a ``python3`` kernel may run another Python.
+    """
+    specs = KernelSpecManager(kernel_dirs=[str(Path(sys.prefix) / "share" / "jupyter" / "kernels")], ensure_native_kernel=True)
+    return AsyncKernelManager(kernel_name=KERNEL_NAME, kernel_spec_manager=specs)
+
+
+@contextmanager
+def kernel():
+    """A fresh kernel in ``notebooks/`` for the block, shut down after it; raises if its process survives."""
+    km = kernel_manager()
+    # History in memory, as nbclient starts its own kernels: no sqlite file shared between kernels.
+    run_sync(km.start_kernel)(cwd=str(HERE), extra_arguments=["--HistoryManager.hist_file=:memory:"])
+    process = km.provisioner.process
+    try:
+        yield km
+    finally:
+        run_sync(km.shutdown_kernel)(now=True)
+    if process.poll() is None:
+        raise RuntimeError(f"the notebook kernel (pid {process.pid}) is still running after its shutdown")
+
+
+def execute(nb: nbformat.NotebookNode) -> nbformat.NotebookNode:
+    """Run every cell of ``nb`` in place in a kernel of its own; a cell error raises CellExecutionError naming it."""
+    with kernel() as km:
+        client = NotebookClient(
+            nb,
+            km=km,
+            timeout=CELL_TIMEOUT_S,
+            kernel_name=KERNEL_NAME,
+            allow_errors=False,
+            resources={"metadata": {"path": str(HERE)}},
+        )
+        return client.execute()
 
 
 class Notebook:
@@ -40,21 +93,10 @@ class Notebook:
 
     def build(self) -> nbformat.NotebookNode:
         nb = new_notebook()
-        nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3 (ipykernel)", "language": "python"}
+        nb.metadata["kernelspec"] = {"name": KERNEL_NAME, "display_name": "Python 3 (ipykernel)", "language": "python"}
         nb.metadata["language_info"] = {"name": "python"}
         nb.cells = [new_markdown_cell(src) if kind == "markdown" else new_code_cell(src) for kind, src in self.cells]
         return nb
-
-    @staticmethod
-    def execute(nb: nbformat.NotebookNode) -> None:
-        from jupyter_client.kernelspec import KernelSpecManager
-        from jupyter_client.manager import AsyncKernelManager
-        from nbclient import NotebookClient
-
-        # This interpreter's kernelspec only (a user-level "python3" would otherwise shadow it).
-        ksm = KernelSpecManager(kernel_dirs=[str(Path(sys.prefix) / "share" / "jupyter" / "kernels")])
-        km = AsyncKernelManager(kernel_name="python3", kernel_spec_manager=ksm)
-        NotebookClient(nb, km=km, timeout=300, resources={"metadata": {"path": str(HERE)}}).execute()
 
     def main(self) -> None:
         parser = argparse.ArgumentParser(description=self.description)
@@ -63,7 +105,7 @@ class Notebook:
         nb = self.build()
         if not args.no_run:
             t0 = time.perf_counter()
-            self.execute(nb)
+            execute(nb)
             print(f"executed in {time.perf_counter() - t0:.1f} s")
         nbformat.validate(nb)
         nbformat.write(nb, self.out)
