@@ -253,6 +253,90 @@ def test_exponent_gradient_is_finite_at_the_singular_point(llvm):
     np.testing.assert_allclose(grads, [0.0, 0.8 / np.pi * cos_a**200 * np.log(cos_a)], rtol=1e-3, atol=1e-12)
 
 
+# --- 1b. the specular lobes against the literature ---------------------------------
+#
+# Written from the papers, in spherical angles (theta from the normal, phi about it),
+# not in the local-frame vector form that phong_reference and the plugin share:
+#
+# - Phong, B. T. (1975), "Illumination for computer generated pictures", CACM 18(6),
+#   311-317: the specular term is W(i) cos^n(s), s the angle between the reflected ray
+#   and the line of sight (here W = k_s, no cos(theta) factor).
+# - Blinn, J. F. (1977), "Models of light reflection for computer synthesized pictures",
+#   SIGGRAPH '77, 192-198: the Phong-like distribution (N . H)^n, H the unit bisector of
+#   the light and eye directions.
+# - Lafortune, E. P. and Willems, Y. D. (1994), "Using the modified Phong reflectance
+#   model for physically based rendering", report CW 197, KU Leuven:
+#   f_r = k_d / pi + k_s (n + 2) / (2 pi) cos^n(alpha), alpha between the mirror
+#   direction and the outgoing direction; the (n + 2) / (2 pi) makes the lobe's
+#   albedo at normal incidence exactly k_s, which is its energy bound k_d + k_s <= 1.
+#
+# Mitsuba's eval is f_r cos(theta_o). Phong's and Blinn's intensities become radiance
+# with DESIGN.md's unit conversion (a Mitsuba point light I_m is I_p = I_m / pi), which
+# puts 1 / pi in front of their lobes.
+
+
+def literature_lobe(form, n, theta_i, phi_i, theta_o, phi_o):
+    """The specular part of eval (per unit k_s) from the papers above, in spherical angles."""
+    # The mirror direction of (theta_i, phi_i) is (theta_i, phi_i + pi); the spherical law
+    # of cosines gives the angle between two directions from their polar angles.
+    cos_alpha = np.cos(theta_i) * np.cos(theta_o) + np.sin(theta_i) * np.sin(theta_o) * np.cos(phi_o - phi_i - np.pi)
+    if form == "blinn":
+        # |wi + wo| = sqrt(2 + 2 cos(gamma)), gamma the angle between wi and wo; N . (wi + wo)
+        # is cos(theta_i) + cos(theta_o).
+        cos_gamma = np.cos(theta_i) * np.cos(theta_o) + np.sin(theta_i) * np.sin(theta_o) * np.cos(phi_o - phi_i)
+        cos_h = (np.cos(theta_i) + np.cos(theta_o)) / np.sqrt(2.0 + 2.0 * cos_gamma)
+        return np.maximum(cos_h, 0.0) ** n / np.pi
+    lobe = np.maximum(cos_alpha, 0.0) ** n
+    if form == "modified":
+        return (n + 2.0) / (2.0 * np.pi) * lobe * np.cos(theta_o)  # Lafortune and Willems' lobe times cos(theta_o)
+    return lobe / np.pi  # Phong's cos^n(s)
+
+
+def _direction(theta, phi):
+    return np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], axis=-1)
+
+
+@pytest.mark.parametrize("form", FORMS)
+def test_specular_lobes_match_the_papers(llvm, form):
+    # k_d = 0 isolates the specular lobe; angles on a grid over both hemispheres' upper halves.
+    ks, n = 0.7, 25.0
+    bsdf = make_phong(form, 0.0, ks, n)
+    ti, phii, to, po = np.meshgrid(np.radians([5.0, 30.0, 60.0, 85.0]), [0.0, 2.0], np.radians(np.linspace(1.0, 89.0, 23)),
+                                  np.linspace(0.0, 2 * np.pi, 24, endpoint=False), indexing="ij")
+    ti, phii, to, po = (f32(x).reshape(-1) for x in (ti, phii, to, po))
+    wi, wo = _direction(ti, phii), _direction(to, po)
+    got, _ = bsdf_eval_pdf(bsdf, f32(wi), f32(wo))
+    ref = f32(ks) * literature_lobe(form, n, ti, phii, to, po)
+    # float32: the plugin's directions are the float32-rounded unit vectors of these angles
+    # (1e-7 relative), and cos(alpha) rounds to ~1e-6, which the n = 25 lobe amplifies to
+    # 25 x 1e-6 relative near its peak; 1e-4 of the peak bounds both.
+    assert np.max(ref) > 0.1  # the grid crosses the peak of every lobe
+    np.testing.assert_allclose(got, np.repeat(ref[:, None], 3, axis=1), rtol=1e-4, atol=1e-4 * np.max(ref))
+
+
+@pytest.mark.parametrize("form, albedo", [
+    ("modified", lambda n: 1.0),  # Lafortune and Willems: exactly k_s at normal incidence
+    ("classic", lambda n: 2.0 / (n + 1.0)),  # 1/pi integral of cos^n(theta) over the hemisphere
+    ("blinn", lambda n: 8.0 / (n + 2.0) * (1.0 - 0.5 ** (n / 2.0 + 1.0))),  # cos^n(theta_o / 2): see below
+])
+def test_specular_albedo_at_normal_incidence(llvm, form, albedo):
+    # Directional albedo of the lobe, the integral of eval over wo (k_d = 0, wi = the
+    # normal), by Gauss-Legendre quadrature in t = cos(theta_o) on [0, 1], against the closed
+    # form. At normal incidence alpha = theta_o for Phong's lobes; Blinn's H makes theta_o / 2
+    # with the normal, and 1/pi int cos^n(theta/2) 2 pi sin(theta) dtheta over [0, pi/2]
+    # = 8/(n+2) (1 - 2^-(n/2+1)) (substitute u = cos(theta/2)). eval does not depend on
+    # phi_o here, so one phi suffices.
+    ks = 0.6
+    t, wt = np.polynomial.legendre.leggauss(200)
+    t, wt = 0.5 * (t + 1.0), 0.5 * wt * 2.0 * np.pi
+    wo = np.stack([np.sqrt(1.0 - t**2), np.zeros_like(t), t], axis=-1)
+    for n in (1.0, 10.0, 100.0):
+        got, _ = bsdf_eval_pdf(make_phong(form, 0.0, ks, n), np.broadcast_to(f32([0.0, 0.0, 1.0]), wo.shape).copy(), f32(wo))
+        # The integrand is a polynomial-like smooth function of t on [0, 1] (exact to 1e-12 with
+        # 200 nodes); float32 eval values are good to ~1e-6 relative.
+        np.testing.assert_allclose(np.sum(wt * got[:, 0]), f32(ks) * albedo(n), rtol=1e-5)
+
+
 # --- 2. pdf and sampling --------------------------------------------------------
 
 SAMPLING_CASES = [
@@ -622,3 +706,41 @@ def test_bad_properties_are_errors_that_name_them(variant, props, message):
         props = {**props, "to_world": mi.ScalarTransform4f()}
     with pytest.raises(PLUGIN_ERRORS, match=message):
         mi.load_dict(props)
+
+
+def test_plugin_classes_are_built_once_per_variant(monkeypatch):
+    """Registering again builds nothing, and every instance Mitsuba makes is of the variant's one class.
+
+    The classes hold Dr.Jit code; building them per instance (or per
+    registration) would redefine it each time. A counting ``drjit.syntax``
+    checks that creating and rendering many plugin instances transforms no code.
+    (Mitsuba itself re-imports its AD integrators, 7 ``drjit.syntax`` calls,
+    each time the process switches into a JIT variant: that is what Dr.Jit's
+    "called more than 1000 times" warning counts in a long run that switches
+    variants often, and why only what follows the switch is counted here.)
+    """
+    from diffshade.mitsuba import _plugins
+
+    built, transformed = [], []
+    make_classes, syntax = _plugins._make_classes, dr.syntax
+    monkeypatch.setattr(_plugins, "_make_classes", lambda m: built.append(m) or make_classes(m))
+    monkeypatch.setattr(dr, "syntax", lambda *a, **k: transformed.append(a) or syntax(*a, **k))
+    previous = mi.variant()
+    try:
+        for v in PLUGIN_VARIANTS:
+            register(v)
+            register(v)
+            phong_cls, point_cls = _plugins._CLASSES[v]
+            mi.set_variant(v)
+            transformed.clear()
+            bsdfs = [make_phong(form, 0.5, 0.2, 10.0 + k) for k in range(20) for form in FORMS]
+            lamps = [mi.load_dict({"type": "attenuated_point", "c": 0.1 * k}) for k in range(20)]
+            assert {type(b) for b in bsdfs} == {phong_cls} and {type(e) for e in lamps} == {point_cls}
+            if v == "llvm_ad_rgb":
+                render({"type": "phong", "form": "modified"}, {"type": "attenuated_point", "position": LIGHT})
+            assert transformed == [], v
+        assert built == []
+        assert _plugins._CLASSES["scalar_rgb"][0] is not _plugins._CLASSES["llvm_ad_rgb"][0]  # one per variant
+    finally:
+        if previous is not None:
+            mi.set_variant(previous)

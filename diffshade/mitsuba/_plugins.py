@@ -73,9 +73,11 @@ PLUGIN_VARIANTS = ("scalar_rgb", "llvm_ad_rgb")
 #: The ``form`` values of the ``phong`` BSDF (the same as diffshade.materials.PHONG_FORMS).
 PHONG_FORMS = ("classic", "modified", "blinn")
 
-# Variants for which register() has already run (Mitsuba keeps one plugin
-# registry per variant, and registering twice would rebuild the classes).
-_REGISTERED: set[str] = set()
+# The plugin classes of each registered variant, (PhongBSDF, AttenuatedPointEmitter).
+# Mitsuba keeps one plugin registry per variant; the classes are built once per
+# variant, when it is registered, and every instance Mitsuba creates is one of
+# them (building classes per instance would redefine the Dr.Jit code each time).
+_CLASSES: dict[str, tuple[type, type]] = {}
 
 # Smallest positive normal float32: Mitsuba's rgb variants compute in single
 # precision, so this plays the role of _numerics.tiny.
@@ -112,15 +114,15 @@ def register(variant: str | None = None) -> None:
         # The plugins hold RGB colours (Color3f); spectral and mono variants would
         # need a spectral upsampling of k_d, k_s and I_m that diffshade does not model.
         raise ValueError(f"register(): diffshade's plugins support RGB variants only, got {variant!r}")
-    if variant in _REGISTERED:
+    if variant in _CLASSES:
         return
     try:
         mi.set_variant(variant)
         m = importlib.import_module(f"mitsuba.{variant}")
         phong_cls, point_cls = _make_classes(m)
-        m.register_bsdf("phong", lambda props: phong_cls(props))
-        m.register_emitter("attenuated_point", lambda props: point_cls(props))
-        _REGISTERED.add(variant)
+        m.register_bsdf("phong", phong_cls)
+        m.register_emitter("attenuated_point", point_cls)
+        _CLASSES[variant] = (phong_cls, point_cls)
     finally:
         if previous is not None and previous != variant:
             mi.set_variant(previous)
