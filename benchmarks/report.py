@@ -983,6 +983,90 @@ def _fit_load(R):
     return _range(runs)
 
 
+# ----------------------------------------------------------------------------------
+# radiosity.json, the short form (README and docs/radiosity.md; benchmarks.md has the full tables)
+# ----------------------------------------------------------------------------------
+
+
+def _rad_row(R, count):
+    """The row of radiosity.json's patch-count sweep that asked for ``count`` patches."""
+    counts = R["rad"]["config"]["counts"]
+    if count not in counts:
+        raise KeyError(f"radiosity.json's sweep has no count {count} (it has {counts})")
+    return R["rad"]["count"][counts.index(count)]
+
+
+def t_radiosity_walls(R):
+    rows = [[r["patches"], f"{r['gouraud']['wall_max']:.1%}", f"{r['gouraud']['box_max']:.1%}",
+             sec(r["form_factors_s"]), sec(r["solve_warm_s"]), sec(r["total_s"])] for r in R["rad"]["count"]]
+    return table(["patches", "largest wall error", "largest box error", "form factors [s]", "LU solve [s]",
+                  "geometry + solve [s]"], rows)
+
+
+# ----------------------------------------------------------------------------------
+# mitsuba_agreement.json (docs/mitsuba.md: the cases of tests/test_mitsuba.py)
+# ----------------------------------------------------------------------------------
+
+_DELTA_LIGHTS = ("directional", "point", "attenuated_point", "spot")
+# (row, which cases): every case lands in the first group that takes it; the rest get a row each.
+AGREEMENT_GROUPS = (
+    ("constant x diffuse", lambda c: c.get("light") == "constant" and c.get("material") == "diffuse"),
+    ("constant x Phong (any form)", lambda c: c.get("light") == "constant"),
+    ("directional / point / attenuated / spot x diffuse",
+     lambda c: c.get("light") in _DELTA_LIGHTS and c.get("material") == "diffuse"),
+    ("same lights x classic / Blinn", lambda c: c.get("light") in _DELTA_LIGHTS and c.get("material") in ("classic", "blinn")),
+    ("same lights x modified", lambda c: c.get("light") in _DELTA_LIGHTS and c.get("material") == "modified"),
+    ("area x diffuse / classic / Blinn", lambda c: c.get("light") == "area" and c.get("material") != "modified"),
+    ("area x modified", lambda c: c.get("light") == "area"),
+    ("non-square films, every fov_axis", lambda c: c["test"] == "test_non_square_films"),
+    ("hard shadows (point, spot, directional)", lambda c: c["test"] == "test_hard_shadows"),
+    ("soft shadows (area light)", lambda c: c["test"] == "test_soft_shadows_under_an_area_light"),
+    ("OBJ cube, rotated and scaled", lambda c: c["test"] == "test_obj_mesh_with_a_scaled_rotated_to_world"),
+    ("zero-intensity emitter, rectangle seen from behind",
+     lambda c: c["test"] == "test_zero_intensity_emitter_and_one_sided_rectangle_seen_from_behind"),
+)
+
+
+def _agreement_groups(R):
+    groups = {}
+    for row in R["agree"]["cases"]:
+        key = {**row.get("params", {}), "test": row.get("test", "")}
+        name = next((g for g, take in AGREEMENT_GROUPS if take(key)), row["label"])
+        groups.setdefault(name, []).append(row)
+    return groups
+
+
+def _span(values):
+    """``1.1e-3 – 2.0e-3``, or one number where they agree to the digits shown."""
+    values = [v for v in values if v is not None]
+    if not values:
+        return "–"
+    lo, hi = short(min(values)), short(max(values))
+    return lo if lo == hi else f"{lo} – {hi}"
+
+
+def t_mitsuba_agreement(R):
+    default_ss = R["agree"]["settings"].get("SUPERSAMPLE", 1)
+    rows = []
+    for name, cases in _agreement_groups(R).items():
+        ss = sorted({c.get("settings", {}).get("supersample", default_ss) for c in cases})
+        passed = sum(bool(c["passed"]) for c in cases)
+        rows.append([name, len(cases), " / ".join(f"{s} x {s}" for s in ss),
+                     _span([c.get("rel_rmse") for c in cases]), _span([c.get("median_rel") for c in cases]),
+                     _span([c.get("noise_rel_rmse") for c in cases]),
+                     "all" if passed == len(cases) else f"**{passed} of {len(cases)}**"])
+    return table(["case", "cases", "diffshade supersample", "rel. RMSE", "median rel.", "Mitsuba noise",
+                  "within the test's bounds"], rows, "lrlrrrl")
+
+
+def _integration(R, s):
+    return next(r for r in R["agree"]["pixel_integration"]["rows"] if r["supersample"] == s)["rel_rmse"]
+
+
+def _rmse_over_noise(R):
+    return [c["rel_rmse"] / c["noise_rel_rmse"] for c in R["agree"]["cases"] if c.get("noise_rel_rmse")]
+
+
 TABLES = {
     "machine": t_machine,
     "tessellation": t_tessellation,
@@ -1010,6 +1094,8 @@ TABLES = {
     "fit-diffshade": t_fit_diffshade,
     "fit-ratio": t_fit_ratio,
     "fit-accuracy": t_fit_accuracy,
+    "mitsuba-agreement": t_mitsuba_agreement,
+    "radiosity-walls": t_radiosity_walls,
 }
 
 
@@ -1171,6 +1257,29 @@ VALUES = {
                                                     for f in (min, max)),
     "facc.mitsuba_spp": lambda R: str(R["facc"]["config"]["mitsuba_spp"]),
     "facc.wall_s": lambda R: f"{R['facc']['wall_s']:.0f}",
+    # agreement with Mitsuba (docs/mitsuba.md)
+    "agree.size": lambda R: str(R["agree"]["settings"]["SIZE"]),
+    "agree.spp": lambda R: str(R["agree"]["settings"]["SPP"]),
+    "agree.area_spp": lambda R: str(R["agree"]["settings"]["AREA_SPP"]),
+    "agree.area_samples": lambda R: str(R["agree"]["settings"]["AREA_SAMPLES"]),
+    "agree.cases": lambda R: str(len(R["agree"]["cases"])),
+    "agree.passed": lambda R: str(sum(bool(c["passed"]) for c in R["agree"]["cases"])),
+    "agree.rmse_over_noise_max": lambda R: f"{max(_rmse_over_noise(R)):.1f}",
+    "agree.integration_spp": lambda R: str(R["agree"]["pixel_integration"]["mitsuba_spp"]),
+    "agree.ss1_rel_rmse": lambda R: f"{_integration(R, 1):.1%}",
+    "agree.ss2_rel_rmse": lambda R: f"{_integration(R, 2):.2%}",
+    "agree.ss4_rel_rmse": lambda R: f"{_integration(R, 4):.2%}",
+    # radiosity, at the sweep's 4000-patch row
+    "rad.size": lambda R: str(R["rad"]["config"]["size"]),
+    "rad.spp": lambda R: str(R["rad"]["config"]["spp"]),
+    "rad.patches_4000": lambda R: str(_rad_row(R, 4000)["patches"]),
+    "rad.wall_max_4000": lambda R: f"{_rad_row(R, 4000)['gouraud']['wall_max']:.1%}",
+    "rad.box_max_4000": lambda R: f"{_rad_row(R, 4000)['gouraud']['box_max']:.1%}",
+    "rad.total_s_4000": lambda R: f"{_rad_row(R, 4000)['total_s']:.0f}",
+    "rad.form_factors_s_4000": lambda R: f"{_rad_row(R, 4000)['form_factors_s']:.0f}",
+    "rad.visibility_s_4000": lambda R: f"{_rad_row(R, 4000)['visibility_s']:.0f}",
+    "rad.solve_s_4000": lambda R: f"{_rad_row(R, 4000)['solve_warm_s']:.1f}",
+    "acc.level5_phong_rel_rmse": lambda R: short(_tess(R["acc"], "icosphere", "phong", 50.0, _default_level(R["acc"]))[0]["rel_rmse"]),
 }
 
 
@@ -1285,7 +1394,7 @@ def main(argv=None) -> int:
             doc.write_text(new)
             print(f"updated {_label(doc, root)}")
     unused = sorted(set(TABLES) - used)
-    if unused:
+    if unused and args.doc is None:
         print(f"note: tables placed in no document: {unused}", file=sys.stderr)
     return 0
 
