@@ -22,11 +22,18 @@ import numpy as np
 import pytest
 from helpers import all_finite, central_difference
 
+from diffshade._xla import argmax_nonnegative
 from diffshade.radiosity._solve import (
+    CG,
     METHODS,
-    _argmax_nonnegative,
+    Direct,
+    GaussSeidel,
+    Jacobi,
+    Progressive,
     SolveConvergenceError,
     SolveConvergenceWarning,
+    _solve_arrays,
+    as_solver,
     solve,
 )
 
@@ -313,10 +320,10 @@ def test_packed_argmax_finds_a_maximum(dtype, mantissa):
     bits = int(np.ceil(np.log2(n)))
     for score in (rng.uniform(size=n), rng.uniform(size=n) ** 8, np.r_[np.zeros(n - 1), 1e-30], np.zeros(n)):
         score = score.astype(dtype)
-        i = int(_argmax_nonnegative(jnp.asarray(score)))
+        i = int(argmax_nonnegative(jnp.asarray(score)))
         assert 0 <= i < n and score[i] >= score.max() * (1 - 2.0 ** (bits - mantissa))
     separated = rng.permutation(np.linspace(1.0, 2.0, n)).astype(dtype)  # spacing 1e-3 >> 2^(10 - 23)
-    assert int(_argmax_nonnegative(jnp.asarray(separated))) == int(np.argmax(separated))
+    assert int(argmax_nonnegative(jnp.asarray(separated))) == int(np.argmax(separated))
 
 
 def test_vmap_over_emissions():
@@ -378,6 +385,65 @@ def test_zero_emission(method):
     np.testing.assert_allclose(np.asarray(g_w), np_adjoint(F, rho, wts), rtol=0, atol=1e-10)
 
 
+# ----------------------------------------------------------------- solver objects
+
+SOLVER_OBJECTS = {
+    "direct": Direct(tol=1e-12),
+    "jacobi": Jacobi(tol=1e-12, max_iterations=30_000),
+    "gauss_seidel": GaussSeidel(tol=1e-12, max_iterations=30_000, block_size=4),
+    "progressive": Progressive(tol=1e-12, max_iterations=300_000),
+    "cg": CG(tol=1e-12, max_iterations=100),
+}
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_solver_object_is_its_shorthand(method):
+    # The name plus options is a shorthand for the object: the same solver, the same answer.
+    solver = SOLVER_OBJECTS[method]
+    options = {f: getattr(solver, f) for f in ("tol", "max_iterations", "block_size") if hasattr(solver, f)}
+    assert as_solver(method, **options) == solver
+    F, rho, W, areas = random_system(seed=21)
+    B_obj, info_obj = solve(F, rho, W, areas=areas, method=solver)
+    B_str, info_str = solve(F, rho, W, areas=areas, method=method, **options)
+    assert info_obj.method == info_str.method == method and bool(info_obj.converged)
+    np.testing.assert_array_equal(np.asarray(B_obj), np.asarray(B_str))
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_transpose_solves_the_transposed_system(method):
+    # Each solver owns the adjoint solve of the backward pass: (I - F^T diag(rho)) x = g per
+    # channel, against numpy's LU. Tolerance 1e-12 on the residual, (1 - q) >= 0.1 here.
+    F, rho, W, areas = random_system(seed=22, rho_range=(0.1, 0.9))
+    g = np.random.default_rng(23).normal(size=W.shape)
+    solver = SOLVER_OBJECTS[method]
+    args = tuple(jnp.asarray(a) for a in (F, rho, areas))
+    state = solver.init(*args)
+    x, (iterations, _, converged) = solver.transpose(state, *args, jnp.asarray(g), jnp.asarray(1e-12),
+                                                     jnp.asarray(solver.budgets(N)[1]))
+    ref = np.stack([np.linalg.solve((np.eye(N) - rho[:, c, None] * F).T, g[:, c]) for c in range(3)], axis=1)
+    assert bool(converged) and int(iterations) >= 1
+    np.testing.assert_allclose(np.asarray(x), ref, rtol=0, atol=1e-10 * np.abs(ref).max())
+
+
+def test_tolerance_and_budget_do_not_recompile():
+    # Tolerances and budgets enter the compiled solve as arrays: a new tol is the same program.
+    F, rho, W, _ = random_system(seed=24, n=7)  # a shape no other test compiles
+    solve(F, rho, W, method=Jacobi(tol=1e-6))
+    before = _solve_arrays._cache_size()
+    solve(F, rho, W, method=Jacobi(tol=1e-9, max_iterations=500, adjoint_max_iterations=900))
+    assert _solve_arrays._cache_size() == before
+
+
+def test_solver_defaults():
+    assert Jacobi().budgets(50) == (10_000, 10_000)
+    assert Progressive().budgets(50) == (200 * 50, 200 * 50)
+    # a truncated forward keeps the full adjoint budget, so its gradient stays accurate
+    assert CG(max_iterations=3).budgets(50) == (3, 1_000)
+    assert CG(max_iterations=3, adjoint_max_iterations=7).budgets(50) == (3, 7)
+    assert Direct().budgets(50) == (1, 1)
+    assert GaussSeidel().block_size == 64
+
+
 # ----------------------------------------------------------------- gradients
 
 
@@ -389,7 +455,9 @@ def test_gradients_match_finite_differences(method):
     # effect on the gradient (~tol / (1 - q)) is far below that.
     F, rho, W, areas = random_system(seed=12, n=6)
     wts = np.random.default_rng(13).uniform(size=W.shape)
-    kw = dict(areas=areas, method=method, tol=1e-13, max_iterations=BUDGET[method], block_size=4)
+    kw = dict(areas=areas, method=method, tol=1e-13, max_iterations=BUDGET[method])
+    if method == "gauss_seidel":
+        kw["block_size"] = 4
 
     def loss(F_, r, w):
         return jnp.sum(solve(F_, r, w, **kw)[0] * wts)
@@ -491,7 +559,11 @@ def _bad_calls():
         (dict(areas=np.where(np.arange(N) == 6, 0.0, areas)), "areas must be > 0: patch 6 has area 0.0"),
         (dict(F=asym, method="cg"), "method='cg' needs reciprocal form factors .* patch [01] has relative asymmetry"),
         (dict(tol=0.0), "tol must be positive"),
-        (dict(max_iterations=0, method="jacobi"), "max_iterations must be >= 1"),
+        (dict(max_iterations=0, method="jacobi"), "max_iterations must be an integer >= 1, got 0"),
+        (dict(max_iterations=2.5, method="cg"), "max_iterations must be an integer >= 1, got 2.5"),
+        (dict(block_size=True, method="gauss_seidel"), "block_size must be an integer >= 1, got True"),
+        (dict(max_iterations=10), r"solver 'direct' \(Direct\) has no option max_iterations"),
+        (dict(method=Jacobi(), tol=1e-8), r"Jacobi given with options \['tol'\]: set them on the solver object"),
         (dict(on_unconverged="shout"), "on_unconverged must be one of"),
     ], dict(F=F, rho=rho, emission=W, areas=areas)
 

@@ -7,7 +7,9 @@ The energy balance ``B_i = W_i + rho_i sum_j F_ij B_j``, i.e.
 - ``form_factor(a, b)`` (public contract) and ``point_to_polygon`` are Lambert's
   contour formula; ``form_factor_matrix`` builds ``F`` with visibility (or by
   hemicubes) through the geometry stage's ray back-ends;
-- ``solve`` runs one of five solvers, differentiable by implicit differentiation;
+- ``solve`` runs one of five solver objects (``Direct``, ``Jacobi``, ``GaussSeidel``,
+  ``Progressive``, ``CG``; their names are shorthands), differentiable by implicit
+  differentiation;
 - ``prepare(scene)`` does all of the geometry once and returns a renderer of
   ``scene.params`` (``render(scene, method="radiosity")``, ``fit(..., method="radiosity")``).
 
@@ -17,6 +19,7 @@ Neighbours: render.py, fit.py, visibility.py (rays), mitsuba/ (Cornell box refer
 from ._form_factors import FormFactorInfo, form_factor, form_factor_matrix, point_to_polygon
 from ._patches import Patches, locate, make_patches, vertex_average
 from ._render import RadiosityRenderer, RadiosityTimings, prepare
+from ._solve import CG, AbstractSolver, Direct, GaussSeidel, Jacobi, Progressive, as_solver
 from ._solve import METHODS as SOLVER_METHODS
 from ._solve import SolveConvergenceError, SolveConvergenceWarning, SolveInfo, solve
 
@@ -30,6 +33,13 @@ __all__ = [
     "locate",
     "vertex_average",
     "solve",
+    "as_solver",
+    "AbstractSolver",
+    "Direct",
+    "Jacobi",
+    "GaussSeidel",
+    "Progressive",
+    "CG",
     "SolveInfo",
     "SolveConvergenceWarning",
     "SolveConvergenceError",

@@ -1,20 +1,29 @@
-"""Radiosity solvers: ``(I - diag(rho) F) B = W`` five ways, differentiable implicitly.
+"""Radiosity solvers: ``(I - diag(rho) F) B = W`` five ways, as objects, differentiable implicitly.
 
 The radiosity equation ``B_i = W_i + rho_i sum_j F_ij B_j`` (per colour channel) is
-a linear system ``(I - K) B = W`` with ``K = diag(rho) F``. ``solve`` solves it by
+a linear system ``(I - K) B = W`` with ``K = diag(rho) F``. ``solve`` solves it
+with a solver object, in the style of lineax: a small frozen Module whose
+fields are its options (tolerance, iteration budgets), which owns both the
+solve and the solve of the transposed system that the backward pass needs:
 
-- ``"direct"``: LU (``jnp.linalg.solve``), one factorisation per channel, O(N^3);
-- ``"jacobi"``: ``B <- W + K B`` from ``B = 0``, one matrix product a sweep;
-- ``"gauss_seidel"``: exact Gauss-Seidel (row ``i`` uses the already updated
-  ``B_j``, ``j < i``, in natural row order), computed in blocks of
+- ``Direct()``: LU, one factorisation per channel, O(N^3); the transpose reuses
+  the factors;
+- ``Jacobi()``: ``B <- W + K B`` from ``B = 0``, one matrix product a sweep;
+- ``GaussSeidel(block_size=64)``: exact Gauss-Seidel (row ``i`` uses the already
+  updated ``B_j``, ``j < i``, in natural row order), computed in blocks of
   ``block_size`` rows: one ``(block, N) @ (N, C)`` product gathers every row of a
   block at once, and the inverse of the block's lower triangle (formed once per
   solve) does the in-block sequential part exactly (see ``_gauss_seidel``);
-- ``"progressive"``: progressive refinement (Cohen, Chen, Wallace and Greenberg
+- ``Progressive()``: progressive refinement (Cohen, Chen, Wallace and Greenberg
   1988), shooting from the patch with the most unshot power;
-- ``"cg"``: Jacobi-preconditioned conjugate gradients on the symmetrised system
+- ``CG()``: Jacobi-preconditioned conjugate gradients on the symmetrised system
   ``(diag(A / rho) - diag(A) F) B = diag(A / rho) W`` (symmetric by reciprocity),
   in a form that never divides by rho (``rho = 0`` patches drop out; see ``_cg``).
+
+The names ``"direct"``, ``"jacobi"``, ``"gauss_seidel"``, ``"progressive"`` and
+``"cg"`` (``METHODS``) are shorthands for these at the public edge
+(``as_solver``). Tolerances and budgets enter the compiled solve as arrays, so
+changing them does not recompile it.
 
 Convergence: every method reports ``SolveInfo`` (iterations, residual, whether it
 converged); an unconverged solve returns its last iterate *and* warns (or raises,
@@ -28,23 +37,28 @@ for a residual ``r``. A closed enclosure (rows summing to 1) with ``rho = 1`` ha
 
 Gradients w.r.t. ``rho``, ``emission`` and ``F`` come from implicit
 differentiation, never from unrolled iterations: ``jax.lax.custom_linear_solve``
-with ``matvec(B) = B - rho * (F @ B)``, the iterative method as ``solve`` and
-the same method on the transposed system ``(I - F^T diag(rho)) x = g`` as
-``transpose_solve``; ``"direct"`` uses ``jnp.linalg.solve``, whose derivatives
-are solves with the same LU factorisation. So a backward pass costs one more solve, whatever the forward's
-iteration count, and its gradient is the derivative of the exact solution
-evaluated at the returned ``B``.
+with ``matvec(B) = B - rho * (F @ B)``, the solver's ``compute`` as ``solve``
+and its ``transpose`` (the transposed system ``(I - F^T diag(rho)) x = g``) as
+``transpose_solve``. So a backward pass costs one more solve (for ``Direct``,
+two triangular solves with the same factors), whatever the forward's iteration
+count, and its gradient is the derivative of the exact solution evaluated at
+the returned ``B``.
 
 Neighbours: ``_form_factors.py`` and ``_patches.py`` (make ``F`` and the patch
-areas; nothing here depends on how), ``diffshade/_numerics.py`` (``safe_div``), the
-radiosity display in ``render.py``.
+areas; nothing here depends on how), ``diffshade/_numerics.py`` (``safe_div``),
+``diffshade/_xla.py`` (the XLA CPU workarounds used here: the LU one channel at
+a time, the packed argmax, callbacks only when unconverged), ``_render.py``
+(the radiosity display).
 """
 
 from __future__ import annotations
 
+import abc
+import dataclasses
 import functools
 import warnings
 from collections.abc import Callable
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -53,9 +67,18 @@ import numpy as np
 from jax import lax
 
 from .._numerics import safe_div
+from .._validate import positive_int
+from .._xla import argmax_nonnegative, callback_unless, map_unbatched
 
 __all__ = [
     "solve",
+    "as_solver",
+    "AbstractSolver",
+    "Direct",
+    "Jacobi",
+    "GaussSeidel",
+    "Progressive",
+    "CG",
     "SolveInfo",
     "SolveConvergenceWarning",
     "SolveConvergenceError",
@@ -67,9 +90,6 @@ __all__ = [
     "RECIPROCITY_RTOL",
     "SINGULAR_MARGIN_EPS",
 ]
-
-#: Solver methods understood by ``solve``.
-METHODS = ("direct", "jacobi", "gauss_seidel", "progressive", "cg")
 
 #: Default relative residual per float dtype: 1e-5 in float32 (the rounding floor of
 #: a float32 residual of an N ~ 1000 system is near sqrt(N) eps / (1 - q), ~1e-5 at
@@ -87,15 +107,16 @@ DEFAULT_MAX_ITERATIONS = {"jacobi": 10_000, "gauss_seidel": 10_000, "cg": 1_000}
 PROGRESSIVE_SHOTS_PER_PATCH = 200
 
 #: Rows per block in blocked Gauss-Seidel. Each block's gather is a ``(block, N) @
-#: (N, C)`` product; 32 ... 256 ran the same at N = 4000 on 2 CPU cores (~2.5x a
-#: Jacobi sweep: XLA runs the small products on one thread and copies the row
+#: (N, C)`` product; 32 ... 256 ran the same at N = 4000 (``benchmarks/radiosity.py``,
+#: ~2.5x a Jacobi sweep: the small products run on one thread and copy the row
 #: block), while the block inverses cost O(N block^2) once per solve.
 GAUSS_SEIDEL_BLOCK = 64
 
-#: ``method="cg"`` needs ``A_i F_ij = A_j F_ji``: per patch ``i``,
+#: ``CG`` needs ``A_i F_ij = A_j F_ji``: per patch ``i``,
 #: ``sum_j |A_i F_ij - A_j F_ji| <= rtol * sum_j (A_i F_ij + A_j F_ji)`` with
-#: ``rtol = max(RECIPROCITY_RTOL, 64 eps, 8 sqrt(N) eps)``: 1e-6 as issue 5's
-#: reciprocity requirement; the eps terms leave float32 room for the rounding of
+#: ``rtol = max(RECIPROCITY_RTOL, 64 eps, 8 sqrt(N) eps)``: 1e-6 is what
+#: ``form_factor_matrix`` guarantees (it imposes reciprocity, so only rounding
+#: is left); the eps terms leave float32 room for the rounding of
 #: ``F_ji = A_i F_ij / A_j`` and of the probe sums (``_input_problems``).
 RECIPROCITY_RTOL = 1e-6
 
@@ -124,7 +145,7 @@ class SolveInfo(eqx.Module):
     """What a radiosity solve did. Arrays, so that ``solve`` can run under ``jit``.
 
     Attributes:
-        method: the method's name (static).
+        method: the solver's name (``AbstractSolver.name``, static).
         iterations: int array: sweeps (Jacobi, Gauss-Seidel), CG steps, shots
             (progressive), 1 for direct.
         residual: the max relative residual ``max_c ||(I - rho_c F) B_c - W_c||_inf
@@ -150,19 +171,282 @@ class SolveInfo(eqx.Module):
     max_iterations: jax.Array
 
 
+# ------------------------------------------------------------------ solver objects
+
+
+def _tol_option(tol):
+    """A solver's ``tol``: None (the dtype's ``DEFAULT_TOL``) or a positive finite float."""
+    if tol is None:
+        return None
+    if isinstance(tol, bool) or not isinstance(tol, (int, float, np.floating, np.integer)):
+        raise ValueError(f"tol must be a positive number, got {tol!r}")
+    if not (np.isfinite(tol) and tol > 0):
+        raise ValueError(f"tol must be positive and finite, got {tol}")
+    return float(tol)
+
+
+def _budget_option(name):
+    """Converter of an iteration budget: None (the solver's default) or an integer >= 1."""
+    return lambda x: None if x is None else positive_int(x, name)
+
+
+def _tol_field():
+    return eqx.field(static=True, default=None, converter=_tol_option)
+
+
+def _budget_field(name):
+    return eqx.field(static=True, default=None, converter=_budget_option(name))
+
+
+class AbstractSolver(eqx.Module):
+    """A radiosity solver: ``(I - K) x = b`` and its transpose, with the solver's own options.
+
+    Subclasses are final: ``Direct``, ``Jacobi``, ``GaussSeidel``, ``Progressive``,
+    ``CG``. Their fields are static options (hashable, so a solver is a valid
+    static argument and two equal solvers give equal treedefs). ``solve`` calls
+
+    - ``init(F, rho, areas)`` once per system: what ``compute`` and ``transpose``
+      share (the LU factors for ``Direct``; None otherwise);
+    - ``compute(state, F, rho, areas, b, tol, max_iterations, progress)``: the
+      forward solve, ``(x, (iterations, criterion, converged))``;
+    - ``transpose(state, F, rho, areas, g, tol, max_iterations)``: the same for
+      ``(I - K)^T x = g``, the backward pass's adjoint system.
+
+    ``tol`` and ``max_iterations`` arrive there as arrays (resolved by
+    ``budgets`` and ``solve`` from the options and the dtype), so that they
+    never enter a compiled program's key.
+    """
+
+    name: eqx.AbstractClassVar[str]
+    tol: eqx.AbstractVar[float | None]
+    #: Whether the solver needs the patch areas (``solve(areas=...)``).
+    needs_areas: ClassVar[bool] = False
+    #: Whether it needs reciprocal form factors (checked with the inputs).
+    needs_reciprocity: ClassVar[bool] = False
+
+    def init(self, F, rho, areas):
+        return None
+
+    @abc.abstractmethod
+    def compute(self, state, F, rho, areas, b, tol, max_iterations, progress):
+        """Solve ``(I - K) x = b``: ``(x, (iterations, criterion, converged))``."""
+
+    @abc.abstractmethod
+    def transpose(self, state, F, rho, areas, g, tol, max_iterations):
+        """Solve ``(I - K)^T x = g``: ``(x, (iterations, criterion, converged))``."""
+
+    def default_max_iterations(self, n: int) -> int:
+        """The forward budget when ``max_iterations`` is None, for ``n`` patches."""
+        return 1
+
+    def budgets(self, n: int) -> tuple[int, int]:
+        """``(forward, adjoint)`` iteration budgets for ``n`` patches.
+
+        The adjoint's default is ``max(forward, the default)``, so that a cheap
+        truncated forward (a preview) still gets an accurate gradient of the
+        solution it approximates.
+        """
+        default = self.default_max_iterations(n)
+        forward = getattr(self, "max_iterations", None)
+        forward = default if forward is None else forward
+        adjoint = getattr(self, "adjoint_max_iterations", None)
+        return forward, (max(forward, default) if adjoint is None else adjoint)
+
+
+class Direct(AbstractSolver):
+    """LU per channel: ``M_c = I - rho_c F`` differs between channels, so ``C`` factorisations.
+
+    The factors are made once (``init``, ``jax.scipy.linalg.lu_factor``) and
+    serve the forward solve, every tangent solve of a forward-mode Jacobian and
+    the transposed solve of a backward pass (``lu_solve(..., trans=1)``), as
+    ``jnp.linalg.solve`` does internally. Not lineax here: lineax's tangent
+    solves always throw on non-finite output, and optimistix's Gauss-Newton
+    state starts from a zero-filled linearisation, whose "solve" with ``M = 0``
+    is inf; a singular M gives non-finite B, which ``SolveInfo`` reports.
+    One channel at a time (``_xla.map_unbatched``).
+
+    Attributes:
+        tol: the relative residual within which the solve reports converged
+            (default ``DEFAULT_TOL`` for the dtype).
+    """
+
+    name: ClassVar[str] = "direct"
+    tol: float | None = _tol_field()
+
+    def init(self, F, rho, areas):
+        # Constants of the implicit solve: gradients flow through matvec, never through the factors.
+        F, rho = lax.stop_gradient(F), lax.stop_gradient(rho)
+        eye = jnp.eye(F.shape[0], dtype=F.dtype)
+        return map_unbatched(lambda rho_c: jax.scipy.linalg.lu_factor(eye - rho_c[:, None] * F), rho.T)
+
+    def _lu_solve(self, state, b, trans):
+        lu, piv = state
+        x = map_unbatched(lambda lu_c, piv_c, b_c: jax.scipy.linalg.lu_solve((lu_c, piv_c), b_c, trans=trans),
+                          lu, piv, b.T).T
+        return x, (jnp.asarray(1, jnp.int32), jnp.zeros((), b.dtype), jnp.asarray(True))
+
+    def compute(self, state, F, rho, areas, b, tol, max_iterations, progress):
+        return self._lu_solve(state, b, 0)
+
+    def transpose(self, state, F, rho, areas, g, tol, max_iterations):
+        return self._lu_solve(state, g, 1)
+
+
+class Jacobi(AbstractSolver):
+    """Jacobi sweeps ``x <- x + (b - (I - K) x)`` from ``x = 0`` (``_jacobi``), O(N^2 C) a sweep.
+
+    Attributes:
+        tol: relative residual to stop at (default ``DEFAULT_TOL`` for the dtype).
+        max_iterations: sweeps (default ``DEFAULT_MAX_ITERATIONS["jacobi"]``).
+        adjoint_max_iterations: sweeps of a backward pass's transposed solve
+            (default ``max(max_iterations, the default)``).
+    """
+
+    name: ClassVar[str] = "jacobi"
+    tol: float | None = _tol_field()
+    max_iterations: int | None = _budget_field("max_iterations")
+    adjoint_max_iterations: int | None = _budget_field("adjoint_max_iterations")
+
+    def default_max_iterations(self, n):
+        return DEFAULT_MAX_ITERATIONS["jacobi"]
+
+    def compute(self, state, F, rho, areas, b, tol, max_iterations, progress):
+        return _jacobi(F, rho, b, tol, max_iterations, False, progress)
+
+    def transpose(self, state, F, rho, areas, g, tol, max_iterations):
+        return _jacobi(F, rho, g, tol, max_iterations, True, None)
+
+
+class GaussSeidel(AbstractSolver):
+    """Exact Gauss-Seidel in natural row order, in blocks of rows (``_gauss_seidel``).
+
+    Attributes:
+        tol, max_iterations, adjoint_max_iterations: as ``Jacobi``'s (sweeps).
+        block_size: rows per block (``GAUSS_SEIDEL_BLOCK``); the result does not
+            depend on it beyond rounding.
+    """
+
+    name: ClassVar[str] = "gauss_seidel"
+    tol: float | None = _tol_field()
+    max_iterations: int | None = _budget_field("max_iterations")
+    adjoint_max_iterations: int | None = _budget_field("adjoint_max_iterations")
+    block_size: int = eqx.field(static=True, default=GAUSS_SEIDEL_BLOCK,
+                                converter=lambda x: positive_int(x, "block_size"))
+
+    def default_max_iterations(self, n):
+        return DEFAULT_MAX_ITERATIONS["gauss_seidel"]
+
+    def compute(self, state, F, rho, areas, b, tol, max_iterations, progress):
+        return _gauss_seidel(F, rho, b, tol, max_iterations, False, self.block_size, progress)
+
+    def transpose(self, state, F, rho, areas, g, tol, max_iterations):
+        return _gauss_seidel(F, rho, g, tol, max_iterations, True, self.block_size, None)
+
+
+class Progressive(AbstractSolver):
+    """Progressive refinement, one shooting patch a step (``_progressive``); needs the areas.
+
+    Its criterion is the unshot power fraction (``SolveInfo.criterion``).
+
+    Attributes:
+        tol: unshot power fraction to stop at (default ``DEFAULT_TOL`` for the dtype).
+        max_iterations: shots (default ``PROGRESSIVE_SHOTS_PER_PATCH * N``).
+        adjoint_max_iterations: shots of a backward pass's transposed solve.
+    """
+
+    name: ClassVar[str] = "progressive"
+    needs_areas: ClassVar[bool] = True
+    tol: float | None = _tol_field()
+    max_iterations: int | None = _budget_field("max_iterations")
+    adjoint_max_iterations: int | None = _budget_field("adjoint_max_iterations")
+
+    def default_max_iterations(self, n):
+        return PROGRESSIVE_SHOTS_PER_PATCH * n
+
+    def compute(self, state, F, rho, areas, b, tol, max_iterations, progress):
+        return _progressive(F, rho, areas, b, tol, max_iterations, False, progress)
+
+    def transpose(self, state, F, rho, areas, g, tol, max_iterations):
+        return _progressive(F, rho, areas, g, tol, max_iterations, True, None)
+
+
+class CG(AbstractSolver):
+    """Jacobi-preconditioned CG on the symmetrised system (``_cg``); needs areas and reciprocity.
+
+    Its transpose is a forward CG solve through reciprocity (``_cg_transposed``).
+
+    Attributes:
+        tol: relative residual to stop at (default ``DEFAULT_TOL`` for the dtype).
+        max_iterations: CG steps (default ``DEFAULT_MAX_ITERATIONS["cg"]``).
+        adjoint_max_iterations: steps of a backward pass's transposed solve.
+    """
+
+    name: ClassVar[str] = "cg"
+    needs_areas: ClassVar[bool] = True
+    needs_reciprocity: ClassVar[bool] = True
+    tol: float | None = _tol_field()
+    max_iterations: int | None = _budget_field("max_iterations")
+    adjoint_max_iterations: int | None = _budget_field("adjoint_max_iterations")
+
+    def default_max_iterations(self, n):
+        return DEFAULT_MAX_ITERATIONS["cg"]
+
+    def compute(self, state, F, rho, areas, b, tol, max_iterations, progress):
+        return _cg(F, rho, areas, b, tol, max_iterations, progress)
+
+    def transpose(self, state, F, rho, areas, g, tol, max_iterations):
+        return _cg_transposed(F, rho, areas, g, tol, max_iterations)
+
+
+_SOLVERS = {cls.name: cls for cls in (Direct, Jacobi, GaussSeidel, Progressive, CG)}
+
+#: The string shorthands of the solvers (``as_solver``).
+METHODS = tuple(_SOLVERS)
+
+
+def as_solver(method, **options) -> AbstractSolver:
+    """A solver object from a solver or a name in ``METHODS`` with its options.
+
+    ``as_solver("jacobi", tol=1e-8)`` is ``Jacobi(tol=1e-8)``. Options that are
+    None count as not given. A solver object comes back as it is, and options
+    given with it are an error (they belong on the object), as is an option
+    the named solver does not have (``max_iterations`` for ``"direct"``).
+    """
+    given = {k: v for k, v in options.items() if v is not None}
+    if isinstance(method, AbstractSolver):
+        if given:
+            raise ValueError(f"radiosity solver {type(method).__name__} given with options {sorted(given)}: set "
+                             f"them on the solver object ({type(method).__name__}(...)) instead")
+        return method
+    if not (isinstance(method, str) and method in _SOLVERS):
+        raise ValueError(f"unknown radiosity solver method {method!r}; choose one of {METHODS} or a solver object "
+                         "(Direct(), Jacobi(), GaussSeidel(), Progressive(), CG())")
+    cls = _SOLVERS[method]
+    unknown = sorted(set(given) - {f.name for f in dataclasses.fields(cls)})
+    if unknown:
+        raise ValueError(f"radiosity solver {method!r} ({cls.__name__}) has no option {', '.join(unknown)}")
+    return cls(**given)
+
+
+def _compiled_solver(solver):
+    """``solver`` without its tolerance and budgets: all the compiled solve depends on (they enter as arrays)."""
+    names = {f.name for f in dataclasses.fields(solver)} & {"tol", "max_iterations", "adjoint_max_iterations"}
+    return dataclasses.replace(solver, **dict.fromkeys(names))
+
+
 def solve(
     F,
     rho,
     emission,
     *,
     areas=None,
-    method: str = "direct",
+    method: str | AbstractSolver = "direct",
     tol: float | None = None,
     max_iterations: int | None = None,
     adjoint_max_iterations: int | None = None,
+    block_size: int | None = None,
     on_unconverged: str = "warn",
     progress: Callable[[int, float], None] | None = None,
-    block_size: int = GAUSS_SEIDEL_BLOCK,
     check_inputs: bool = True,
 ):
     """Radiosities ``B`` with ``B = emission + rho * (F @ B)`` per channel, and a ``SolveInfo``.
@@ -187,27 +471,20 @@ def solve(
         rho: ``(N, C)`` reflectances in ``[0, 1]``, with ``rho_ic sum_j F_ij < 1``.
         emission: ``(N, C)`` emitted radiosity ``W`` (``pi L_e``). Any sign is solved
             (the system is linear in it); physical emission is ``>= 0``.
-        areas: ``(N,)`` patch areas ``> 0``: needed by ``"progressive"`` (which
-            patch has the most unshot power) and ``"cg"`` (the symmetrisation,
+        areas: ``(N,)`` patch areas ``> 0``: needed by ``Progressive`` (which
+            patch has the most unshot power) and ``CG`` (the symmetrisation,
             which needs reciprocity ``A_i F_ij = A_j F_ji``, checked); ignored
             by the others.
-        method: one of ``METHODS``.
-        tol: relative tolerance of the iterative methods (``SolveInfo.criterion``);
-            default ``DEFAULT_TOL`` for the dtype. ``"direct"`` reports converged
-            if its residual is within it.
-        max_iterations: forward budget (``DEFAULT_MAX_ITERATIONS``; progressive:
-            ``PROGRESSIVE_SHOTS_PER_PATCH * N`` shots). Ignored by ``"direct"``.
-        adjoint_max_iterations: budget of the backward pass's transposed solve;
-            default ``max(max_iterations, the method's default)``, so that a
-            cheap truncated forward (a preview) still gets an accurate gradient of
-            the solution it approximates.
+        method: a solver (``Direct()``, ``Jacobi(tol=...)``, ...) or its name in
+            ``METHODS``.
+        tol, max_iterations, adjoint_max_iterations, block_size: with a name,
+            the solver's options (``as_solver``; see the solver classes); with a
+            solver object they must be left None.
         on_unconverged: ``"warn"`` (default), ``"raise"`` or ``"ignore"``.
         progress: optional ``progress(iteration, criterion)`` called on the host
             (``jax.debug.callback``) after every sweep / CG step, or every ``N``
             shots for progressive; by the forward solve (and forward-mode
             tangent solves), not by a backward pass's adjoint solve.
-        block_size: Gauss-Seidel rows per block (``GAUSS_SEIDEL_BLOCK``); the
-            result does not depend on it beyond rounding.
         check_inputs: check the input values (finite, ranges, ``q < 1``,
             reciprocity for CG); shapes are always checked. Turn off only for
             inputs already checked.
@@ -216,34 +493,25 @@ def solve(
         ``(B, info)``: ``B`` the ``(N, C)`` radiosities in ``emission``'s units,
         ``info`` a ``SolveInfo``.
     """
-    if method not in METHODS:
-        raise ValueError(f"unknown radiosity solver method {method!r}; choose one of {METHODS}")
+    solver = as_solver(method, tol=tol, max_iterations=max_iterations,
+                       adjoint_max_iterations=adjoint_max_iterations, block_size=block_size)
     if on_unconverged not in _ON_UNCONVERGED:
         raise ValueError(f"on_unconverged must be one of {_ON_UNCONVERGED}, got {on_unconverged!r}")
     if progress is not None and not callable(progress):
         raise TypeError(f"progress must be a callable progress(iteration, criterion) or None, "
                         f"got {type(progress).__name__}")
-    block_size = _positive_int(block_size, "block_size")
 
-    F, rho, emission, areas = _as_arrays(F, rho, emission, areas, method)
-    N, C = emission.shape
+    F, rho, emission, areas = _as_arrays(F, rho, emission, areas, solver)
+    N = emission.shape[0]
     dtype = emission.dtype
-    tol = _tolerance(tol, dtype)
-    if method == "progressive":
-        default_budget = PROGRESSIVE_SHOTS_PER_PATCH * N
-    else:
-        default_budget = DEFAULT_MAX_ITERATIONS.get(method, 1)
-    max_iterations = default_budget if max_iterations is None else _positive_int(max_iterations, "max_iterations")
-    if method == "direct":
-        max_iterations = 1
-    if adjoint_max_iterations is None:
-        adjoint_max_iterations = max(max_iterations, default_budget)
-    else:
-        adjoint_max_iterations = _positive_int(adjoint_max_iterations, "adjoint_max_iterations")
+    tol = solver.tol
+    if tol is None:
+        tol = DEFAULT_TOL.get(jnp.dtype(dtype).name, 100 * float(jnp.finfo(dtype).eps))
+    max_iterations, adjoint_max_iterations = solver.budgets(N)
 
     traced = any(isinstance(x, jax.core.Tracer) for x in (F, rho, emission, areas))
     if check_inputs:
-        F = _check_values(F, rho, emission, areas, method, traced)
+        F = _check_values(F, rho, emission, areas, solver.needs_reciprocity, traced)
 
     B, info = _solve_arrays(
         F,
@@ -253,8 +521,7 @@ def solve(
         jnp.asarray(tol, dtype),
         jnp.asarray(max_iterations, jnp.int32),
         jnp.asarray(adjoint_max_iterations, jnp.int32),
-        method=method,
-        block_size=block_size,
+        solver=_compiled_solver(solver),
         progress=progress,
         on_unconverged=on_unconverged,
     )
@@ -269,25 +536,7 @@ def solve(
 # ---------------------------------------------------------------- input handling
 
 
-def _positive_int(x, name):
-    if isinstance(x, bool) or not isinstance(x, (int, np.integer)):
-        raise TypeError(f"{name} must be a positive int, got {x!r}")
-    if x < 1:
-        raise ValueError(f"{name} must be >= 1, got {x}")
-    return int(x)
-
-
-def _tolerance(tol, dtype):
-    if tol is None:
-        return DEFAULT_TOL.get(jnp.dtype(dtype).name, 100 * float(jnp.finfo(dtype).eps))
-    if isinstance(tol, bool) or not isinstance(tol, (int, float, np.floating, np.integer)):
-        raise TypeError(f"tol must be a positive number, got {tol!r}")
-    if not (np.isfinite(tol) and tol > 0):
-        raise ValueError(f"tol must be positive and finite, got {tol}")
-    return float(tol)
-
-
-def _as_arrays(F, rho, emission, areas, method):
+def _as_arrays(F, rho, emission, areas, solver):
     """The inputs as arrays of one float dtype, with their shapes checked."""
     arrays = {"F": F, "rho": rho, "emission": emission}
     for name, x in arrays.items():
@@ -313,8 +562,8 @@ def _as_arrays(F, rho, emission, areas, method):
         raise ValueError(f"rho must have the shape of emission {tuple(emission.shape)} (one reflectance per patch "
                          f"and channel), got {tuple(rho.shape)}")
     if areas is None:
-        if method in ("progressive", "cg"):
-            raise ValueError(f"method={method!r} needs the patch areas: pass areas=(N,) array")
+        if solver.needs_areas:
+            raise ValueError(f"method={solver.name!r} needs the patch areas: pass areas=(N,) array")
         areas = np.ones(N)
     elif not hasattr(areas, "shape"):
         areas = np.asarray(areas)
@@ -328,7 +577,7 @@ def _reciprocity_rtol(dtype, n):
     return max(RECIPROCITY_RTOL, 64 * eps, 8 * np.sqrt(n) * eps)
 
 
-def _check_values_eager(F, rho, emission, areas, method):
+def _check_values_eager(F, rho, emission, areas, reciprocity):
     """Raise ``ValueError`` naming the first problem in concrete inputs (numpy; see ``_input_problems``)."""
     F, rho, W, A = (np.asarray(x) for x in (F, rho, emission, areas))
     eps = float(np.finfo(F.dtype).eps)
@@ -357,7 +606,7 @@ def _check_values_eager(F, rho, emission, areas, method):
             "(I - diag(rho) F) is singular or no solver is guaranteed to converge; reflectances must keep "
             "rho_i sum_j F_ij < 1"
         )
-    if method == "cg":
+    if reciprocity:
         G = A[:, None] * F
         asym = np.abs(G - G.T).sum(axis=1)
         scale = (np.abs(G) + np.abs(G.T)).sum(axis=1)
@@ -385,8 +634,8 @@ _PROBLEMS = (
 )
 
 
-@functools.partial(jax.jit, static_argnames="method")
-def _input_problems(F, rho, emission, areas, method):
+@functools.partial(jax.jit, static_argnames="reciprocity")
+def _input_problems(F, rho, emission, areas, reciprocity):
     """One bool per entry of ``_PROBLEMS``: the value checks as a few fused XLA passes over F.
 
     Eagerly only these scalars come back to Python, and numpy looks for the
@@ -403,7 +652,7 @@ def _input_problems(F, rho, emission, areas, method):
         jnp.any((rho < 0) | (rho > 1)),
         jnp.any(rho * jnp.sum(F, axis=1)[:, None] >= 1 - SINGULAR_MARGIN_EPS * eps),
     ]
-    if method == "cg":
+    if reciprocity:
         # Reciprocity by probes, not by forming G - G^T (transposing F took 0.3-0.7 s at
         # N = 4000, ten CG solves): with G = diag(A) F and fixed random signs z,
         # |((G - G^T) z)_i| <= sum_j |G_ij - G_ji|, so reciprocal input is never flagged,
@@ -421,13 +670,13 @@ def _input_problems(F, rho, emission, areas, method):
     return jnp.stack(flags)
 
 
-def _check_values(F, rho, emission, areas, method, traced):
+def _check_values(F, rho, emission, areas, reciprocity, traced):
     """Check the input values; returns ``F``, tied to the checks when traced.
 
     Eager: ``ValueError`` with the details (``_check_values_eager``). Traced:
     ``equinox.error_if``, one static message per problem (``_PROBLEMS``).
     """
-    flags = _input_problems(F, rho, emission, areas, method)
+    flags = _input_problems(F, rho, emission, areas, reciprocity)
     # Concrete inputs inside an outer jit still give traced flags.
     if traced or isinstance(flags, jax.core.Tracer):
         for k, msg in enumerate(_PROBLEMS):
@@ -435,7 +684,7 @@ def _check_values(F, rho, emission, areas, method, traced):
         return F
     flags = np.asarray(flags)
     if flags.any():
-        _check_values_eager(F, rho, emission, areas, method)
+        _check_values_eager(F, rho, emission, areas, reciprocity)
         raise ValueError(_PROBLEMS[int(np.argmax(flags))])  # numpy saw nothing: rounding at a threshold
     return F
 
@@ -479,7 +728,7 @@ def _report_traced(B, info, on_unconverged):
         return eqx.error_if(B, ~info.converged, f"radiosity solve(method={info.method!r}) did not converge within "
                             "max_iterations (on_unconverged='raise')")
     if on_unconverged == "warn":
-        _callback_unless(info.converged, functools.partial(_report_host, info.method, "warn", "solve"),
+        callback_unless(info.converged, functools.partial(_report_host, info.method, "warn", "solve"),
                          info.iterations, info.max_iterations, info.criterion, info.residual, info.converged, info.tol)
     return B
 
@@ -490,57 +739,40 @@ def _report_adjoint(x, aux, method, on_unconverged, tol, max_iterations):
         return eqx.error_if(x, ~converged, f"radiosity adjoint solve(method={method!r}) in a backward pass did not "
                             "converge within adjoint_max_iterations (on_unconverged='raise')")
     if on_unconverged == "warn":
-        _callback_unless(converged, functools.partial(_report_host, method, "warn", "adjoint solve"), iterations,
+        callback_unless(converged, functools.partial(_report_host, method, "warn", "adjoint solve"), iterations,
                          max_iterations, criterion, criterion, converged, tol)
     return x
-
-
-def _callback_unless(converged, report, *args):
-    """``jax.debug.callback(report, *args)``, run only when ``converged`` is False.
-
-    A converged solve then never calls back to the host: host callbacks from XLA's
-    CPU runtime have been seen to hang with asynchronous dispatch (jax-ml/jax#25861),
-    and a benchmark run here hung once with every thread waiting; so they are kept
-    off the path every converged solve takes. (Under ``vmap`` the condition is
-    batched and the callback runs; ``_report_host`` then checks the batch.)
-    """
-    lax.cond(jnp.all(converged), lambda *a: None, lambda *a: jax.debug.callback(report, *a), *args)
 
 
 # ------------------------------------------------------------------ the solve
 
 
-@functools.partial(jax.jit, static_argnames=("method", "block_size", "progress", "on_unconverged"))
-def _solve_arrays(F, rho, W, areas, tol, max_iterations, adjoint_max_iterations, *, method, block_size, progress,
-                  on_unconverged):
+@functools.partial(jax.jit, static_argnames=("solver", "progress", "on_unconverged"))
+def _solve_arrays(F, rho, W, areas, tol, max_iterations, adjoint_max_iterations, *, solver, progress, on_unconverged):
     """The jitted solve: ``(B, SolveInfo)`` with no host-side reporting of the forward."""
-    if method == "direct":
-        B = _direct(F, rho, W)
-        iterations, criterion = jnp.asarray(1, jnp.int32), None
-    else:
-        def matvec(x):
-            return x - rho * (F @ x)
+    state = solver.init(F, rho, areas)
 
-        def forward(_, b):
-            return _iterate(method, F, rho, areas, b, tol, max_iterations, transposed=False,
-                            block_size=block_size, progress=progress)
+    def matvec(x):
+        return x - rho * (F @ x)
 
-        def adjoint(_, g):
-            x, aux = _iterate(method, F, rho, areas, g, tol, adjoint_max_iterations, transposed=True,
-                              block_size=block_size, progress=None)
-            return _report_adjoint(x, aux, method, on_unconverged, tol, adjoint_max_iterations), aux
+    def forward(_, b):
+        return solver.compute(state, F, rho, areas, b, tol, max_iterations, progress)
 
-        B, (iterations, criterion, _) = lax.custom_linear_solve(matvec, W, forward, adjoint, has_aux=True)
+    def adjoint(_, g):
+        x, aux = solver.transpose(state, F, rho, areas, g, tol, adjoint_max_iterations)
+        return _report_adjoint(x, aux, solver.name, on_unconverged, tol, adjoint_max_iterations), aux
+
+    B, (iterations, criterion, _) = lax.custom_linear_solve(matvec, W, forward, adjoint, has_aux=True)
     Bc = lax.stop_gradient(B)
     residual = _relative(lax.stop_gradient(W) - Bc + lax.stop_gradient(rho) * (lax.stop_gradient(F) @ Bc),
                          _channel_max(lax.stop_gradient(W)))
-    if method != "progressive":
+    if not isinstance(solver, Progressive):
         # The residual recomputed from B is the criterion: it also catches a CG
         # recurrence residual that drifted from the true one.
         criterion = residual
     criterion = lax.stop_gradient(criterion)
     converged = jnp.all(jnp.isfinite(Bc)) & jnp.isfinite(criterion) & (criterion <= tol)
-    info = SolveInfo(method, lax.stop_gradient(iterations), residual, converged, criterion, tol, max_iterations)
+    info = SolveInfo(solver.name, lax.stop_gradient(iterations), residual, converged, criterion, tol, max_iterations)
     return B, info
 
 
@@ -574,41 +806,9 @@ def _progress(progress, k, criterion):
         jax.debug.callback(lambda k, c: progress(int(np.max(k)), float(np.max(c))), k, criterion)
 
 
-def _iterate(method, F, rho, areas, b, tol, max_iterations, *, transposed, block_size, progress):
-    """Solve ``(I - K) x = b`` (or ``(I - K)^T x = b``) by ``method``: ``(x, (iterations, criterion, converged))``."""
-    if method == "jacobi":
-        return _jacobi(F, rho, b, tol, max_iterations, transposed, progress)
-    if method == "gauss_seidel":
-        return _gauss_seidel(F, rho, b, tol, max_iterations, transposed, block_size, progress)
-    if method == "progressive":
-        return _progressive(F, rho, areas, b, tol, max_iterations, transposed, progress)
-    if transposed:
-        return _cg_transposed(F, rho, areas, b, tol, max_iterations)
-    return _cg(F, rho, areas, b, tol, max_iterations, progress)
-
-
 def _keep_going(criterion, tol):
     # A NaN criterion stops the loop at once (it would never fall below tol).
     return jnp.isfinite(criterion) & (criterion > tol)
-
-
-def _direct(F, rho, W):
-    """LU per channel: ``M_c = I - rho_c F`` differs between channels, so ``C`` factorisations."""
-    eye = jnp.eye(F.shape[0], dtype=F.dtype)
-
-    def one(rho_c, w_c):
-        M = eye - rho_c[:, None] * F
-        # jnp.linalg.solve (LAPACK LU), differentiated implicitly: its JVP and transpose are
-        # solves with the same factorisation, never an unrolled iteration. Not lineax here:
-        # lineax's tangent solves always throw on non-finite output, and optimistix's
-        # Gauss-Newton state starts from a zero-filled linearisation, whose "solve" with
-        # M = 0 is inf; a singular M gives non-finite B, which SolveInfo reports.
-        return jnp.linalg.solve(M, w_c)
-
-    # lax.map, not vmap: a vmapped (batched) LAPACK getrf/trsm deadlocked XLA's CPU thread
-    # pool on this 2-core machine (both workers inside batched kernels, each waiting for work
-    # queued behind the other); one channel at a time never did
-    return jax.lax.map(lambda a: one(a[0], a[1]), (rho.T, W.T)).T
 
 
 def _jacobi(F, rho, b, tol, max_iterations, transposed, progress):
@@ -718,27 +918,6 @@ def _gauss_seidel(F, rho, b, tol, max_iterations, transposed, block_size, progre
     return x, (k, criterion, criterion <= tol)
 
 
-def _argmax_nonnegative(score):
-    """Index of a maximum of a nonnegative ``(N,)`` score, in one integer max-reduction.
-
-    XLA's CPU ``argmax`` (a two-operand reduction) was 2.5x slower than everything
-    else in a progressive shot together. For nonnegative IEEE floats the bit
-    pattern read as an integer orders like the value, so the index is packed
-    into the pattern's low ``ceil(log2 N)`` bits and one integer ``max`` finds
-    both. The winner is a maximum up to a relative ``2^(log2 N - mantissa bits)``
-    (1e-12 in float64, 5e-4 in float32 at N = 4096), which is all progressive
-    refinement needs: any patch within that of the most unshot power is as good a shooter.
-    """
-    n = score.shape[0]
-    if score.dtype.itemsize < 4:  # float16 / bfloat16: pack in float32
-        score = score.astype(jnp.float32)
-    int_type = jnp.int64 if score.dtype == jnp.float64 else jnp.int32
-    bits = max(1, int(np.ceil(np.log2(n))))
-    low = (1 << bits) - 1
-    key = lax.bitcast_convert_type(score, int_type) & int_type(~low) | jnp.arange(n, dtype=int_type)
-    return jnp.max(key) & int_type(low)
-
-
 def _progressive(F, rho, areas, b, tol, max_iterations, transposed, progress):
     """Progressive refinement (Southwell): shoot the largest unshot quantity, one patch a shot.
 
@@ -760,8 +939,9 @@ def _progressive(F, rho, areas, b, tol, max_iterations, transposed, progress):
     ``sum |dB|`` by at least ``(1 - rho_i sum_j F_ij) |dB_i|`` without any
     reciprocity.
 
-    The loop state is channel-major, ``(C, N)``: XLA's CPU loops over ``(N, 3)``
-    arrays ran 2.5x slower (the short minor axis does not vectorise).
+    The loop state is channel-major, ``(C, N)``: loops over ``(N, 3)`` arrays ran
+    2.5x slower on the CPU (the short minor axis does not vectorise;
+    ``benchmarks/radiosity.py``, the ``progressive`` rows).
     """
     N, C = b.shape
     shoot_rows = F if transposed else F.T  # row i = where a shot from i lands; contiguous
@@ -780,7 +960,7 @@ def _progressive(F, rho, areas, b, tol, max_iterations, transposed, progress):
 
     def body(state):
         shot_total, dB, k, score, _ = state
-        i = _argmax_nonnegative(score)
+        i = argmax_nonnegative(score)
         d = lax.dynamic_index_in_dim(dB, i, axis=1, keepdims=False)  # (C,)
         row = lax.dynamic_index_in_dim(shoot_rows, i, axis=0, keepdims=False)  # (N,)
         if transposed:
