@@ -35,7 +35,8 @@ errors), ``residuals.png`` (target | fitted | residual of the kd fit) and
 ``out/fits/fit_attenuation_floor``).
 
 Neighbours: fit_phong_sphere.py (the same layout for a material), diffshade's
-fit.py (the scale convention, in its module docstring), lights.py (``Attenuation``).
+diffshade/fit/ (the scale convention of the attenuation fits), diffshade/scene/lights.py
+(``Attenuation``).
 """
 
 from __future__ import annotations
@@ -46,17 +47,21 @@ import os
 import sys
 import time
 
+import jax
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # fits/_common.py, however this is run
-from _common import positive_int as _positive_int, json_ready as _json, write_json as _write_json  # noqa: E402
+import diffshade as ds
+from diffshade import metrics
+from diffshade.cli import positive_int_arg
+from diffshade.fit import plots as fitplots
+from diffshade.io import write_json
 
 NAME = "fit_attenuation_floor"
 #: The wrong start of (c, l, q): flat instead of 2 : 5 : 3, and c + l + q = 0.9 instead of 1.
 START_ATTENUATION = (0.3, 0.3, 0.3)
 #: The wrong start of kd in the second fit.
 START_KD = 0.3
-#: The issue's accuracy bar for Mitsuba targets.
+#: The accuracy bar for Mitsuba targets (tests/test_fits.py holds every Mitsuba fit to it).
 TOLERANCE = 0.03
 #: diffshade's samples per pixel side. Mitsuba's box filter integrates each pixel; under
 #: the light f_att curves fast, and 2 x 2 samples leave a bias of +1.7 % in c at 64^2
@@ -74,17 +79,15 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=os.path.join("out", "fits", NAME), metavar="DIR", help="output folder (default: %(default)s)")
     p.add_argument("--quick", action="store_true", help="64 x 64 pixels (for tests)")
     p.add_argument("--target", choices=("mitsuba", "diffshade"), default="mitsuba", help="who renders the target (default: mitsuba)")
-    p.add_argument("--size", type=_positive_int, default=None, metavar="N", help="film N x N pixels (default 128; 64 with --quick)")
-    p.add_argument("--spp", type=_positive_int, default=256, help="Mitsuba samples per pixel per pass (default: 256)")
-    p.add_argument("--supersample", type=_positive_int, default=SUPERSAMPLE, metavar="S",
+    p.add_argument("--size", type=positive_int_arg, default=None, metavar="N", help="film N x N pixels (default 128; 64 with --quick)")
+    p.add_argument("--spp", type=positive_int_arg, default=256, help="Mitsuba samples per pixel per pass (default: 256)")
+    p.add_argument("--supersample", type=positive_int_arg, default=SUPERSAMPLE, metavar="S",
                    help=f"diffshade's S x S samples per pixel (default: {SUPERSAMPLE})")
     return p
 
 
 def _with(scene, attenuation, kd=None):
     """``scene`` with its light's attenuation replaced (and the floor's kd, if given)."""
-    import diffshade as ds
-
     p = scene.params
     light = p.lights[0]
     lights = (ds.PointLight(position=light.position, intensity=light.intensity, attenuation=ds.Attenuation(*attenuation)),)
@@ -102,13 +105,7 @@ def main(argv=None) -> dict:
     args = _parser().parse_args(argv)
     size = args.size or (64 if args.quick else 128)
 
-    import jax
-
     jax.config.update("jax_enable_x64", True)  # the 1e-6 recovery of synthetic targets is a float64 claim
-
-    import diffshade as ds
-    from diffshade import metrics
-    from diffshade.fit import plots as fitplots
 
     os.makedirs(args.out, exist_ok=True)
     truth_scene = ds.scenes.builtin("floor", width=size, height=size)
@@ -121,7 +118,9 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     noise_rms = None
     if args.target == "mitsuba":
-        import diffshade.mitsuba  # noqa: F401  (registers the attenuated_point emitter with Mitsuba)
+        # Mitsuba on first use (it costs seconds, and a diffshade target does not need it);
+        # importing diffshade.mitsuba registers the attenuated_point emitter with Mitsuba
+        import diffshade.mitsuba  # noqa: F401
 
         target = ds.mitsuba.reference(truth_scene, spp=args.spp, seed=0)
         second = ds.mitsuba.reference(truth_scene, spp=args.spp, seed=1)
@@ -208,7 +207,7 @@ def main(argv=None) -> dict:
         "noise": {"render_rms": noise_rms, "residual_rms": residual_rms},
         "mask": {"kind": "interior", "pixels": int(mask.sum())},
     }
-    _write_json(os.path.join(args.out, "fit.json"), data)
+    write_json(os.path.join(args.out, "fit.json"), data)
     print(f"wrote fit.json, residuals.png, convergence.png, convergence_alone.png in {args.out}")
     return {
         "truth": {"attenuation": true_att, "kd": true_kd, "shape": true_shape, "kd_expected": kd_expected},

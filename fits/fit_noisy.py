@@ -13,7 +13,7 @@ If the standard errors are calibrated, the z-score ``(fitted - true) / stderr``
 of every fitted coordinate is close to standard normal over the draws, so:
 
 - ``|fitted - true| <= 2 stderr`` in ``P(|Z| <= 2) = 95.45 %`` of the draws
-  (issue 4 requires at least 90 % over 100 draws);
+  (the calibration bar: at least 90 % over 100 draws);
 - the mean reported ``stderr`` equals the empirical standard deviation of the
   fitted values over the draws;
 - a histogram of the z-scores follows the standard normal density.
@@ -41,7 +41,7 @@ fitted values and standard errors, the coverage table), ``z_scores.png``
 ``out/fits/fit_noisy``).
 
 Neighbours: fit_two_lights.py (the same noise model), fit_phong_sphere.py (the
-same material from a Mitsuba image), diffshade's fit.py (``stderr``: the
+same material from a Mitsuba image), diffshade/fit/ (``stderr``: the
 Gauss-Newton covariance).
 """
 
@@ -53,10 +53,13 @@ import os
 import sys
 import time
 
+import jax
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # fits/_common.py, however this is run
-from _common import positive_int as _positive_int, write_json as _write_json  # noqa: E402
+import diffshade as ds
+from diffshade.cli import positive_int_arg
+from diffshade.fit import plots as fitplots
+from diffshade.io import write_figure, write_json
 
 NAME = "fit_noisy"
 PARAMS = ("ka", "kd", "ks", "n")
@@ -73,8 +76,8 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", default=os.path.join("out", "fits", NAME), metavar="DIR", help="output folder (default: %(default)s)")
     p.add_argument("--quick", action="store_true", help="32 x 32 pixels, 40 draws (for tests)")
-    p.add_argument("--size", type=_positive_int, default=None, metavar="N", help="film N x N pixels (default 64; 32 with --quick)")
-    p.add_argument("--draws", type=_positive_int, default=None, help="seeded noise draws (default 100; 40 with --quick)")
+    p.add_argument("--size", type=positive_int_arg, default=None, metavar="N", help="film N x N pixels (default 64; 32 with --quick)")
+    p.add_argument("--draws", type=positive_int_arg, default=None, help="seeded noise draws (default 100; 40 with --quick)")
     p.add_argument("--sigma", type=_fraction, default=0.02, help="relative noise level of each pixel (default: 0.02)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first draw's noise (default: 0)")
     return p
@@ -92,22 +95,6 @@ def _fraction(text: str) -> float:
     return value
 
 
-def _json(x):
-    if isinstance(x, dict):
-        return {k: _json(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json(v) for v in x]
-    a = np.asarray(x)
-    if a.dtype.kind in "fiu":
-        a = a.astype(np.float64)
-        if a.ndim == 0:
-            return float(a) if np.isfinite(a) else None
-        if a.ndim == 1:
-            return [float(v) if np.isfinite(v) else None for v in a]
-        return [_json(row) for row in a]
-    return x
-
-
 def _flat(values: dict) -> np.ndarray:
     """The fitted coordinates in ``FitResult.labels`` order."""
     return np.concatenate([np.atleast_1d(np.asarray(values[k], float)) for k in PARAMS])
@@ -120,9 +107,7 @@ def binomial_cdf(k: int, n: int, p: float) -> float:
 
 def _z_figure(path, z, labels, coverage, draws, sigma, size):
     """Pooled z-score histogram against N(0, 1) | per-parameter histograms | coverage per coordinate."""
-    from matplotlib.figure import Figure
-
-    from diffshade.io.images import write_figure
+    from matplotlib.figure import Figure  # matplotlib: an optional dependency, needed for this figure only
 
     fig = Figure(figsize=(15.0, 4.4), dpi=100, layout="constrained")
     ax_all, ax_par, ax_cov = fig.subplots(1, 3)
@@ -150,7 +135,7 @@ def _z_figure(path, z, labels, coverage, draws, sigma, size):
     ax_cov.axhline(100.0 * COVERAGE_2SIGMA, color="k", lw=1.2, zorder=4, label="95.45 % (calibrated)")
     ax_cov.axhspan(100.0 * COVERAGE_2SIGMA - band, min(100.0, 100.0 * COVERAGE_2SIGMA + band), color="g", alpha=0.2,
                    zorder=3, label="+-2 binomial s.d.")
-    ax_cov.axhline(90.0, color="r", lw=1.0, ls="--", zorder=4, label="issue 4: >= 90 %")
+    ax_cov.axhline(90.0, color="r", lw=1.0, ls="--", zorder=4, label="bar: >= 90 %")
     ax_cov.set_xticks(x, labels, rotation=45, fontsize=8)
     ax_cov.set_ylim(max(0.0, 100.0 * float(coverage.min()) - 10.0), 100.5)
     ax_cov.set_ylabel("% of draws with |fitted - true| <= 2 stderr")
@@ -164,12 +149,7 @@ def main(argv=None) -> dict:
     size = args.size or (32 if args.quick else 64)
     draws = args.draws or (40 if args.quick else 100)
 
-    import jax
-
     jax.config.update("jax_enable_x64", True)
-
-    import diffshade as ds
-    from diffshade.fit import plots as fitplots
 
     os.makedirs(args.out, exist_ok=True)
     truth_scene = ds.scenes.builtin("sphere", width=size, height=size)
@@ -223,7 +203,7 @@ def main(argv=None) -> dict:
               f"{coverage[j]:>7.1%} {tail:>17.3g}")
     print(
         f"coverage of +-2 stderr: {coverage.min():.1%} ... {coverage.max():.1%} over the coordinates, "
-        f"pooled {covered.mean():.2%} (calibrated: {COVERAGE_2SIGMA:.2%}; issue 4: >= 90 %); "
+        f"pooled {covered.mean():.2%} (calibrated: {COVERAGE_2SIGMA:.2%}; bar: >= 90 %); "
         f"mean stderr / spread {np.min(mean_se / spread):.3f} ... {np.max(mean_se / spread):.3f} "
         f"(1 +- {1 / math.sqrt(2 * (draws - 1)):.3f} expected); the fit's noise estimate sigma "
         f"{np.mean(sigmas):.5f} (true {args.sigma})"
@@ -252,7 +232,7 @@ def main(argv=None) -> dict:
         draw_values=values, draw_stderr=errors, calibration=table, pooled_coverage=float(covered.mean()),
         seconds_per_draw=seconds, converged_draws=int(sum(converged)),
     )
-    _write_json(os.path.join(args.out, "fit.json"), data)
+    write_json(os.path.join(args.out, "fit.json"), data)
     print(f"wrote fit.json, z_scores.png, residuals.png, convergence.png in {args.out}")
     return {
         "truth": truth,

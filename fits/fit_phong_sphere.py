@@ -30,7 +30,7 @@ pixel, the highlight, which is also where ``ks`` and ``n`` are decided.)
 
 ``--target diffshade`` fits diffshade's own noise-free render instead (at the
 same supersampling): then the truth comes back to float64 rounding (1e-6 is
-the issue's bar).
+the bar tests/test_fits.py holds synthetic fits to).
 
 Usage:
     python fits/fit_phong_sphere.py                 # 128 x 128, 256 spp, 3 seeds
@@ -42,7 +42,7 @@ noise measures), ``residuals.png`` (target | fitted | residual) and
 ``convergence.png`` into ``--out`` (default ``out/fits/fit_phong_sphere``).
 
 Neighbours: fit_two_lights.py and fit_noisy.py (the same sphere), diffshade's
-fit.py (the solver), mitsuba/ (the reference), fitplots.py (the figures).
+fit/ (the solver), mitsuba/ (the reference), fit/plots.py (the figures).
 """
 
 from __future__ import annotations
@@ -52,17 +52,21 @@ import os
 import sys
 import time
 
+import jax
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # fits/_common.py, however this is run
-from _common import positive_int as _positive_int, json_ready as _json, write_json as _write_json  # noqa: E402
+import diffshade as ds
+from diffshade import metrics
+from diffshade.cli import positive_int_arg
+from diffshade.fit import plots as fitplots
+from diffshade.io import write_json
 
 NAME = "fit_phong_sphere"
 PARAMS = ("ka", "kd", "ks", "n")
 #: The wrong start (grey values, a low exponent): what the fit must recover from.
 START = {"ka": 0.5, "kd": 0.3, "ks": 0.1, "n": 10.0}
 FORMS = ("classic", "modified", "blinn")
-#: The issue's accuracy bar for Mitsuba targets (largest relative error of any fitted value).
+#: The accuracy bar for Mitsuba targets (largest relative error of any fitted value; tests/test_fits.py).
 TOLERANCE = 0.03
 
 
@@ -76,18 +80,16 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="64 x 64 pixels and 2 seeds (for tests: ~10 s)")
     p.add_argument("--form", choices=FORMS, default="classic", help="Phong form of the material (default: classic)")
     p.add_argument("--target", choices=("mitsuba", "diffshade"), default="mitsuba", help="who renders the target (default: mitsuba)")
-    p.add_argument("--size", type=_positive_int, default=None, metavar="N", help="film N x N pixels (default 128; 64 with --quick)")
-    p.add_argument("--spp", type=_positive_int, default=256, help="Mitsuba samples per pixel per pass (default: 256)")
-    p.add_argument("--seeds", type=_positive_int, default=None, metavar="K",
+    p.add_argument("--size", type=positive_int_arg, default=None, metavar="N", help="film N x N pixels (default 128; 64 with --quick)")
+    p.add_argument("--spp", type=positive_int_arg, default=256, help="Mitsuba samples per pixel per pass (default: 256)")
+    p.add_argument("--seeds", type=positive_int_arg, default=None, metavar="K",
                    help="independent Mitsuba renders: seed 0 is fitted, all K give the noise (default 3; 2 with --quick)")
-    p.add_argument("--supersample", type=_positive_int, default=2, metavar="S", help="diffshade's S x S samples per pixel (default: 2)")
+    p.add_argument("--supersample", type=positive_int_arg, default=2, metavar="S", help="diffshade's S x S samples per pixel (default: 2)")
     return p
 
 
 def _truth_and_start(size: int, form: str):
     """The built-in sphere (the truth), its material values, and the same scene with the START material."""
-    import diffshade as ds
-
     truth_scene = ds.scenes.builtin("sphere", width=size, height=size, form=form)
     m = truth_scene.shapes[0].material
     truth = {"ka": np.asarray(m.ka, float), "kd": np.asarray(m.kd, float), "ks": np.asarray(m.ks, float), "n": float(m.n)}
@@ -125,13 +127,7 @@ def main(argv=None) -> dict:
     if args.target == "diffshade":
         seeds = 1  # a noise-free target has no seeds
 
-    import jax
-
     jax.config.update("jax_enable_x64", True)  # the 1e-6 recovery of synthetic targets is a float64 claim
-
-    import diffshade as ds
-    from diffshade import metrics
-    from diffshade.fit import plots as fitplots
 
     os.makedirs(args.out, exist_ok=True)
     truth_scene, truth, start_scene = _truth_and_start(size, args.form)
@@ -139,7 +135,9 @@ def main(argv=None) -> dict:
 
     t0 = time.perf_counter()
     if args.target == "mitsuba":
-        import diffshade.mitsuba  # noqa: F401  (registers the phong plugin with Mitsuba)
+        # Mitsuba on first use (it costs seconds, and a diffshade target does not need it);
+        # importing diffshade.mitsuba registers the phong plugin with Mitsuba
+        import diffshade.mitsuba  # noqa: F401
 
         targets = [ds.mitsuba.reference(truth_scene, spp=args.spp, seed=s) for s in range(seeds)]
         what = f"Mitsuba ({args.spp} spp per pass, box filter, seed 0 of {seeds})"
@@ -212,7 +210,7 @@ def main(argv=None) -> dict:
         mask={"kind": "interior", "pixels": int(mask.sum())},
         noise={"render_rms": noise_rms, "residual_rms": residual_rms, "seed_spread": spread},
     )
-    _write_json(os.path.join(args.out, "fit.json"), data)
+    write_json(os.path.join(args.out, "fit.json"), data)
     print(f"wrote fit.json, residuals.png, convergence.png in {args.out}")
     return {
         "truth": truth,

@@ -38,7 +38,7 @@ residual, joint fit) and ``convergence.png`` into ``--out`` (default
 ``out/fits/fit_two_lights``).
 
 Neighbours: fit_phong_sphere.py (the same sphere from one Mitsuba image),
-fit_noisy.py (the calibration of these standard errors), diffshade's fit.py.
+fit_noisy.py (the calibration of these standard errors), diffshade/fit/.
 """
 
 from __future__ import annotations
@@ -47,10 +47,13 @@ import argparse
 import os
 import sys
 
+import jax
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # fits/_common.py, however this is run
-from _common import positive_int as _positive_int, json_ready as _json, write_json as _write_json  # noqa: E402
+import diffshade as ds
+from diffshade.cli import positive_int_arg
+from diffshade.fit import plots as fitplots
+from diffshade.io import write_json
 
 NAME = "fit_two_lights"
 PARAMS = ("kd", "ks", "n")
@@ -67,7 +70,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", default=os.path.join("out", "fits", NAME), metavar="DIR", help="output folder (default: %(default)s)")
     p.add_argument("--quick", action="store_true", help="48 x 48 pixels (for tests)")
-    p.add_argument("--size", type=_positive_int, default=None, metavar="N", help="film N x N pixels (default 128; 48 with --quick)")
+    p.add_argument("--size", type=positive_int_arg, default=None, metavar="N", help="film N x N pixels (default 128; 48 with --quick)")
     p.add_argument("--sigma", type=_fraction, default=0.02, help="relative noise level of each pixel (default: 0.02; 0: noise-free)")
     p.add_argument("--seed", type=int, default=0, help="seed of the noise (default: 0)")
     return p
@@ -122,12 +125,7 @@ def main(argv=None) -> dict:
     args = _parser().parse_args(argv)
     size = args.size or (48 if args.quick else 128)
 
-    import jax
-
     jax.config.update("jax_enable_x64", True)
-
-    import diffshade as ds
-    from diffshade.fit import plots as fitplots
 
     os.makedirs(args.out, exist_ok=True)
     scene_a = ds.scenes.builtin("sphere", width=size, height=size)
@@ -194,7 +192,7 @@ def main(argv=None) -> dict:
         "lights": {"a": np.asarray(light_a.position, float), "b": list(LIGHT_B)},
         "sigma": args.sigma, "seed": args.seed, "size": size,
     }
-    _write_json(os.path.join(args.out, "fit.json"), data)
+    write_json(os.path.join(args.out, "fit.json"), data)
     print(f"wrote fit.json, residuals.png, convergence.png in {args.out}")
     return {
         "truth": truth,

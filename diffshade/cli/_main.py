@@ -11,7 +11,7 @@
 ``SCENE`` is a built-in scene's name or a Mitsuba scene file (``.xml``, read by
 ``diffshade.load``); for ``fit`` its values are the starting point.
 
-``OUT``'s extension picks the format (imageio.py): ``.png`` tone-mapped sRGB,
+``OUT``'s extension picks the format (io/images.py): ``.png`` tone-mapped sRGB,
 ``.exr`` / ``.npy`` linear float32. A user error (unknown scene, unsupported
 extension, unwritable path, a target the fit refuses) is one line on stderr and
 exit status 2, never a traceback; anything else is a bug and keeps its
@@ -41,17 +41,19 @@ Every timing printed separates the two stages of DESIGN.md: the geometry stage
 the shading stage (the compiled, differentiable part a fit calls in a loop),
 whose first call also pays the JIT compilation.
 
-Neighbours: scenes.py (the built-in scenes), render.py (``prepare``), fit.py
-(``fit``, ``FitResult``), fitplots.py (the fit figures), imageio.py (files),
-metrics.py (masks, error measures), mitsuba/ (``load``, ``reference``,
-``compare``).
+Neighbours: scene/builtin.py (the built-in scenes), render/ (``prepare``), fit/
+(``fit``, ``FitResult``; fit/plots.py, the fit figures), io/images.py (files),
+io/results.py (FIT.json), io/metrics.py (masks, error measures), mitsuba/
+(``load``, ``reference``, ``compare``).
+
+Mitsuba and matplotlib are imported inside the functions that use them: loading
+Mitsuba costs seconds that ``render``, ``fit`` and ``scenes`` never need, and
+matplotlib is only needed for figures.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import os
 import re
 import statistics
@@ -60,17 +62,39 @@ import tempfile
 import time
 import warnings
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import __version__, load
+from .._validate import positive_int_arg
+from ..fit import SOLVERS, convergence_figure, coordinates, demo_figure, fit, residual_figure
+from ..io import (
+    check_extension,
+    image_errors,
+    read_image,
+    scene_interior_mask,
+    srgb_decode,
+    srgb_encode,
+    to_srgb8,
+    write_figure,
+    write_image,
+    write_json,
+)
+from ..render import prepare
+from ..scene import Phong, Scene
+from ..scene import builtin as scenes
+
 __all__ = ["main"]
 
 SHADINGS = ("flat", "gouraud", "phong")
-SOLVERS = ("lm", "gauss_newton", "dogleg", "bfgs")  # fit.SOLVERS, without importing JAX for --help
 DEFAULT_DEMO_SCENE = "three_lights"
 
 # The fitting demo (``diffshade demo``): Mitsuba renders the built-in sphere, whose
 # material is the hidden truth; the fit starts from DEMO_START. 256 spp per render
 # (two renders, seeds 0 and 1, averaged) leave a Mitsuba noise of 0.058 % relative
 # RMSE on the interior pixels at 128 x 128 (measured from the two renders), far
-# below 1 %; each render takes ~0.7 s on 2 cores.
+# below 1 %, and each render takes well under a second.
 DEMO_FIT_SCENE = "sphere"
 DEMO_PARAMS = ("ka", "kd", "ks", "n")
 DEMO_START = {"ka": 0.5, "kd": 0.5, "ks": 0.1, "n": 5.0}
@@ -81,7 +105,7 @@ DEMO_SPP = 256
 # 128^2, 2 x 256 spp (relative error of ks, n): S = 1: 0.71 %, 0.86 %; S = 2: 0.13 %,
 # 0.23 %; S = 3: 0.01 %, 0.11 % at twice S = 2's solve time.
 DEMO_SUPERSAMPLE = 2
-#: The demo's accuracy claim (issue 4): Mitsuba targets recovered within 3 %.
+#: The demo's accuracy claim: Mitsuba targets recovered within 3 % (the bar tests/test_fits.py holds the fits to).
 DEMO_TOLERANCE = 0.03
 
 
@@ -92,24 +116,9 @@ class UserError(Exception):
 # --------------------------------------------------------------------------- helpers
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return value
-
-
 def _scene(name: str, width=None, height=None):
     """A built-in scene by name, or a Mitsuba scene file (``.xml``) through ``diffshade.load``."""
-    from ..scene import builtin as scenes
-
     if name.lower().endswith(".xml"):
-        from .. import load
-        from ..scene import Scene
-
         try:
             scene = load(name)
         except FileNotFoundError as e:
@@ -141,8 +150,6 @@ def _make_folder(folder: str) -> None:
 
 
 def _write(path: str, image) -> None:
-    from ..io import write_image
-
     try:
         write_image(path, image)
     except OSError as e:
@@ -150,8 +157,6 @@ def _write(path: str, image) -> None:
 
 
 def _block(x):
-    import jax
-
     return jax.block_until_ready(x)
 
 
@@ -159,8 +164,6 @@ class _Timed:
     """One shading algorithm on one scene: the renderer, its image and what each stage cost."""
 
     def __init__(self, scene, shading: str, supersample: int, repeats: int, geometry_of=None):
-        from ..render import prepare
-
         t0 = time.perf_counter()
         if geometry_of is None:
             self.renderer = _block(prepare(scene, shading=shading, supersample=supersample))
@@ -186,8 +189,6 @@ class _Timed:
 
 
 def _device_line() -> str:
-    import jax
-
     devices = jax.devices()
     return f"jax {jax.__version__} on {jax.default_backend()} ({len(devices)} x {devices[0].device_kind})"
 
@@ -196,13 +197,9 @@ def _device_line() -> str:
 
 
 def _cmd_render(args) -> int:
-    from ..io import check_extension
-
     check_extension(args.output)  # before any work: a typo costs nothing
     scene = _scene(args.name, args.width, args.height)
     _make_folder(os.path.dirname(args.output))
-
-    from ..render import prepare
 
     t0 = time.perf_counter()
     renderer = _block(prepare(scene, shading=args.shading, supersample=args.supersample))
@@ -229,8 +226,6 @@ def _cmd_render(args) -> int:
 
 def _enable_float64() -> None:
     """Fits run with JAX's float64 on: the solver's iterate and (by default) the shading stage."""
-    import jax
-
     # Not at import time (STYLE.md): only the commands that fit switch it on, before any array exists.
     jax.config.update("jax_enable_x64", True)
 
@@ -269,8 +264,6 @@ def _quantisation(x: float) -> float:
     The stored level is ``round(255 sRGB(x))``: at most half a level (0.5/255) from
     the encoded value, so the decoded value lies in ``decode(sRGB(x) +- 0.5/255)``.
     """
-    from ..io import srgb_decode, srgb_encode
-
     v = float(srgb_encode(x))
     half = 0.5 / 255.0
     lo, hi = float(srgb_decode(max(v - half, 0.0))), float(srgb_decode(min(v + half, 1.0)))
@@ -279,8 +272,6 @@ def _quantisation(x: float) -> float:
 
 def _png_note(path: str, target) -> str:
     """The warning for a PNG target, with its quantisation error computed from the sRGB curve."""
-    import numpy as np
-
     positive = target[target > 0]
     median = float(np.median(positive)) if positive.size else 0.5
     clipped = int(np.sum(np.any(target >= 1.0, axis=-1)))
@@ -297,8 +288,6 @@ def _png_note(path: str, target) -> str:
 
 def _read_target(path: str):
     """The target image (linear), or a one-line error naming the file; PNG: the quantisation warning."""
-    from ..io import read_image
-
     with warnings.catch_warnings():
         # read_image's generic PNG warning is replaced by _png_note's, which quantifies it
         warnings.filterwarnings("ignore", message=r".*PNG holds 8-bit sRGB", category=UserWarning)
@@ -315,13 +304,9 @@ def _read_target(path: str):
 
 def _mask(spec: str, scene):
     """``--mask``: None (``covered``: the fit's default), the scene's interior pixels, or an ``(H, W)`` .npy file."""
-    import numpy as np
-
     if spec == "covered":
         return None
     if spec == "interior":
-        from ..io import scene_interior_mask
-
         return scene_interior_mask(scene)
     if not spec.lower().endswith(".npy"):
         raise UserError(f"--mask must be 'covered', 'interior' or a .npy file of (H, W) booleans, got {spec!r}")
@@ -345,8 +330,6 @@ def _warn_line(message: str) -> None:
 
 def _numbers(value) -> str:
     """``0.2,0.3,0.25``: a value's components to 4 significant digits."""
-    import numpy as np
-
     return ",".join(f"{x:.4g}" for x in np.atleast_1d(np.asarray(value, dtype=float)))
 
 
@@ -359,39 +342,15 @@ def _progress_line(step: int, loss: float, values: dict) -> None:
     print(f"step {step:>3}  loss {loss:.4e}  {_compact(values)}", file=sys.stderr, flush=True)
 
 
-def _json_ready(x):
-    """``x`` with numpy values as Python ones and non-finite floats as None (strict JSON has no inf/NaN)."""
-    import numpy as np
-
-    if isinstance(x, dict):
-        return {str(k): _json_ready(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_ready(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _json_ready(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(x) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    return x
-
-
 def _write_json(path: str, data: dict) -> None:
-    from ..io import atomic_output
-
-    text = json.dumps(_json_ready(data), indent=2, allow_nan=False)
     try:
-        with atomic_output(path) as tmp:
-            with open(tmp, "w", encoding="utf-8") as f:
-                f.write(text + "\n")
+        write_json(path, data)
     except OSError as e:
         raise UserError(f"cannot write {path!r}: {e.strerror or e}") from None
 
 
 def _run_fit(scene, target, names, **options):
     """``diffshade.fit`` with its ValueErrors as user errors and its warnings as stderr lines."""
-    from ..fit import fit
-
     caught = []
     try:
         with warnings.catch_warnings(record=True) as caught:
@@ -412,8 +371,6 @@ def _run_fit(scene, target, names, **options):
 
 def _covered(renderer, supersample: int):
     """``(H, W)`` bool: pixels some geometry covers in at least one of their samples (the fit's default mask)."""
-    import numpy as np
-
     hit = np.asarray(renderer.gbuffer.hit)
     H, W = hit.shape[0] // supersample, hit.shape[1] // supersample
     return hit.reshape(H, supersample, W, supersample).any(axis=(1, 3))
@@ -421,24 +378,18 @@ def _covered(renderer, supersample: int):
 
 def _fitted_render(result, shading: str, supersample: int, dtype=None):
     """The render at the fitted values, and the pixels it covers."""
-    from ..render import prepare
-
     scene = result.scene
     renderer = prepare(scene, shading=shading, supersample=supersample, dtype=dtype)
     return _block(renderer(scene.params)), _covered(renderer, supersample)
 
 
 def _cmd_fit(args) -> int:
-    import numpy as np
-
     names = _names(args.params, "--params")
     grey = _names(args.grey, "--grey") if args.grey else []
     _check_output_file(args.out)  # before any work: a typo in the output path costs nothing
     if args.plot:
         _probe_folder(args.plot, f"--plot {args.plot!r}")
     _enable_float64()
-    import jax.numpy as jnp
-
     scene = _scene(args.scene)
     target = _read_target(args.target)
     mask = _mask(args.mask, scene)
@@ -484,8 +435,6 @@ def _cmd_fit(args) -> int:
 
     written = [args.out]
     if args.plot:
-        from ..fit import convergence_figure, residual_figure
-
         image, covered = _fitted_render(result, args.shading, args.supersample, dtype)
         shown = covered if mask is None else mask
         for name, draw in (
@@ -512,8 +461,6 @@ def _cmd_fit(args) -> int:
 
 def _exposure(image):
     """A scale that brings a dim component image up to a visible range, and its label."""
-    import numpy as np
-
     peak = float(np.max(image))
     if peak <= 0.0:
         return 1.0, " (zero)"
@@ -525,10 +472,9 @@ def _exposure(image):
 
 def _shading_figure(path, scene_name, timed, components, components_s):
     """Shading algorithms side by side (top), Phong shading's three terms (bottom)."""
-    import numpy as np
-    from matplotlib.figure import Figure  # no pyplot: no global backend state, Agg canvas
-
-    from ..io import to_srgb8, write_figure
+    # matplotlib is imported where a figure is drawn (an optional dependency: rendering and fitting
+    # work without it); no pyplot: no global backend state, an Agg canvas
+    from matplotlib.figure import Figure
 
     H, W = timed[0].image.shape[:2]
     aspect = H / W
@@ -587,10 +533,6 @@ def _shading_demo(args, out) -> None:
 
 def _demo_table(truth: dict, start: dict, result) -> list:
     """Rows ``label, true, start, fitted, stderr, relative error`` of every fitted coordinate."""
-    import numpy as np
-
-    from ..fit import coordinates
-
     labels, fitted = coordinates(result.params)
     _, err = coordinates(result.stderr)
     shape = {k: np.shape(v) for k, v in result.params.items()}
@@ -600,34 +542,58 @@ def _demo_table(truth: dict, start: dict, result) -> list:
     return list(zip(labels, true, first, fitted, err, rel))
 
 
+def _demo_target(truth_scene, spp: int):
+    """The demo's target, its interior mask, Mitsuba's noise on it and Mitsuba's time.
+
+    Two independent Mitsuba renders (seeds 0, 1), averaged; their difference
+    measures Mitsuba's noise (io/metrics.py, ``noise_rel_rmse``).
+    """
+    # Mitsuba is imported on first use: loading it costs seconds, and render and fit do not need it
+    from ..mitsuba import reference
+
+    t0 = time.perf_counter()
+    first = reference(truth_scene, spp, seed=0)
+    second = reference(truth_scene, spp, seed=1)
+    target = 0.5 * (first + second)
+    mitsuba_s = time.perf_counter() - t0
+    mask = scene_interior_mask(truth_scene)
+    noise = image_errors(first, first, mask, reference2=second).noise_rel_rmse
+    return target, mask, noise, mitsuba_s
+
+
+def _print_demo_result(rows: list, result, supersample: int, mitsuba_s: float):
+    """The true / start / fitted / stderr table, the verdict and the fit's times; returns the worst row."""
+    print(f"{'value':<7} {'true':>9} {'start':>9} {'fitted':>11} {'stderr':>10} {'rel. error':>11}")
+    for label, t, s, f, e, r in rows:
+        print(f"{label:<7} {t:>9.4g} {s:>9.4g} {f:>11.6g} {e:>10.2g} {r:>11.2e}")
+    worst = max(rows, key=lambda row: row[5])
+    verdict = "all within" if worst[5] <= DEMO_TOLERANCE else "NOT all within"
+    print(
+        f"{verdict} {100 * DEMO_TOLERANCE:g}% of the truth (largest: {worst[0]} {100 * worst[5]:.2f}%); "
+        "stderr reflects Mitsuba's noise only, not the pixel-filter difference (box vs "
+        f"{supersample}x{supersample} samples)"
+    )
+    s = result.seconds
+    print(
+        f"fit: {'converged' if result.converged else 'NOT converged'} in {result.iterations} steps, "
+        f"{s['total']:.2f} s (geometry {s['geometry']:.2f}, compile {s['compile']:.2f}, "
+        f"solve {s['solve']:.3f}, start scan {s['init']:.2f}); Mitsuba {mitsuba_s:.2f} s"
+    )
+    return worst
+
+
 def _cmd_demo(args) -> int:
     out = args.out
     _make_folder(out)
     _enable_float64()
     t_demo = time.perf_counter()
 
-    import numpy as np
-
-    from ..scene import builtin as scenes
-    from ..scene import Phong
-    from ..io import image_errors, scene_interior_mask
-    from ..mitsuba import reference
-
     width = args.width or DEMO_SIZE
     height = args.height or DEMO_SIZE
     truth_scene = scenes.builtin(DEMO_FIT_SCENE, width=width, height=height)
     m = truth_scene.shapes[0].material
     truth = {"ka": np.asarray(m.ka), "kd": np.asarray(m.kd), "ks": np.asarray(m.ks), "n": float(m.n)}
-
-    # The target: two independent Mitsuba renders (seeds 0, 1), averaged; their difference
-    # measures Mitsuba's noise (metrics.py, noise_rel_rmse).
-    t0 = time.perf_counter()
-    first = reference(truth_scene, args.spp, seed=0)
-    second = reference(truth_scene, args.spp, seed=1)
-    target = 0.5 * (first + second)
-    mitsuba_s = time.perf_counter() - t0
-    mask = scene_interior_mask(truth_scene)
-    noise = image_errors(first, first, mask, reference2=second).noise_rel_rmse
+    target, mask, noise, mitsuba_s = _demo_target(truth_scene, args.spp)
 
     # The wrong start: the same scene, every material value replaced.
     params = truth_scene.params
@@ -652,30 +618,12 @@ def _cmd_demo(args) -> int:
     fitted, _ = _fitted_render(result, "phong", args.supersample)
     fitted = np.asarray(fitted)
 
-    rows = _demo_table(truth, DEMO_START, result)
-    print(f"{'value':<7} {'true':>9} {'start':>9} {'fitted':>11} {'stderr':>10} {'rel. error':>11}")
-    for label, t, s, f, e, r in rows:
-        print(f"{label:<7} {t:>9.4g} {s:>9.4g} {f:>11.6g} {e:>10.2g} {r:>11.2e}")
-    worst = max(rows, key=lambda row: row[5])
-    verdict = "all within" if worst[5] <= DEMO_TOLERANCE else "NOT all within"
-    print(
-        f"{verdict} {100 * DEMO_TOLERANCE:g}% of the truth (largest: {worst[0]} {100 * worst[5]:.2f}%); "
-        "stderr reflects Mitsuba's noise only, not the pixel-filter difference (box vs "
-        f"{args.supersample}x{args.supersample} samples)"
-    )
-    s = result.seconds
-    print(
-        f"fit: {'converged' if result.converged else 'NOT converged'} in {result.iterations} steps, "
-        f"{s['total']:.2f} s (geometry {s['geometry']:.2f}, compile {s['compile']:.2f}, "
-        f"solve {s['solve']:.3f}, start scan {s['init']:.2f}); Mitsuba {mitsuba_s:.2f} s"
-    )
-
-    from ..fit import demo_figure
+    worst = _print_demo_result(_demo_table(truth, DEMO_START, result), result, args.supersample, mitsuba_s)
 
     figure = os.path.join(out, "demo.png")
     title = (
         f"diffshade fits ka, kd, ks, n of the '{DEMO_FIT_SCENE}' scene to a Mitsuba render ({width}x{height}, "
-        f"2 x {args.spp} spp) from a wrong start: {result.iterations} steps, {s['total']:.1f} s; "
+        f"2 x {args.spp} spp) from a wrong start: {result.iterations} steps, {result.seconds['total']:.1f} s; "
         f"largest error {worst[0]} {100 * worst[5]:.2f}%\n"
         + ";  ".join(f"{k} {_numbers(result.params[k])} (true {_numbers(truth[k])})" for k in DEMO_PARAMS)
     )
@@ -704,9 +652,7 @@ def _cmd_demo(args) -> int:
 
 
 def _scene_summaries() -> dict:
-    """One-line descriptions of the built-in scenes, from scenes.py's docstring."""
-    from ..scene import builtin as scenes
-
+    """One-line descriptions of the built-in scenes, from scene/builtin.py's docstring."""
     doc = scenes.__doc__ or ""
     found = {}
     for m in re.finditer(r"^- ``(\w+)``: (.*?)(?=^- ``|\n\s*\n|\Z)", doc, flags=re.M | re.S):
@@ -715,8 +661,6 @@ def _scene_summaries() -> dict:
 
 
 def _cmd_scenes(args) -> int:
-    from ..scene import builtin as scenes
-
     summaries = _scene_summaries()
     width = max(len(n) for n in scenes.NAMES)
     for name in scenes.NAMES:
@@ -741,6 +685,7 @@ def _cmd_compare(args) -> int:
     out = args.out or os.path.join("out", "compare", _scene_label(args.scene))
     _make_folder(out)
 
+    # Mitsuba is imported on first use: loading it costs seconds, and render and fit do not need it
     from ..mitsuba import compare, comparison_figure, error_table
 
     c = compare(scene, spp=args.spp, shading=args.shading, supersample=args.supersample, variant=args.variant)
@@ -784,29 +729,8 @@ fitting work where it can be.
 """
 
 
-def _parser() -> argparse.ArgumentParser:
-    from .. import __version__
-
-    parser = argparse.ArgumentParser(
-        prog="diffshade",
-        description="A differentiable renderer in JAX for material fitting, cross-checked against Mitsuba 3.",
-    )
-    parser.add_argument("--version", action="version", version=f"diffshade {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-
-    size = argparse.ArgumentParser(add_help=False)
-    size.add_argument("--width", type=_positive_int, default=None, help="film width in pixels (scene default: 256)")
-    size.add_argument("--height", type=_positive_int, default=None, help="film height in pixels (scene default: 256)")
-    size.add_argument(
-        "--supersample", type=_positive_int, default=1, metavar="S", help="S x S box-filtered samples per pixel"
-    )
-
-    p = sub.add_parser("render", parents=[size], help="render a scene to .png, .exr or .npy")
-    p.add_argument("name", metavar="SCENE", help="a built-in scene (see `diffshade scenes`) or a Mitsuba scene file (.xml)")
-    p.add_argument("-o", "--output", required=True, metavar="OUT", help="output file: .png (sRGB), .exr or .npy (linear)")
-    p.add_argument("--shading", choices=SHADINGS, default="phong", help="shading algorithm (default: phong)")
-    p.set_defaults(run=_cmd_render)
-
+def _add_fit_parser(sub) -> None:
+    """``diffshade fit``'s options (DESIGN.md's contract: SCENE TARGET --params ... --out FIT.json)."""
     p = sub.add_parser(
         "fit",
         help="fit material and light values of a scene to a target image",
@@ -838,13 +762,37 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--loss", choices=("l2", "huber"), default="l2", help="least squares (default) or robust Huber loss")
     p.add_argument("--shading", choices=SHADINGS, default="phong", help="shading algorithm (default: phong)")
     p.add_argument(
-        "--supersample", type=_positive_int, default=1, metavar="S", help="S x S samples per pixel (as the target was made)"
+        "--supersample", type=positive_int_arg, default=1, metavar="S", help="S x S samples per pixel (as the target was made)"
     )
-    p.add_argument("--max-steps", type=_positive_int, default=None, metavar="N", help="solver step limit (default 100; BFGS 1000)")
+    p.add_argument("--max-steps", type=positive_int_arg, default=None, metavar="N", help="solver step limit (default 100; BFGS 1000)")
     p.add_argument("--float32", action="store_true", help="shade in float32 (faster, ~1e-6 relative accuracy); default float64")
     p.add_argument("--plot", default=None, metavar="DIR", help="also write convergence.png and residuals.png into DIR")
     p.add_argument("--quiet", action="store_true", help="no progress lines (warnings and the final table still show)")
     p.set_defaults(run=_cmd_fit)
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="diffshade",
+        description="A differentiable renderer in JAX for material fitting, cross-checked against Mitsuba 3.",
+    )
+    parser.add_argument("--version", action="version", version=f"diffshade {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    size = argparse.ArgumentParser(add_help=False)
+    size.add_argument("--width", type=positive_int_arg, default=None, help="film width in pixels (scene default: 256)")
+    size.add_argument("--height", type=positive_int_arg, default=None, help="film height in pixels (scene default: 256)")
+    size.add_argument(
+        "--supersample", type=positive_int_arg, default=1, metavar="S", help="S x S box-filtered samples per pixel"
+    )
+
+    p = sub.add_parser("render", parents=[size], help="render a scene to .png, .exr or .npy")
+    p.add_argument("name", metavar="SCENE", help="a built-in scene (see `diffshade scenes`) or a Mitsuba scene file (.xml)")
+    p.add_argument("-o", "--output", required=True, metavar="OUT", help="output file: .png (sRGB), .exr or .npy (linear)")
+    p.add_argument("--shading", choices=SHADINGS, default="phong", help="shading algorithm (default: phong)")
+    p.set_defaults(run=_cmd_render)
+
+    _add_fit_parser(sub)
 
     p = sub.add_parser(
         "demo",
@@ -859,13 +807,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--scene", default=DEFAULT_DEMO_SCENE, metavar="NAME", help=f"built-in scene of the shading part (default: {DEFAULT_DEMO_SCENE})"
     )
-    p.add_argument("--repeats", type=_positive_int, default=10, help="warm shading calls timed per algorithm (default: 10)")
+    p.add_argument("--repeats", type=positive_int_arg, default=10, help="warm shading calls timed per algorithm (default: 10)")
     p.add_argument("--fit-only", action="store_true", help="only the fitting demo, no shading comparison")
     # Hidden: make the demo small for tests (fit at DEMO_SIZE^2 and the shading part at the scene's size by default).
-    p.add_argument("--width", type=_positive_int, default=None, help=argparse.SUPPRESS)
-    p.add_argument("--height", type=_positive_int, default=None, help=argparse.SUPPRESS)
-    p.add_argument("--spp", type=_positive_int, default=DEMO_SPP, help=argparse.SUPPRESS)
-    p.add_argument("--supersample", type=_positive_int, default=DEMO_SUPERSAMPLE, help=argparse.SUPPRESS)
+    p.add_argument("--width", type=positive_int_arg, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--height", type=positive_int_arg, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--spp", type=positive_int_arg, default=DEMO_SPP, help=argparse.SUPPRESS)
+    p.add_argument("--supersample", type=positive_int_arg, default=DEMO_SUPERSAMPLE, help=argparse.SUPPRESS)
     p.set_defaults(run=_cmd_demo)
 
     p = sub.add_parser("scenes", help="list the built-in scenes")
@@ -875,7 +823,7 @@ def _parser() -> argparse.ArgumentParser:
         "compare", parents=[size], help="diffshade vs Mitsuba on the same scene: error table and side-by-side figure"
     )
     p.add_argument("scene", metavar="SCENE", help="a built-in scene or a Mitsuba scene file (.xml)")
-    p.add_argument("--spp", type=_positive_int, default=256, help="Mitsuba samples per pixel, per render (default: 256)")
+    p.add_argument("--spp", type=positive_int_arg, default=256, help="Mitsuba samples per pixel, per render (default: 256)")
     p.add_argument("--shading", choices=SHADINGS, default="phong", help="diffshade's shading algorithm (default: phong)")
     p.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant (default: llvm_ad_rgb)")
     p.add_argument("--out", default=None, metavar="DIR", help="output folder (default: out/compare/<scene>)")
