@@ -30,13 +30,15 @@ demo: setup
 test: setup
 	$(RUN) $(PY) -m pytest -q
 
+# Every benchmark, one after another (their timings must not disturb each other), then
+# the docs regenerated from the results and checked against the code they measured.
+BENCHMARKS := shading_accuracy perf_shading raster_speed backend_speed mitsuba_spp fit_vs_mitsuba \
+              fit_accuracy radiosity cold_start mitsuba_agreement
+
 bench: setup
-	$(RUN) $(PY) benchmarks/shading_accuracy.py
-	$(RUN) $(PY) benchmarks/perf_shading.py
-	$(RUN) $(PY) benchmarks/raster_speed.py
-	$(RUN) $(PY) benchmarks/fit_vs_mitsuba.py
-	$(RUN) $(PY) benchmarks/fit_accuracy.py
-	$(RUN) $(PY) benchmarks/radiosity.py
+	set -e; for b in $(BENCHMARKS); do echo "== benchmarks/$$b.py"; $(RUN) $(PY) benchmarks/$$b.py; done
+	$(PY) benchmarks/report.py
+	$(PY) benchmarks/report.py --check
 
 clean:
 	rm -rf $(VENV) out

@@ -984,6 +984,34 @@ def _fit_load(R):
 
 
 # ----------------------------------------------------------------------------------
+# Every result: when it ran, against which commit, and how long it took
+# ----------------------------------------------------------------------------------
+
+
+def _wall_s(data):
+    """The run's wall seconds: the provenance record's, else the script's own total."""
+    candidates = [(data.get("provenance") or {}).get("wall_s")] + [data.get(k) for k in ("wall_s", "total_seconds",
+                                                                                        "wall_seconds")]
+    return next((v for v in candidates if isinstance(v, (int, float))), None)
+
+
+def t_runs(R):
+    rows = []
+    for key, name in FILES.items():
+        if not (R.dir / name).exists():
+            rows.append([f"`{name}`", "not run yet", "–", "–"])
+            continue
+        data = R[key]
+        record = data.get("provenance") or {}
+        wall = _wall_s(data)
+        commit = (record.get("commit") or "")[:10]
+        dirty = " (+ uncommitted edits)" if record.get("uncommitted") else ""
+        rows.append([f"`{name}`", f"`{commit}`{dirty}" if commit else "–", record.get("finished_utc", "–"),
+                     "–" if wall is None else f"{wall:.0f}"])
+    return table(["results", "commit", "finished (UTC)", "run [s]"], rows, "lllr")
+
+
+# ----------------------------------------------------------------------------------
 # radiosity.json, the short form (README and docs/radiosity.md; benchmarks.md has the full tables)
 # ----------------------------------------------------------------------------------
 
@@ -1096,6 +1124,7 @@ TABLES = {
     "fit-accuracy": t_fit_accuracy,
     "mitsuba-agreement": t_mitsuba_agreement,
     "radiosity-walls": t_radiosity_walls,
+    "runs": t_runs,
 }
 
 
@@ -1127,7 +1156,9 @@ def _ops(R, dtype="float32"):
 
 
 def _range(xs, digits=1):
-    return f"{min(xs):.{digits}f} to {max(xs):.{digits}f}"
+    """``lo to hi``, or one number where the two agree to ``digits``."""
+    lo, hi = f"{min(xs):.{digits}f}", f"{max(xs):.{digits}f}"
+    return lo if lo == hi else f"{lo} to {hi}"
 
 
 def _verdict(R, part):
@@ -1178,6 +1209,41 @@ def _max_added(R, dtype):
     return f"{max(r['peak_over_baseline_mib'] for r in R['raster']['results'] if r['dtype'] == dtype):.0f}"
 
 
+def _slopes(R, shading, families=("icosphere", "uv_sphere"), key="slope_rel_rmse_all"):
+    """The convergence slopes of ``shading`` over ``families`` and every n."""
+    return [c[key] for c in R["acc"]["convergence"] if c["shading"] == shading and c["family"] in families
+            and c[key] is not None]
+
+
+def _same_gouraud_slopes(R):
+    """Largest difference of Gouraud's slope (all levels) between exact and mean-rule vertex normals, per n."""
+    by = {(c["family"], c["n"]): c["slope_rel_rmse_all"] for c in R["acc"]["convergence"] if c["shading"] == "gouraud"}
+    return max(abs(v - by[("icosphere", n)]) for (f, n), v in by.items() if f == "icosphere_analytic")
+
+
+def _backend_speedups(R):
+    """JAX time over Mitsuba's, every cell of backend_speed.json that timed both."""
+    cells = R["backend"]["primary"] + R["backend"]["shadow"]
+    return [c["jax_ms"] / c["mitsuba_ms"] for c in cells if c.get("jax_ms") and c.get("mitsuba_ms")]
+
+
+def _backend_verdict(R):
+    x = _backend_speedups(R)
+    faster = sum(v > 1 for v in x)
+    lead = "in every measured cell" if faster == len(x) else f"in {faster} of {len(x)} measured cells"
+    return f"faster {lead}, by {min(x):.1f}x to {max(x):.0f}x"
+
+
+def _ss_per_sample(R, dtype):
+    rows = _supersampling(R)
+    return [r[f"ms_per_frame_{dtype}"] / rows[0][f"ms_per_frame_{dtype}"] / r["samples_per_pixel"] for r in rows[1:]]
+
+
+def _ss_level_error(R):
+    ss = R["acc"]["supersampling"]
+    return _tess(R["acc"], "icosphere", "phong", ss["n"], ss["level"])[0]["rel_rmse"]
+
+
 VALUES = {
     # accuracy
     "acc.phong_ms_range": lambda R: _range(
@@ -1190,6 +1256,17 @@ VALUES = {
         _tess(R["acc"], "icosphere", "phong", 50.0, 5)[0]["rel_rmse"],
         _tess(R["acc"], "icosphere_analytic", "phong", 50.0, 5)[0]["rel_rmse"],
     ),
+    "acc.interior_pixels": lambda R: " to ".join(f"{f(r['interior_pixels'] for r in R['acc']['tessellation']):,}"
+                                                 for f in (min, max)),
+    # convergence slopes
+    "conv.flat.all": lambda R: _range(_slopes(R, "flat"), 2),
+    "conv.flat.finest3": lambda R: _range(_slopes(R, "flat", key="slope_rel_rmse_finest3"), 2),
+    "conv.gouraud.all": lambda R: _range(_slopes(R, "gouraud"), 1),
+    "conv.gouraud.finest3": lambda R: _range(_slopes(R, "gouraud", key="slope_rel_rmse_finest3"), 1),
+    "conv.gouraud.exact_normals_diff": lambda R: f"{_same_gouraud_slopes(R):.2f}",
+    "conv.phong.second_order": lambda R: _range(_slopes(R, "phong", ("uv_sphere", "icosphere_analytic")), 1),
+    "conv.phong.icosphere": lambda R: _range(_slopes(R, "phong", ("icosphere",)), 1),
+    "conv.phong.icosphere_finest3": lambda R: _range(_slopes(R, "phong", ("icosphere",), "slope_rel_rmse_finest3"), 1),
     # effects
     "effects.size": lambda R: str(R["acc"]["effects"]["size"]),
     "effects.forced_over_specialised": lambda R: _div(*(r["ms_per_frame_float32"] for r in _effects(R)[1::-1])),
@@ -1202,6 +1279,12 @@ VALUES = {
     # supersampling
     "ss.error_s1_over_s2": lambda R: _div(*(r["rel_rmse_vs_exact_s8"] for r in _supersampling(R)[:2])),
     "ss.time_s2_over_s1": lambda R: _div(*(r["ms_per_frame_float32"] for r in _supersampling(R)[1::-1])),
+    "ss.s1_rel_rmse": lambda R: f"{_supersampling(R)[0]['rel_rmse_vs_exact_s8']:.0%}",
+    "ss.level": lambda R: str(R["acc"]["supersampling"]["level"]),
+    "ss.level_error": lambda R: f"{_ss_level_error(R):.2%}",
+    "ss.mesh_floor": lambda R: f"{min(r['mesh_vs_exact_same_s_rel_rmse'] for r in _supersampling(R) if r['s'] >= 3):.1%}",
+    "ss.f32_per_sample_max": lambda R: f"{max(_ss_per_sample(R, 'float32')):.1f}",
+    "ss.f64_per_sample_range": lambda R: _range(_ss_per_sample(R, "float64"), 1),
     # performance
     "perf.shading_verdict": lambda R: _verdict(R, "shading"),
     "perf.jacobian_verdict": lambda R: _verdict(R, "jacobian"),
@@ -1226,6 +1309,8 @@ VALUES = {
     "raster.baseline_rss": lambda R: f"{statistics.median(r['baseline_rss_mib'] for r in R['raster']['results']):.0f}",
     "raster.max_over_baseline_f32": lambda R: _max_added(R, "float32"),
     "raster.max_over_baseline_f64": lambda R: _max_added(R, "float64"),
+    "backend.verdict": _backend_verdict,
+    "backend.mitsuba_startup_s": lambda R: f"{R['backend']['mitsuba_startup_ms'] / 1e3:.1f}",
     # Mitsuba spp and area samples
     "spp.size": lambda R: str(R["spp"]["sphere"]["size"]),
     "spp.to_match": lambda R: f"{R['spp']['sphere']['spp_to_match']:.0f}",
@@ -1279,6 +1364,15 @@ VALUES = {
     "rad.form_factors_s_4000": lambda R: f"{_rad_row(R, 4000)['form_factors_s']:.0f}",
     "rad.visibility_s_4000": lambda R: f"{_rad_row(R, 4000)['visibility_s']:.0f}",
     "rad.solve_s_4000": lambda R: f"{_rad_row(R, 4000)['solve_warm_s']:.1f}",
+    "rad.patches_5000": lambda R: str(_rad_row(R, 5000)["patches"]),
+    "rad.total_s_5000": lambda R: f"{_rad_row(R, 5000)['total_s']:.0f}",
+    "rad.first_within_3pct": lambda R: str(min(r["patches"] for r in R["rad"]["count"] if r["gouraud"]["wall_max"] < 0.03)),
+    "rad.shots_per_patch": lambda R: f"{max(r['iterations'] / r['patches'] for r in R['rad']['solvers'] if r['method'] == 'progressive'):.0f}",
+    "rad.max_diff_vs_lu": lambda R: short(max(r.get("b_rel_diff") or 0.0 for r in R["rad"]["solvers"])),
+    "rad.lu_exponent": lambda R: f"{R['rad']['analysis']['power_laws']['solve_direct']['exponent']:.1f}",
+    "rad.iterative_exponents": lambda R: _range([v["exponent"] for k, v in R["rad"]["analysis"]["power_laws"].items()
+                                                 if k.startswith("solve_") and k != "solve_direct"], 1),
+    "rad.minutes": lambda R: f"{R['rad']['total_seconds'] / 60:.1f}",
     "acc.level5_phong_rel_rmse": lambda R: short(_tess(R["acc"], "icosphere", "phong", 50.0, _default_level(R["acc"]))[0]["rel_rmse"]),
 }
 

@@ -51,7 +51,10 @@ def checkout(tmp_path):
     for path in report.result_files(results):
         data = json.loads(path.read_text())
         measures = SHADING if path.stem in ("perf_shading", "shading_accuracy") else GEOMETRY
-        data["provenance"] = report.provenance(tmp_path, tmp_path / "benchmarks" / f"{path.stem}.py", measures)
+        fresh = report.provenance(tmp_path, tmp_path / "benchmarks" / f"{path.stem}.py", measures)
+        # the copy is not a git checkout: the run's commit and times stay as recorded (the docs show them)
+        data["provenance"] = {**fresh, **{k: v for k, v in data.get("provenance", {}).items()
+                                          if k not in ("script", "measures", "sources")}}
         path.write_text(json.dumps(data, indent=2) + "\n")
     return tmp_path
 
