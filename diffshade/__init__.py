@@ -46,6 +46,8 @@ def load(source):
     A thin wrapper of ``diffshade.mitsuba.load`` (see there for the supported
     plugins, units and errors); Mitsuba is imported on first use only.
     """
+    # Mitsuba on first use: importing it costs seconds and registers plugins, which
+    # rendering and fitting a diffshade scene never need
     from .mitsuba import load as _load
 
     return _load(source)

@@ -18,8 +18,8 @@ Every write goes to a temporary file in the destination folder and is then
 renamed over the destination (``os.replace``), so a crash or a full disk never
 leaves a half-written image under the final name.
 
-Neighbours: cli.py (the only caller inside the package), render.py (what makes
-the images).
+Neighbours: cli/ (the commands that write and read images), results.py (JSON
+result files, through ``atomic_output``), render/ (what makes the images).
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ import os
 import tempfile
 import warnings
 
+import jax
 import numpy as np
 
 __all__ = [
@@ -58,10 +59,6 @@ _GAMMA = 2.4
 
 def _namespace(x):
     """``jax.numpy`` for JAX arrays and tracers (so the curves differentiate), else NumPy."""
-    try:
-        import jax
-    except ImportError:  # pragma: no cover - jax is a dependency
-        return np
     return jax.numpy if isinstance(x, jax.Array) else np
 
 
@@ -172,6 +169,7 @@ def write_figure(fig, path, axes=(), title=None, fontsize=10) -> None:
 
 def _mitsuba():
     """Mitsuba with *some* variant set (``scalar_rgb`` if the process has chosen none)."""
+    # Mitsuba on first use: only EXR files need it, and importing it costs seconds
     import mitsuba as mi
 
     if mi.variant() is None:
@@ -200,7 +198,7 @@ def write_image(path, image) -> str:
     arr = _validated(image)
     with atomic_output(path) as tmp:
         if ext == ".png":
-            from PIL import Image
+            from PIL import Image  # pillow: for PNG files only
 
             Image.fromarray(to_srgb8(arr)).save(tmp, format="PNG")
         elif ext == ".exr":
@@ -225,7 +223,7 @@ def read_image(path) -> np.ndarray:
     if not os.path.exists(path):
         raise FileNotFoundError(f"no such image file: {path!r}")
     if ext == ".png":
-        from PIL import Image
+        from PIL import Image  # pillow: for PNG files only
 
         warnings.warn(
             f"{path}: a PNG holds 8-bit sRGB values clipped to [0, 1]; decoded to linear, "

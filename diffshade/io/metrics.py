@@ -20,7 +20,7 @@ the pixel centre, and the difference says nothing about the shading.
   ``(b1 + b2) / 2``, estimated as ``rms(b1 - b2) / 2 / rms(b)`` (each render's
   noise is ``rms(b1 - b2) / sqrt(2)``; the mean of two has ``1 / sqrt(2)`` of that).
 
-Neighbours: visibility.py (the G-buffer the mask comes from), cli.py
+Neighbours: visibility/ (the G-buffer the mask comes from), cli/
 (``diffshade compare``), mitsuba/ (the references).
 """
 
@@ -29,6 +29,8 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
+
+from ..visibility import gbuffer, scene_geometry
 
 __all__ = ["ImageErrors", "interior_mask", "scene_interior_mask", "image_errors", "RELATIVE_FLOOR", "CREASE_ANGLE"]
 
@@ -92,8 +94,6 @@ def interior_mask(gbuffer, border: int = 1, crease_angle: float | None = CREASE_
 
 def scene_interior_mask(scene, border: int = 1, crease_angle: float | None = CREASE_ANGLE) -> np.ndarray:
     """``interior_mask`` of ``scene``'s camera view: primary visibility only (no shadow rays, no shading)."""
-    from ..visibility import gbuffer, scene_geometry  # noqa: PLC0415 (metrics itself needs only numpy)
-
     return interior_mask(gbuffer(scene.camera, scene_geometry(scene.shapes)), border, crease_angle)
 
 

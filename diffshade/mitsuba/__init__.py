@@ -16,8 +16,8 @@ diffshade uses (``PLUGIN_VARIANTS``: ``scalar_rgb`` for loading, ``llvm_ad_rgb``
 for rendering), so that scenes using them load in Mitsuba itself too. The
 caller's Mitsuba variant is left as it was.
 
-Neighbours: scene.py (what ``load`` builds), geometry.py and lights.py (the
-parts), metrics.py (``compare``'s measures).
+Neighbours: scene/ (what ``load`` builds and ``to_mitsuba`` reads), io/metrics.py
+(``compare``'s measures).
 """
 
 from ._plugins import PLUGIN_VARIANTS as PLUGIN_VARIANTS, register as register

@@ -3,10 +3,10 @@
 ``compare(scene, spp)`` renders the scene with diffshade and twice with Mitsuba
 (``reference``, two independent seeds: their mean is the reference, their
 difference the Monte Carlo noise estimate) and measures the difference on
-interior pixels (metrics.py). ``comparison_figure`` draws diffshade, Mitsuba
+interior pixels (io/metrics.py). ``comparison_figure`` draws diffshade, Mitsuba
 and their difference side by side.
 
-Neighbours: _export.py (``reference``), metrics.py (the measures), cli.py.
+Neighbours: _export.py (``reference``), io/metrics.py (the measures), cli/ (``diffshade compare``).
 """
 
 from __future__ import annotations
@@ -16,8 +16,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..io import ImageErrors, image_errors, interior_mask, scene_interior_mask
+from .._validate import positive_int
+from ..io import ImageErrors, image_errors, interior_mask, scene_interior_mask, to_srgb8, write_figure
 from ..render import prepare
+from ._export import reference
 
 __all__ = ["Comparison", "compare", "comparison_figure", "error_table"]
 
@@ -44,10 +46,7 @@ def compare(scene, *, spp: int = 256, shading: str = "phong", supersample: int =
         variant: the Mitsuba variant of the reference.
         border: how far (pixels) interior pixels keep from silhouettes.
     """
-    from ._export import reference
-
-    if int(spp) < 1:
-        raise ValueError(f"spp must be a positive integer, got {spp}")
+    spp = positive_int(spp, "spp", where="compare")
     t0 = time.perf_counter()
     renderer = prepare(scene, shading=shading, supersample=supersample)
     image = np.asarray(renderer(scene.params), dtype=np.float64)
@@ -86,9 +85,7 @@ def error_table(rows) -> str:
 
 def comparison_figure(comparison: Comparison, path, title: str = "") -> None:
     """diffshade | Mitsuba | signed difference (diverging colours) | interior mask, as a PNG at ``path``."""
-    from matplotlib.figure import Figure
-
-    from ..io import to_srgb8, write_figure
+    from matplotlib.figure import Figure  # matplotlib: an optional dependency, needed for figures only
 
     c = comparison
     H, W = c.image.shape[:2]

@@ -17,8 +17,8 @@ everywhere, emitters hidden (diffshade's background is black). Each pass uses
 the sampling that is exact or best for it (``_pass_integrator``).
 
 Neighbours: _load.py (``load``, the inverse), _plugins.py (the ``phong`` BSDF and
-``attenuated_point`` emitter), _compare.py (uses ``reference``), lights.py,
-materials.py, camera.py (what is converted).
+``attenuated_point`` emitter), _compare.py (uses ``reference``), scene/lights.py,
+scene/materials.py, scene/camera.py (what is converted).
 """
 
 from __future__ import annotations
@@ -391,7 +391,7 @@ def _check_coincide(shape, light, k, j):
         raise ValueError(
             f"scene.lights[{j}] is an AreaLight of shape {shape.name!r}, but that shape (scene.shapes[{k}]) is "
             "not exactly the light's parallelogram facing its normal; Mitsuba would emit from the whole shape. "
-            "Make the shape geometry.rectangle of the light's corners, or give the light shape=''"
+            "Make the shape ds.geometry.rectangle of the light's corners, or give the light shape=''"
         )
 
 

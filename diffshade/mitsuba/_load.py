@@ -14,8 +14,8 @@ Conversions (units as in DESIGN.md):
 ==========================  =====================================================
 Mitsuba                      diffshade
 ==========================  =====================================================
-``sphere``                   ``geometry.icosphere(center, radius)`` from its ``to_world``
-``rectangle``                ``geometry.rectangle(to_world)``
+``sphere``                   ``scene.icosphere(center, radius)`` from its ``to_world``
+``rectangle``                ``scene.rectangle(to_world)``
 ``cube``, ``obj``, ``ply``    ``Mesh`` of Mitsuba's buffers (``to_world`` applied) and
                              vertex normals (``face_normals``: flat faces)
 ``diffuse`` (rho)            ``lambertian(rho)``
@@ -33,8 +33,8 @@ Mitsuba                      diffshade
 Anything else is a ``ValueError`` naming the plugin type and its id.
 
 Neighbours: _export.py (the way back, and reference renders), _plugins.py (the
-``phong`` and ``attenuated_point`` plugins), geometry.py, lights.py,
-materials.py, camera.py (the parts built here), scene.py.
+``phong`` and ``attenuated_point`` plugins), scene/mesh.py, scene/lights.py,
+scene/materials.py, scene/camera.py (the parts built here), scene/_scene.py.
 """
 
 from __future__ import annotations
@@ -45,6 +45,8 @@ import math
 import os
 import warnings
 
+import mitsuba as mi
+import mitsuba.parser as parser
 import numpy as np
 
 from ..scene import Camera
@@ -188,8 +190,6 @@ def load(
 @contextlib.contextmanager
 def _mitsuba_variant(variant):
     """Mitsuba with ``variant`` set for the block; the caller's variant is restored after."""
-    import mitsuba as mi
-
     previous = mi.variant()
     if previous != variant:
         mi.set_variant(variant)
@@ -301,8 +301,6 @@ class _Graph:
 
     @classmethod
     def parse(cls, mi, source, variant, label):
-        import mitsuba.parser as parser
-
         config = parser.ParserConfig(variant)
         # Keep every shape its own object with its own id: Mitsuba's default
         # optimisations merge meshes that share a BSDF (ids lost) and equal objects.
@@ -481,7 +479,7 @@ class _Converter:
             what = self.describe(obj, "shape")
             try:
                 mesh = self.mesh(obj, name)
-            except ValueError as e:  # e.g. a singular to_world, found by geometry.py
+            except ValueError as e:  # e.g. a singular to_world, found by scene/mesh.py
                 if what in str(e):
                     raise
                 raise ValueError(f"{what}: {e}") from e
@@ -600,7 +598,7 @@ class _Converter:
                     ambient = self.value(obj, "radiance", "emitter")
                 else:
                     lights.append(self.light(obj, kind, what))
-            except ValueError as e:  # e.g. a spot beam wider than its cutoff, found by lights.py
+            except ValueError as e:  # e.g. a spot beam wider than its cutoff, found by scene/lights.py
                 if what in str(e):
                     raise
                 raise ValueError(f"{what}: {e}") from e

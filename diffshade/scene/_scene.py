@@ -26,7 +26,7 @@ under a directional light traces no ``pow`` and no attenuation; and a scene of
 one convex shape traces no shadow rays (a convex surface cannot shadow itself:
 the faces that face a light all see it unobstructed).
 
-Neighbours: lights.py and materials.py (the parts), render.py (uses ``effects``).
+Neighbours: lights.py and materials.py (the parts), render/ (uses ``effects``).
 """
 
 from __future__ import annotations
@@ -238,7 +238,7 @@ def mesh_is_convex(vertices, faces, rtol=CONVEXITY_RTOL) -> bool:
     by more than two faces (non-manifold) counts as not convex.
 
     Vertices closer than ``rtol`` times the diagonal are merged first, so a
-    mesh whose sides have their own copies of the corners (``geometry.box``)
+    mesh whose sides have their own copies of the corners (``mesh.box``)
     is judged by its shape, not its indexing. Zero-area faces are ignored.
 
     Args:

@@ -10,7 +10,7 @@
 - ``diffuse``: a Lambertian sphere under a directional light only (the cheapest
   effect set: no pow, no attenuation).
 
-Neighbours: geometry.py (meshes), scene.py, cli.py.
+Neighbours: mesh.py (meshes), _scene.py (``Scene``), cli/ (``diffshade scenes``).
 """
 
 from __future__ import annotations

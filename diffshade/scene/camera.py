@@ -16,8 +16,8 @@ d.z`` (camera space) and sets ``maxt = (far_clip - near_clip) / d.z`` from there
 ``rays()`` keeps the pinhole as the origin; ``clip_range()`` gives the interval,
 which both back-ends of the geometry stage apply.
 
-Neighbours: geometry.py builds meshes; _raster.py (JAX) and _drjit_backend.py (Mitsuba)
-cast these rays for visibility.py.
+Neighbours: mesh.py builds meshes; visibility/ casts these rays (visibility/_raster.py
+and visibility/_jax_rays.py in JAX, visibility/_mitsuba.py in Mitsuba).
 """
 
 from __future__ import annotations

@@ -3,9 +3,9 @@
 Materials hold *physical* values (k_a, k_d, k_s >= 0, n >= 1); the fit, not the
 renderer, owns any map to unconstrained parameters. ``form`` picks the specular
 lobe by value and is static, so a compiled renderer contains only the forms its
-scene uses. The lobes themselves are in illumination.py.
+scene uses. The lobes themselves are in shading/illumination.py.
 
-Neighbours: lights.py (shared validation helpers), illumination.py (evaluates
+Neighbours: lights.py (shared validation helpers), shading/illumination.py (evaluates
 these), mitsuba/ (a Mitsuba ``diffuse`` of reflectance rho is
 ``Phong(ka=rho, kd=rho, ks=0)``).
 """

@@ -24,9 +24,10 @@ Meshes themselves are plain float64 numpy data: the geometry stage is run once a
 never differentiated. :class:`Mesh` always computes its normals in float64, whether
 or not JAX's x64 mode is on (it enables x64 locally for that one computation).
 
-Neighbours: ``camera.py`` makes the rays, ``visibility.py`` intersects them with
-these meshes, ``shading.py`` interpolates the normals, ``mitsuba/`` converts
-Mitsuba shapes to and from meshes.
+Neighbours: ``camera.py`` makes the rays, ``visibility/`` intersects them with
+these meshes, ``shading/algorithms.py`` interpolates the normals, ``mitsuba/``
+converts Mitsuba shapes to and from meshes, ``diffshade/_validate.py`` checks
+the arrays.
 """
 
 from __future__ import annotations
