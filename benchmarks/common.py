@@ -27,7 +27,7 @@ from pathlib import Path
 
 import jax
 
-from diffshade._validate import json_ready
+from diffshade.io import atomic_output, json_ready
 from report import ROOT, provenance
 
 __all__ = ["time_call", "time_interleaved", "time_once", "machine_info", "load_average", "write_json",
@@ -167,6 +167,10 @@ def _one_line(data, keys, digits):
 def write_json(path, data, *, script, measures, one_line=(), digits=None) -> Path:
     """Write ``data`` as strict JSON to ``path``, with its ``provenance``; returns the path.
 
+    The JSON rules (``diffshade.io.json_ready``: numpy and JAX values as Python
+    ones, non-finite floats as null) and the atomic write are the library's own;
+    ``diffshade.io.write_json`` itself is not used because of the one-line option.
+
     ``script`` is the benchmark's ``__file__``; ``measures`` the paths (relative to
     the repository root, files or folders) whose change could change its figures.
     Both are hashed, with this module (``report.provenance``). Values under the keys
@@ -180,5 +184,6 @@ def write_json(path, data, *, script, measures, one_line=(), digits=None) -> Pat
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     text = _one_line(data, set(one_line), digits) if one_line else json.dumps(data, indent=2)
-    path.write_text(text + "\n")
+    with atomic_output(path) as tmp:  # a run that dies while writing leaves the old result whole
+        Path(tmp).write_text(text + "\n")
     return path

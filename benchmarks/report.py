@@ -1221,6 +1221,20 @@ def _same_gouraud_slopes(R):
     return max(abs(v - by[("icosphere", n)]) for (f, n), v in by.items() if f == "icosphere_analytic")
 
 
+def _below_goal(R, shading):
+    """Where ``shading`` on the icospheres meets the 0.1 % goal: 'only at level 6 and only for n = 10', ..."""
+    acc = R["acc"]
+    tol = acc["config"]["tolerance_rel_rmse"]
+    hits = sorted({(r["knob"], int(r["n"])) for r in _tess(acc, "icosphere", shading) if r["rel_rmse"] < tol})
+    if not hits:
+        return "at no level tested"
+    levels = sorted({k for k, _ in hits})
+    ns = sorted({n for _, n in hits})
+    where = f"from level {levels[0]}" if len(levels) > 1 else f"only at level {levels[0]}"
+    every = len(ns) == len(_exponents(acc))
+    return where + ("" if every else " and only for n = " + ", ".join(map(str, ns)))
+
+
 def _backend_speedups(R):
     """JAX time over Mitsuba's, every cell of backend_speed.json that timed both."""
     cells = R["backend"]["primary"] + R["backend"]["shadow"]
@@ -1252,6 +1266,8 @@ VALUES = {
     "acc.phong_gouraud_err_ratio": lambda R: _range(_phong_gouraud_ratios(R)[0], 1),
     "acc.phong_gouraud_time_ratio_max": lambda R: f"{max(_phong_gouraud_ratios(R)[1]):.1f}",
     "acc.flat_best_rel_rmse": lambda R: f"{min(r['rel_rmse'] for r in _tess(R['acc'], shading='flat')):.1%}",
+    "acc.gouraud_meets_goal": lambda R: _below_goal(R, "gouraud"),
+    "acc.flat_meets_goal": lambda R: _below_goal(R, "flat"),
     "acc.exact_normals_gain_level5": lambda R: _div(
         _tess(R["acc"], "icosphere", "phong", 50.0, 5)[0]["rel_rmse"],
         _tess(R["acc"], "icosphere_analytic", "phong", 50.0, 5)[0]["rel_rmse"],
