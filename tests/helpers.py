@@ -1,6 +1,13 @@
-"""Shared test helpers: float64 central differences and tree comparison."""
+"""Shared test helpers: float64 central differences, tree comparison, and Monte Carlo agreement of two images.
+
+``mc_agreement`` is the statistics of every comparison with a Monte Carlo
+reference (tests/test_mitsuba.py, tests/test_export.py): each side is one image or the mean of
+two independent renders, and the two renders' difference measures the noise.
+"""
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -29,3 +36,82 @@ def tree_allclose(a, b, rtol=1e-7, atol=0.0):
 
 def all_finite(tree) -> bool:
     return all(bool(jnp.all(jnp.isfinite(jnp.asarray(x)))) for x in jax.tree_util.tree_leaves(tree))
+
+
+class Agreement(NamedTuple):
+    """How two images of one scene differ, split into a systematic part and Monte Carlo noise.
+
+    ``bias`` is the relative mean error ``sum(a - b) / sum(b)``; ``excess`` the
+    part of the squared relative RMSE that noise does not explain,
+    ``(sum |a - b|^2 - E[noise^2]) / sum b^2``, an unbiased estimate of the
+    squared relative RMSE of the systematic error. Each comes with its standard
+    error (``*_se``), so a bound can be "allowance + 4 standard errors".
+    ``model_rmse`` is ``sqrt(max(excess, 0))``, for reports.
+    """
+
+    bias: float
+    bias_se: float
+    excess: float
+    excess_se: float
+    pixels: int
+
+    @property
+    def model_rmse(self) -> float:
+        return float(np.sqrt(max(self.excess, 0.0)))
+
+    def within(self, bias: float, rmse: float, sigmas: float = 4.0) -> bool:
+        """True if |bias| and the excess are within their allowances plus ``sigmas`` standard errors."""
+        return abs(self.bias) <= bias + sigmas * self.bias_se and self.excess <= rmse**2 + sigmas * self.excess_se
+
+    def __str__(self):
+        return (f"bias {self.bias:+.2e} +- {self.bias_se:.1e}, model rel. RMSE {self.model_rmse:.2e} "
+                f"(excess {self.excess:.2e} +- {self.excess_se:.1e}), {self.pixels} pixels")
+
+
+def mc_agreement(a, b, mask, a2=None, b2=None) -> Agreement:
+    """``Agreement`` of image ``a`` with reference ``b`` on the ``(H, W)`` bool ``mask``.
+
+    ``a2`` / ``b2`` are optional independent second renders of the same sides;
+    each side is then the mean of its two, and half their difference,
+    ``d = (x1 - x2) / 2``, has the variance of that mean's noise. A side without
+    a second render counts as noise-free (a deterministic render).
+
+    Pixels are independent samples (Mitsuba's box filter gives each sample to one
+    pixel); channels of one pixel are not (they share the sample paths), so the
+    sums run over a pixel's channels first and the standard errors over pixels:
+
+    - bias: ``s_p = sum_c (a - b)``, whose noise variance ``sum_c d``'s square
+      estimates; ``se = sqrt(sum_p (sum_c d)^2) / sum b``.
+    - excess: ``D_p = sum_c (a - b)^2 - sum_c d^2`` has mean ``sum_c bias_pc^2``
+      (the squared noise is subtracted in expectation); its standard error is the
+      spread of the ``D_p``, ``sqrt(sum_p (D_p - mean D)^2) / sum b^2``, which
+      needs no Gaussian assumption (Monte Carlo pixels are heavy-tailed).
+
+    So the allowed noise shrinks with the pixel count as it should: an RMS over
+    n pixels is n samples, not one.
+    """
+    mask = np.asarray(mask, dtype=bool)
+    sides = []
+    for x1, x2 in ((a, a2), (b, b2)):
+        x1 = np.asarray(x1, dtype=np.float64)[mask]
+        if x2 is None:
+            sides.append((x1, np.zeros_like(x1)))
+        else:
+            x2 = np.asarray(x2, dtype=np.float64)[mask]
+            sides.append((0.5 * (x1 + x2), 0.5 * (x1 - x2)))
+    (ma, da), (mb, db) = sides
+    e = ma - mb
+    # The two sides' noises are independent: their variances add.
+    noise_sum_var = np.sum(da, axis=-1) ** 2 + np.sum(db, axis=-1) ** 2
+    noise_sq = np.sum(da**2, axis=-1) + np.sum(db**2, axis=-1)
+    total, total_sq = float(np.sum(mb)), float(np.sum(mb**2))
+    if total <= 0.0:
+        raise ValueError("the reference is black on the mask: relative errors are undefined")
+    d = np.sum(e**2, axis=-1) - noise_sq
+    return Agreement(
+        bias=float(np.sum(e)) / total,
+        bias_se=float(np.sqrt(np.sum(noise_sum_var))) / total,
+        excess=float(np.sum(d)) / total_sq,
+        excess_se=float(np.sqrt(np.sum((d - d.mean()) ** 2))) / total_sq,
+        pixels=int(mask.sum()),
+    )

@@ -1,4 +1,10 @@
-"""Image error measures (metrics.py), checked on images whose errors are known in closed form."""
+"""Image error measures (metrics.py), checked on images whose errors are known in closed form.
+
+Also the Monte Carlo agreement statistics of tests/helpers.py (``mc_agreement``),
+which every Mitsuba comparison uses: checked on synthetic renders whose noise
+and bias are known, for calibration (a noise-only difference passes at the rate
+4 standard errors promise) and power (a 0.4 % bias fails).
+"""
 
 from __future__ import annotations
 
@@ -8,6 +14,7 @@ import numpy as np
 import pytest
 
 from diffshade.io.metrics import image_errors, interior_mask
+from helpers import mc_agreement
 
 
 def _gbuffer(material, front):
@@ -113,3 +120,54 @@ def test_scene_interior_mask_is_the_prepared_gbuffers_mask():
     expected = interior_mask(ds.prepare(scene).gbuffer)
     np.testing.assert_array_equal(scene_interior_mask(scene), expected)
     assert expected.sum() > 50
+
+
+def _noisy_render(rng, truth, sigma, heavy=False):
+    """``truth`` plus zero-mean per-pixel noise of relative size ``sigma``, channels correlated as in Mitsuba."""
+    shape = truth.shape[:2] + (1,)
+    # Student-t with 3 degrees of freedom (scaled to unit variance) stands in for the heavy
+    # tails of Monte Carlo pixels; the shared factor correlates a pixel's channels.
+    z = rng.standard_t(3, size=shape) / np.sqrt(3.0) if heavy else rng.normal(size=shape)
+    return truth * (1.0 + sigma * (0.8 * z + 0.2 * rng.normal(size=truth.shape)))
+
+
+@pytest.mark.parametrize("heavy", [False, True])
+def test_mc_agreement_is_calibrated_and_catches_a_small_bias(heavy):
+    rng = np.random.default_rng(3)
+    H = W = 48
+    yy, xx = np.mgrid[0:H, 0:W] / H
+    truth = np.stack([0.2 + xx, 0.3 + yy, 0.5 + xx * yy], axis=-1)
+    mask = np.ones((H, W), dtype=bool)
+    mask[:4] = False
+    trials, sigma = 200, 0.02
+    passed, caught, biases = 0, 0, []
+    for _ in range(trials):
+        b1, b2 = _noisy_render(rng, truth, sigma, heavy), _noisy_render(rng, truth, sigma, heavy)
+        exact = mc_agreement(truth, b1, mask, b2=b2)
+        passed += exact.within(bias=0.0, rmse=0.0)
+        biases.append(exact.bias / exact.bias_se)
+        caught += not mc_agreement(1.004 * truth, b1, mask, b2=b2).within(bias=0.0, rmse=0.0)
+        # two noisy sides: both noises count
+        a1, a2 = _noisy_render(rng, truth, sigma, heavy), _noisy_render(rng, truth, sigma, heavy)
+        passed += mc_agreement(a1, b1, mask, a2=a2, b2=b2).within(bias=0.0, rmse=0.0)
+    # Noise alone: each of the two 4-sigma bounds fails about 6e-5 of the time for a Gaussian
+    # estimate; heavy tails and the estimated standard errors make it larger, still below
+    # 1 % over 400 comparisons (binomial: 4 failures are already unlikely at the nominal rate).
+    assert passed >= 2 * trials - 4, passed
+    # The bias in units of its standard error is a standard normal (mean 0, sd 1 to 15 %).
+    assert abs(np.mean(biases)) < 0.3 and 0.85 < np.std(biases) < 1.15, (np.mean(biases), np.std(biases))
+    # A 0.4 % bias is 0.004 / (0.02 / sqrt(2 x 1920 pixels) ~ 3e-4) ~ 12 standard errors: always caught.
+    assert caught == trials
+
+
+def test_mc_agreement_excess_estimates_the_systematic_rmse():
+    # A known systematic error, 1 % relative RMSE of alternating sign (no mean), under 2 %
+    # pixel noise: the excess recovers 1e-2 ** 2 to within its standard error.
+    rng = np.random.default_rng(5)
+    truth = np.full((64, 64, 3), 0.5)
+    pattern = np.where((np.arange(64)[:, None] + np.arange(64)[None]) % 2 == 0, 1.01, 0.99)[..., None]
+    b1, b2 = _noisy_render(rng, truth, 0.02), _noisy_render(rng, truth, 0.02)
+    agreement = mc_agreement(truth * pattern, b1, np.ones((64, 64), bool), b2=b2)
+    assert abs(agreement.excess - 1e-4) < 4 * agreement.excess_se and agreement.excess_se < 2e-5, agreement
+    assert abs(agreement.bias) < 4 * agreement.bias_se  # the pattern has no mean
+    assert agreement.within(bias=0.0, rmse=1.2e-2) and not agreement.within(bias=0.0, rmse=0.5e-2)

@@ -8,32 +8,38 @@ one emitter per sample, so a single pass over several emitters would be noisy
 where the lighting is deterministic (DESIGN.md, Validation). So a wrong unit
 conversion in ``load`` cannot be hidden by the same mistake made backwards in
 ``to_mitsuba``. The one exception is a ``constant`` emitter on a ``phong``
-material: no BSDF can express the ambient term k_a I_a, so its reference is
-``diffshade.mitsuba.reference`` (which renders the ambient term as a separate
-``diffuse(k_a)`` pass); ``test_reference_matches_the_scene_dict`` checks that
-route against the direct one where both apply.
+material: no BSDF can express the ambient term k_a I_a, so those three cases
+compare against ``diffshade.mitsuba.reference`` (which renders the ambient term
+as a separate ``diffuse(k_a)`` pass). They test that export path, not the
+model, and are ``test_export_*`` here; ``test_reference_matches_the_scene_dict``
+checks the export route against the direct one where both apply.
 
-Measures (metrics.py) on interior pixels (silhouettes excluded), against the
-mean of two independent Mitsuba renders; their difference gives Mitsuba's noise.
-Tolerances, per case:
+Measures on interior pixels (silhouettes excluded, ``metrics.scene_interior_mask``),
+against the mean of two independent Mitsuba renders, whose difference measures
+Mitsuba's Monte Carlo noise (``helpers.mc_agreement``):
 
-- ``median_rel < 0.5 %`` and ``rel_rmse < 3 %``: the issue's acceptance bounds;
-- ``rel_rmse < 3 * noise + model``: three standard deviations of the measured
-  Monte Carlo noise of the reference, plus the error diffshade's model is
-  *known* to have against it. Mitsuba's box filter makes a pixel the mean over
-  its area; diffshade samples points. On a sharp, bright highlight (modified
-  Phong, n = 30, at 64 x 64) pixel-centre sampling is 1.3e-2 off in relative
-  RMSE (measured: a pure point-light case, 2048 spp); with 2 x 2 supersampling
-  4e-3, with 4 x 4 2.4e-3. So diffshade renders at ``supersample=2`` here and
-  ``MODEL_RMSE = 5e-3`` covers that plus the level-5 icosphere's tessellation
-  (5.6e-4, docs/benchmarks.md). Shadow edges add ``EDGE_RMSE``
-  (see ``test_hard_shadows``).
+- the issue's acceptance bounds, ``median_rel < 0.5 %`` and ``rel_rmse < 3 %``;
+- the relative mean error (bias) within the case's bias allowance plus four of
+  its standard errors, and the squared relative RMSE beyond what the noise
+  explains (the excess) within the square of the case's RMSE allowance plus
+  four of its standard errors. Both standard errors come from the per-pixel
+  noise and shrink with the pixel count, so a systematic error shows even where
+  it is far below one pixel's noise.
+
+Each case has its own allowance (``Allowance``, next to the case), the error
+diffshade's model is *known* to have against Mitsuba, with its reason and the
+measured value. The sources: Mitsuba's box filter makes a pixel the mean over
+its area and diffshade samples points (2 x 2 per pixel here, ``SUPERSAMPLE``):
+large only on a sharp highlight (modified Phong, n = 30: 1.3e-2 relative RMSE at
+pixel centres, 4e-3 with 2 x 2, measured at 2048 spp); the level-5 icosphere's
+tessellation (5.6e-4, docs/benchmarks.md); diffshade's 64 area-light samples;
+shadow edges resolved to a quarter pixel (4 x 4 supersampling).
 """
 
 from __future__ import annotations
 
-import math
 from types import SimpleNamespace
+from typing import NamedTuple
 
 import numpy as np
 import pytest
@@ -44,6 +50,8 @@ from diffshade.io.metrics import image_errors, interior_mask, scene_interior_mas
 
 import mitsuba as mi
 
+from helpers import mc_agreement
+
 VARIANT = "llvm_ad_rgb"
 SIZE = 64
 SPP = 128
@@ -51,10 +59,19 @@ SPP = 128
 # light's; at 512 spp the median relative difference of pure noise was 0.4-0.5 %, at
 # the acceptance bound. 2048 spp halves it.
 AREA_SPP = 2048
-MODEL_RMSE = 5e-3
 SUPERSAMPLE = 2
 MEDIAN_BOUND = 0.005
 RMSE_BOUND = 0.03
+#: How many standard errors of the Monte Carlo estimate a bound allows beyond the model
+#: allowance: about 1 in 16000 for a Gaussian estimate, per measure and case.
+SIGMAS = 4.0
+
+
+class Allowance(NamedTuple):
+    """The error diffshade's model is known to have against Mitsuba in one case (relative)."""
+
+    bias: float  # |sum(diffshade - mitsuba)| / sum(mitsuba)
+    rmse: float  # relative RMSE of the systematic part of the difference
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -186,42 +203,99 @@ def mitsuba_render(scene_dict, spp=SPP, seed=0):
     return total
 
 
-def _check(scene, ref_a, ref_b, *, supersample=SUPERSAMPLE, model=MODEL_RMSE, label=""):
+def _check(scene, ref_a, ref_b, allowance: Allowance, *, supersample=SUPERSAMPLE, label=""):
+    """diffshade's render of ``scene`` against the mean of two Mitsuba renders: the bounds of the module docstring."""
     image = np.asarray(ds.render(scene, supersample=supersample), dtype=np.float64)
     mask = scene_interior_mask(scene)
     e = image_errors(image, ref_a, mask, reference2=ref_b)
-    tol = 3.0 * e.noise_rel_rmse + model
-    msg = f"{label}: {e}, tolerance rel_rmse < {tol:.3g}"
+    agreement = mc_agreement(image, ref_a, mask, b2=ref_b)
+    msg = f"{label}: {e}; {agreement}; allowed: {allowance}"
     print(msg)
     assert e.median_rel < MEDIAN_BOUND, msg
-    assert e.rel_rmse < min(RMSE_BOUND, tol), msg
-    return e
+    assert e.rel_rmse < RMSE_BOUND, msg
+    assert agreement.within(allowance.bias, allowance.rmse, SIGMAS), msg
+    return image, mask, agreement
 
 
 # --------------------------------------------------------------------------- the matrix
 
 # diffshade's area-light samples (a knob; benchmarks/mitsuba_spp.py measures it). The
 # default 16 is 1.8e-2 off on the sharpest lobe here (modified Phong; 2.5e-3 on diffuse);
-# 64 brings it to 1.5e-3, under MODEL_RMSE, so these cases test agreement, not the knob.
+# 64 brings it to 1.5e-3, so these cases test agreement, not the knob.
 AREA_SAMPLES = 64
 
 
 LIGHTS = ("constant", "directional", "point", "attenuated_point", "spot", "area")
 
+# The allowance of each light x material case, from its known error sources (module
+# docstring). "Measured" is this test's own estimate at these sizes and spp (bias,
+# model RMSE = sqrt(excess); Mitsuba's seeds are fixed, so the renders repeat), and
+# each allowance leaves at least 2x room above the largest measured value.
+#
+# - diffuse: smooth shading, so pixel-centre sampling errs only at second order (the
+#   cosine's curvature over a quarter pixel) and the tessellation's 5.6e-4 dominates.
+#   Measured: bias -7e-5 .. -2e-5, RMSE 3.8e-4 .. 4.3e-4; the area light 1.9e-4 and
+#   7.4e-4 (diffshade's 64 light samples on top). A 0.4 % bias fails by a wide margin
+#   (test_a_small_bias_fails).
+# - classic / blinn: a highlight (n = 30 / 60) resolved by 2 x 2 samples per pixel;
+#   its sampling errors change sign across the highlight, so the mean moves far
+#   less than the RMSE. Measured: bias -1.9e-4 .. +1.5e-4, RMSE 6.8e-4 .. 1.5e-3.
+# - modified: the sharpest lobe (n = 30 times cos(theta)); 4e-3 in RMSE with 2 x 2
+#   samples at 2048 spp. Measured: bias -8.8e-4 .. -2.4e-4, RMSE 4.4e-3 .. 6.6e-3.
+# - spot: the cone's linear ramp has a kink that point samples straddle, a bias of
+#   one sign along the ramp. Measured: bias +3.4e-4 .. +5.2e-4 (diffuse, classic, blinn).
+MATRIX_ALLOWANCES = {
+    "diffuse": Allowance(bias=3e-4, rmse=1e-3),
+    "classic": Allowance(bias=5e-4, rmse=3e-3),
+    "modified": Allowance(bias=2e-3, rmse=1e-2),
+    "blinn": Allowance(bias=5e-4, rmse=3e-3),
+}
+SPOT_BIAS = 1.2e-3
+AREA_DIFFUSE = Allowance(bias=5e-4, rmse=1.5e-3)
 
-@pytest.mark.parametrize("material", tuple(MATERIALS))
-@pytest.mark.parametrize("light", LIGHTS)
+
+def _matrix_allowance(light, material):
+    allowance = MATRIX_ALLOWANCES[material]
+    if light == "area" and material == "diffuse":
+        return AREA_DIFFUSE
+    if light == "spot":
+        return allowance._replace(bias=max(allowance.bias, SPOT_BIAS))
+    return allowance
+
+
+# A constant emitter on a phong material has no Mitsuba-side model: test_export_of_the_ambient_term.
+MATRIX = [(light, material) for light in LIGHTS for material in MATERIALS if light != "constant" or material == "diffuse"]
+
+
+@pytest.mark.parametrize("light, material", MATRIX, ids=[f"{l}-{m}" for l, m in MATRIX])
 def test_light_material_matrix(light, material):
     d = _sphere_scene(light, material)
     scene = ds.load(d) if light != "area" else load(d, area_samples=AREA_SAMPLES)
     spp = AREA_SPP if light == "area" else SPP
-    if light == "constant" and material != "diffuse":
-        from diffshade.mitsuba import reference
+    ref_a, ref_b = (mitsuba_render(d, spp=spp, seed=s) for s in (0, 7))
+    _check(scene, ref_a, ref_b, _matrix_allowance(light, material), label=f"{light} x {material}")
 
-        ref_a, ref_b = (reference(scene, spp=spp, seed=s) for s in (0, 1))
-    else:
-        ref_a, ref_b = (mitsuba_render(d, spp=spp, seed=s) for s in (0, 7))
-    _check(scene, ref_a, ref_b, label=f"{light} x {material}")
+
+#: The ambient term k_a I_a is exact in both renderers and constant over the sphere, so
+#: only pixels next to the silhouette differ (Mitsuba's pixel area reaches past the
+#: tessellated edge into the background). Measured: bias +4.7e-5, RMSE 8e-6.
+EXPORT_ALLOWANCE = Allowance(bias=2e-4, rmse=5e-4)
+
+
+@pytest.mark.parametrize("material", [m for m in MATERIALS if m != "diffuse"])
+def test_export_of_the_ambient_term(material):
+    """A constant emitter on ``phong``: diffshade against ``reference(scene)``, i.e. the export path.
+
+    No BSDF expresses k_a I_a, so the reference is diffshade's own export: the
+    ambient term rendered as a ``diffuse(k_a)`` pass under the constant emitter.
+    This checks ``to_mitsuba`` / ``reference`` and the loader's k_a, not the
+    shading model (the matrix does that).
+    """
+    from diffshade.mitsuba import reference
+
+    scene = ds.load(_sphere_scene("constant", material))
+    ref_a, ref_b = (reference(scene, spp=SPP, seed=s) for s in (0, 1))
+    _check(scene, ref_a, ref_b, EXPORT_ALLOWANCE, label=f"export: constant x {material}")
 
 
 def test_reference_matches_the_scene_dict():
@@ -232,11 +306,35 @@ def test_reference_matches_the_scene_dict():
     d.update({"ambient": {"type": "constant", "radiance": _rgb(0.2)}})
     d["ball"]["bsdf"] = MATERIALS["diffuse"]  # diffuse: the constant pass is expressible directly
     scene = ds.load(d)
-    direct = mitsuba_render(d, seed=0)
-    via_export = reference(scene, spp=SPP, seed=3)
-    e = image_errors(via_export, direct, scene_interior_mask(scene), reference2=mitsuba_render(d, seed=9))
-    # both are Mitsuba renders of the same scene: they differ by noise alone (3 sigma)
-    assert e.rel_rmse < 3.0 * math.sqrt(3.0) * e.noise_rel_rmse, e
+    # Seeds chosen so no two passes share a Mitsuba seed (reference's pass i of seed s is
+    # 2 s + i here, mitsuba_render's s + 1000 i): the four renders are independent.
+    direct = [mitsuba_render(d, seed=s) for s in (0, 11)]
+    via_export = [reference(scene, spp=SPP, seed=s) for s in (3, 4)]
+    agreement = mc_agreement(via_export[0], direct[0], scene_interior_mask(scene), a2=via_export[1], b2=direct[1])
+    print(agreement)
+    # Both are Mitsuba renders, but the export renders diffshade's level-5 icosphere and
+    # the dict Mitsuba's analytic sphere: the tessellation's error (5.6e-4 relative RMSE,
+    # docs/benchmarks.md) is the one allowed. Measured: bias -1.0e-4, RMSE 2.7e-4.
+    assert agreement.within(bias=4e-4, rmse=1e-3, sigmas=SIGMAS), agreement
+
+
+def test_a_small_bias_fails():
+    """The bounds have teeth: diffshade's diffuse render made 0.4 % too bright fails the bias bound."""
+    d = _sphere_scene("point", "diffuse")
+    scene = ds.load(d)
+    ref_a, ref_b = (mitsuba_render(d, seed=s) for s in (0, 7))
+    image = np.asarray(ds.render(scene, supersample=SUPERSAMPLE), dtype=np.float64)
+    mask = scene_interior_mask(scene)
+    allowance = _matrix_allowance("point", "diffuse")
+    assert mc_agreement(image, ref_a, mask, b2=ref_b).within(*allowance, SIGMAS)
+    biased = mc_agreement(1.004 * image, ref_a, mask, b2=ref_b)
+    assert not biased.within(*allowance, SIGMAS), biased
+    # a single bound on the RMS, rel_rmse < 3 x its noise + 5e-3, would let it through
+    e = image_errors(1.004 * image, ref_a, mask, reference2=ref_b)
+    assert e.rel_rmse < 3 * e.noise_rel_rmse + 5e-3
+
+
+FILM_ALLOWANCE = Allowance(bias=5e-4, rmse=5e-3)
 
 
 @pytest.mark.parametrize("fov_axis", ("x", "y", "smaller", "larger", "diagonal"))
@@ -247,7 +345,9 @@ def test_non_square_films(fov_axis, width, height):
     scene = ds.load(d)
     assert scene.camera.width == width and scene.camera.height == height
     ref_a, ref_b = (mitsuba_render(d, seed=s) for s in (0, 7))
-    _check(scene, ref_a, ref_b, label=f"{width}x{height} fov_axis={fov_axis}")
+    # The point x classic case of the matrix through other films: the same sources of error
+    # (measured: bias -2.1e-4 .. -8e-5, RMSE up to 2.8e-3), on 516 to 2384 interior pixels.
+    _check(scene, ref_a, ref_b, FILM_ALLOWANCE, label=f"{width}x{height} fov_axis={fov_axis}")
 
 
 def _floor():
@@ -264,9 +364,14 @@ def _shadow_scene(light):
 
 # Shadow edges: Mitsuba integrates each pixel's area (box filter), so an edge pixel
 # is partly lit; diffshade with s x s supersampling resolves the edge to 1/s of a
-# pixel. With s = 4 the remaining edge error is measured at <= 1e-2 relative RMSE
-# (the hard edge crosses ~2 % of the interior pixels); EDGE_RMSE allows for it.
-EDGE_RMSE = 1e-2
+# pixel. With s = 4 the remaining edge error is what is left (the hard edge crosses ~2 %
+# of the interior pixels); an edge pixel errs either way, so the mean moves far less.
+# Measured: bias -8e-5 .. +8e-5, RMSE 2.9e-3 (point), 4.9e-3 (directional), 5.8e-3 (spot).
+HARD_SHADOW_ALLOWANCE = Allowance(bias=5e-4, rmse=1.2e-2)
+# Soft shadows: the penumbra is smooth (no edge to resolve); diffshade's 64 light
+# samples per point are the main error, and they err in one direction here.
+# Measured: bias +4.1e-4, RMSE 2.5e-3.
+SOFT_SHADOW_ALLOWANCE = Allowance(bias=1e-3, rmse=5e-3)
 
 
 @pytest.mark.parametrize("light", ("point", "spot", "directional"))
@@ -278,7 +383,7 @@ def test_hard_shadows(light):
     scene = ds.load(d)
     assert "shadows" in scene.effects
     ref_a, ref_b = (mitsuba_render(d, seed=s) for s in (0, 7))
-    _check(scene, ref_a, ref_b, supersample=4, model=MODEL_RMSE + EDGE_RMSE, label=f"hard shadow, {light}")
+    _check(scene, ref_a, ref_b, HARD_SHADOW_ALLOWANCE, supersample=4, label=f"hard shadow, {light}")
 
 
 def test_soft_shadows_under_an_area_light():
@@ -287,7 +392,7 @@ def test_soft_shadows_under_an_area_light():
     scene = load(d, area_samples=AREA_SAMPLES)
     assert {"shadows", "area"} <= scene.effects
     ref_a, ref_b = (mitsuba_render(d, spp=AREA_SPP, seed=s) for s in (0, 7))
-    _check(scene, ref_a, ref_b, model=MODEL_RMSE + EDGE_RMSE, label="soft shadows")
+    _check(scene, ref_a, ref_b, SOFT_SHADOW_ALLOWANCE, label="soft shadows")
 
 
 DATA = __import__("pathlib").Path(__file__).resolve().parent / "data"
@@ -305,7 +410,9 @@ def test_obj_mesh_with_a_scaled_rotated_to_world():
     }
     scene = ds.load(d)
     ref_a, ref_b = (mitsuba_render(d, seed=s) for s in (0, 7))
-    _check(scene, ref_a, ref_b, label="obj cube")
+    # Flat faces: no tessellation error, and the classic highlight on a plane is broad.
+    # Measured: bias +4e-6, RMSE 1.5e-4.
+    _check(scene, ref_a, ref_b, Allowance(bias=2e-4, rmse=5e-4), label="obj cube")
 
 
 def test_zero_intensity_emitter_and_one_sided_rectangle_seen_from_behind():
@@ -317,7 +424,8 @@ def test_zero_intensity_emitter_and_one_sided_rectangle_seen_from_behind():
                  "bsdf": {"type": "diffuse", "reflectance": _rgb(0.8)}}
     scene = ds.load(d)
     ref_a, ref_b = (mitsuba_render(d, seed=s) for s in (0, 7))
-    _check(scene, ref_a, ref_b, label="zero emitter + back-facing card")
+    # The point x classic case plus a card that is black in both (measured as that case).
+    _check(scene, ref_a, ref_b, _matrix_allowance("point", "classic"), label="zero emitter + back-facing card")
     # the card is seen from behind: one-sided materials reflect nothing there, in both renderers
     gbuf = ds.prepare(scene).gbuffer
     card = scene.shapes.index(next(s for s in scene.shapes if s.name == "card"))
