@@ -157,10 +157,18 @@ def result_files(results_dir: Path) -> list[Path]:
 
 
 def stale_results(root: Path, results_dir: Path) -> dict[str, str]:
-    """``{JSON path: why it is stale}`` for every result without provenance or with changed sources."""
+    """``{JSON path: why it is stale}`` for every result without provenance or with changed sources.
+
+    A result of ``FILES`` whose script exists but that has never been written is
+    listed too: the docs cannot quote a benchmark nobody ran.
+    """
     out = {}
+    for name in FILES.values():
+        script = root / "benchmarks" / f"{Path(name).stem}.py"
+        if script.exists() and not (results_dir / name).exists():
+            out[_label(results_dir / name, root)] = f"missing: run benchmarks/{script.name}"
     for path in result_files(results_dir):
-        label = path.relative_to(root).as_posix() if path.is_relative_to(root) else str(path)
+        label = _label(path, root)
         try:
             record = json.loads(path.read_text()).get("provenance")
         except json.JSONDecodeError as e:

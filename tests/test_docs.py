@@ -19,8 +19,13 @@ def test_benchmark_tables_match_the_results():
 
 def test_readme_picture_and_links_exist():
     readme = (ROOT / "README.md").read_text()
-    for target in ("docs/demo.png", "docs/benchmarks.md"):
-        assert target in readme and (ROOT / target).exists(), target
+    for target in ("docs/demo.png", "docs/benchmarks.md", "docs/architecture.md"):
+        assert target in readme, target
+    # every relative link and picture of the README and docs/*.md points at a file that exists
+    for doc in (ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))):
+        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", doc.read_text()):
+            if "://" not in target:
+                assert (doc.parent / target).exists(), f"{doc.relative_to(ROOT)} links to {target}, which does not exist"
 
 
 def test_readme_python_examples_run():
