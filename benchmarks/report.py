@@ -1469,7 +1469,7 @@ def check_docs(docs, R, root: Path) -> list[str]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     mode = ap.add_mutually_exclusive_group()
     mode.add_argument("--check", action="store_true",
                       help="do not write; exit 1 if a result is stale (its measured sources changed) or a doc out of date")
