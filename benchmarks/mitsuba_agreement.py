@@ -69,7 +69,8 @@ def log(msg):
 
 
 def cases_module():
-    """tests/test_mitsuba.py, imported by path (the tests folder is not a package)."""
+    """tests/test_mitsuba.py, imported by path (the tests folder is not a package; it imports ``helpers``)."""
+    sys.path.insert(0, str(CASES.parent))
     spec = importlib.util.spec_from_file_location("_mitsuba_cases", CASES)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
@@ -97,6 +98,11 @@ def comparison_tests(module, keyword=None):
     return sorted(tests, key=lambda t: t[1].__code__.co_firstlineno)
 
 
+def _record(x):
+    """A named tuple as a dict of its fields (an allowance, an agreement), anything else as it is."""
+    return {"type": type(x).__name__, **x._asdict()} if hasattr(x, "_asdict") else x
+
+
 def run_cases(module, keyword=None):
     """Each comparison of the module, as the suite runs it: a list of rows."""
     rows, seen = [], []
@@ -106,12 +112,16 @@ def run_cases(module, keyword=None):
         seen.append(original_errors(*args, **kwargs))
         return seen[-1]
 
-    def recording_check(scene, ref_a, ref_b, **kwargs):
+    def recording_check(scene, ref_a, ref_b, *args, **kwargs):
         seen.clear()
-        row = {"label": kwargs.get("label", ""), "settings": {k: v for k, v in kwargs.items() if k != "label"}}
+        settings = {k: v for k, v in kwargs.items() if k != "label"}
+        settings.update({f"arg{k}": _record(a) for k, a in enumerate(args)})  # the case's allowance
+        row = {"label": kwargs.get("label", ""), "settings": settings}
         try:
-            original_check(scene, ref_a, ref_b, **kwargs)
+            out = original_check(scene, ref_a, ref_b, *args, **kwargs)
             row.update(passed=True, message=None)
+            if isinstance(out, tuple) and out and hasattr(out[-1], "_asdict"):
+                row["agreement"] = _record(out[-1])  # bias and RMS beyond noise, with standard errors
         except AssertionError as e:
             row.update(passed=False, message=str(e).splitlines()[0])
         if seen:
@@ -171,7 +181,7 @@ def main(argv=None):
     if previous is not None:
         mi.set_variant(previous)
     settings = {k: getattr(module, k) for k in ("SIZE", "SPP", "AREA_SPP", "AREA_SAMPLES", "SUPERSAMPLE",
-                                               "MEDIAN_BOUND", "RMSE_BOUND") if hasattr(module, k)}
+                                               "MEDIAN_BOUND", "RMSE_BOUND", "SIGMAS") if hasattr(module, k)}
     stem = "mitsuba_agreement" if args.keyword is None else "mitsuba_agreement_quick"
     path = write_json(args.out / f"{stem}.json", {
         "machine": machine_info(),

@@ -1047,7 +1047,8 @@ _DELTA_LIGHTS = ("directional", "point", "attenuated_point", "spot")
 # (row, which cases): every case lands in the first group that takes it; the rest get a row each.
 AGREEMENT_GROUPS = (
     ("constant x diffuse", lambda c: c.get("light") == "constant" and c.get("material") == "diffuse"),
-    ("constant x Phong (any form)", lambda c: c.get("light") == "constant"),
+    ("export: constant x Phong (any form), against diffshade's own reference()",
+     lambda c: c.get("light") == "constant" or c["test"] == "test_export_of_the_ambient_term"),
     ("directional / point / attenuated / spot x diffuse",
      lambda c: c.get("light") in _DELTA_LIGHTS and c.get("material") == "diffuse"),
     ("same lights x classic / Blinn", lambda c: c.get("light") in _DELTA_LIGHTS and c.get("material") in ("classic", "blinn")),
@@ -1090,9 +1091,10 @@ def t_mitsuba_agreement(R):
         rows.append([name, len(cases), " / ".join(f"{s} x {s}" for s in ss),
                      _span([c.get("rel_rmse") for c in cases]), _span([c.get("median_rel") for c in cases]),
                      _span([c.get("noise_rel_rmse") for c in cases]),
+                     _span([(c.get("agreement") or {}).get("bias") for c in cases]),
                      "all" if passed == len(cases) else f"**{passed} of {len(cases)}**"])
     return table(["case", "cases", "diffshade supersample", "rel. RMSE", "median rel.", "Mitsuba noise",
-                  "within the test's bounds"], rows, "lrlrrrl")
+                  "bias (rel. mean error)", "within the test's bounds"], rows, "lrlrrrrl")
 
 
 def _integration(R, s):
