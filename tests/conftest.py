@@ -1,4 +1,23 @@
-"""Test configuration: float64 everywhere (gradients are compared with finite differences)."""
+"""Test configuration: float64 everywhere, skips fail, caches released per file, each file's time and memory reported.
+
+- float64: gradients are compared with finite differences.
+- A skip fails the session (below).
+- After each test file, JAX's compiled programs and Dr.Jit's kernel cache are
+  released: a file's renderers are compiled for its own scenes and are not
+  reused by the next file (scenes differ in size and effects), and over a whole
+  suite the compiled programs are what holds the memory (several GB kept alive
+  otherwise). A file that wants to share a renderer between its tests does so
+  with a module-scoped fixture.
+- The terminal summary lists each file's wall time and the resident memory of
+  this process after it (``--file-times`` to show it in a plain run; shown
+  whenever ``--durations`` is given), so a slow or heavy file stands out.
+"""
+
+import gc
+import resource
+import sys
+import time
+from collections import defaultdict
 
 import jax
 import pytest
@@ -33,8 +52,59 @@ def pytest_sessionfinish(session, exitstatus):
         session.exitstatus = 1
 
 
-def pytest_terminal_summary(terminalreporter):
+def pytest_terminal_summary(terminalreporter, config):
+    if config.getoption("--file-times") or config.getoption("durations", None):
+        _report_files(terminalreporter)
     if _skipped:
         terminalreporter.write_line(f"FAILED: {len(_skipped)} test(s) skipped; skips are not allowed here:", red=True)
         for nodeid in _skipped[:20]:
             terminalreporter.write_line(f"  {nodeid}", red=True)
+
+
+# --------------------------------------------------------------------------- per-file release and accounting
+
+_file_seconds: dict = defaultdict(float)
+_file_rss: dict = {}
+
+
+def pytest_addoption(parser):
+    parser.addoption("--file-times", action="store_true", help="list each test file's time and the memory after it")
+
+
+def _rss_bytes() -> int:
+    """This process's resident memory now (Linux /proc; 0 where it is not available)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * resource.getpagesize()
+    except OSError:
+        return 0
+
+
+def _release_caches():
+    """Free the compiled programs of the file that just finished (JAX, and Dr.Jit where it is loaded)."""
+    jax.clear_caches()
+    drjit = sys.modules.get("drjit")
+    if drjit is not None:
+        drjit.flush_kernel_cache()
+        drjit.flush_malloc_cache()
+    gc.collect()
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    start = time.perf_counter()
+    yield
+    path = item.nodeid.split("::")[0]
+    _file_seconds[path] += time.perf_counter() - start
+    if nextitem is None or nextitem.nodeid.split("::")[0] != path:
+        _release_caches()
+        _file_rss[path] = _rss_bytes()
+
+
+def _report_files(terminalreporter):
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # kB on Linux
+    total = sum(_file_seconds.values())
+    terminalreporter.write_sep("=", f"time per test file ({total:.0f} s in all; peak memory {peak:.2f} GB)")
+    for path, seconds in sorted(_file_seconds.items(), key=lambda kv: -kv[1]):
+        rss = _file_rss.get(path, 0) / 2**30
+        terminalreporter.write_line(f"{seconds:8.1f} s {100 * seconds / max(total, 1e-9):5.1f} %   {rss:5.2f} GB after   {path}")

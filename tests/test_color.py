@@ -241,7 +241,25 @@ def colour_arrays(lo=0.0):
     return hnp.arrays(np.float64, shapes, elements=st.floats(lo, 1.0, allow_nan=False))
 
 
-_ROUND_TRIPS = {name: jax.jit(lambda x, f=f, g=g: g(f(x))) for name, (f, g) in PAIRS.items()}
+#: Rows the jitted round trips see: every drawn array (at most 3 x 3 colours) is padded
+#: to this many, so each round trip compiles once instead of once per drawn shape. The
+#: colour functions act on each colour alone (batch shapes are test_jit_float32_and_batch_shape's).
+_ROWS = 9
+
+
+def _one_shape(fn):
+    """``fn`` jitted and applied to ``x``'s colours padded to ``(_ROWS, 3)``, the result in ``x``'s shape."""
+    jitted = jax.jit(fn)
+
+    def call(x):
+        flat = np.asarray(x, dtype=np.float64).reshape(-1, 3)
+        padded = np.concatenate([flat, np.full((_ROWS - len(flat), 3), 0.5)])
+        return np.asarray(jitted(padded))[: len(flat)].reshape(np.shape(x))
+
+    return call
+
+
+_ROUND_TRIPS = {name: _one_shape(lambda x, f=f, g=g: g(f(x))) for name, (f, g) in PAIRS.items()}
 
 
 @settings(max_examples=40, deadline=None)
@@ -251,17 +269,19 @@ def test_round_trip_property_rgb(rgb, name):
 
 
 _YUV_YIQ_FROM = {
-    "yuv": jax.jit(lambda x: color.rgb_to_yuv(color.yuv_to_rgb(x))),
-    "yiq": jax.jit(lambda x: color.rgb_to_yiq(color.yiq_to_rgb(x))),
+    "yuv": _one_shape(lambda x: color.rgb_to_yuv(color.yuv_to_rgb(x))),
+    "yiq": _one_shape(lambda x: color.rgb_to_yiq(color.yiq_to_rgb(x))),
 }
-_HSV_FROM = jax.jit(lambda x: color.rgb_to_hsv(color.hsv_to_rgb(x)))
+_HSV_FROM = _one_shape(lambda x: color.rgb_to_hsv(color.hsv_to_rgb(x)))
+
+
+_FORWARD = {name: _one_shape(PAIRS[name][0]) for name in _YUV_YIQ_FROM}
 
 
 @settings(max_examples=40, deadline=None)
 @given(rgb=colour_arrays(), name=st.sampled_from(sorted(_YUV_YIQ_FROM)))
 def test_round_trip_property_from_yuv_yiq(rgb, name):
-    forward = PAIRS[name][0]
-    y_chroma = np.asarray(forward(rgb))  # in-gamut Y, chroma
+    y_chroma = _FORWARD[name](rgb)  # in-gamut Y, chroma
     np.testing.assert_allclose(_YUV_YIQ_FROM[name](y_chroma), y_chroma, rtol=0, atol=1e-12)
 
 

@@ -1,4 +1,4 @@
-"""Tests of the Mitsuba/Dr.Jit geometry back-end (``diffshade.visibility._mitsuba``) and of the camera's near/far clip.
+"""Tests of the Mitsuba/Dr.Jit geometry back-end (``MitsubaBackend``, ``diffshade.visibility._mitsuba``) and of the camera's near/far clip.
 
 References, all independent of the code under test:
 
@@ -30,9 +30,15 @@ import numpy as np
 import pytest
 
 from diffshade import geometry
-from diffshade.visibility._mitsuba import RAY_EPSILON, _cast_primary, _scene, _scenes, build_scene, occluded, trace_primary
-from diffshade.visibility._raster import rasterize
+from diffshade.visibility import RAY_EPSILON, MitsubaBackend, rasterize
+from diffshade.visibility._mitsuba import _cast_primary, _scene, _scenes, build_scene, trace_primary
 from diffshade.scene.camera import Camera
+
+
+def occluded(origins, directions, tmax, vertices, faces):
+    """The Mitsuba back-end's ``occluded`` query over the mesh (what these tests check)."""
+    return MitsubaBackend(vertices, faces).occluded(origins, directions, tmax)
+
 
 EPS32 = float(np.finfo(np.float32).eps)
 C_T = 8.0  # see the module docstring
@@ -509,7 +515,7 @@ def test_caller_variant_is_restored(mitsuba_scalar):
         ({"tmax": np.array([1.0, np.nan])}, "tmax must be >= 0.*ray 1"),
         ({"tmax": np.ones(3)}, r"tmax must be a scalar or have shape \(2,\)"),
         ({"faces": np.array([[0, 1, 3]])}, "face index 3 out of range"),
-        ({"faces": np.array([[0.0, 1, 2]])}, "faces must be integer"),
+        ({"faces": np.array([[0.0, 1, 2]])}, "faces must be an integer array"),
         ({"vertices": np.array([[0.0, 0, 0], [1, 0, 0], [0, np.inf, 0]])}, "vertices must be finite; vertex 2"),
     ],
 )

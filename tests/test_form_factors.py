@@ -24,7 +24,7 @@ import pytest
 
 from diffshade.scene.mesh import Mesh, box, rectangle, rotate, translate
 from diffshade.radiosity._form_factors import DEFAULT_TOL, form_factor, form_factor_matrix, point_to_polygon
-from diffshade.radiosity._hemicube import first_hit, hemicube_pixels
+from diffshade.radiosity._hemicube import hemicube_pixels
 from diffshade.radiosity._patches import make_patches
 from helpers import central_difference
 
@@ -493,34 +493,39 @@ def test_hemicube_closure_and_accuracy(inner_cube):
         assert np.max(np.abs(got - exact)) < 1.0 / R
 
 
-def test_first_hit_back_ends_agree():
-    # rays from inside a cube towards random directions: each hits the face its
-    # direction leaves through (closed form: the largest |d_k| picks the side)
+def test_hemicube_ray_query_back_ends_agree():
+    # the hemicube's query (closest_hit) from inside a cube towards random directions: each
+    # ray leaves through the face its direction points to, at the slab test's exit distance
+    from diffshade.visibility import ray_backend
+
     rng = np.random.default_rng(9)
     b = box()
     d = rng.normal(size=(500, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     o = 0.3 * rng.uniform(-1, 1, size=(500, 3))
-    hits = {be: first_hit(o, d, b.vertices, b.faces, backend=be) for be in ("jax", "mitsuba")}
+    hits = {be: ray_backend(be, b.vertices, b.faces, work=1.0, query="closest_hit").closest_hit(o, d) for be in ("jax", "mitsuba")}
     t = np.min(np.where(d > 0, (1 - o) / np.where(d > 0, d, 1), (-1 - o) / np.where(d < 0, d, -1)), axis=1)
     exit_point = o + t[:, None] * d
     for be, h in hits.items():
-        assert np.all(h >= 0), be
-        v0, v1, v2 = (b.vertices[b.faces[h, k]] for k in range(3))
+        assert np.all(h.face_id >= 0), be
+        np.testing.assert_allclose(h.t, t, rtol=1e-12 if be == "jax" else 1e-5, err_msg=be)
+        v0, v1, v2 = (b.vertices[b.faces[h.face_id, k]] for k in range(3))
         n = np.cross(v1 - v0, v2 - v0)
         n /= np.linalg.norm(n, axis=1, keepdims=True)
         # the hit face's plane contains the exit point (float32 in Mitsuba: 1e-6)
         off = np.abs(np.einsum("rc,rc->r", exit_point - v0, n))
         assert np.max(off) < 1e-6, be
-    assert first_hit(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]), b.vertices[:0], b.faces[:0], backend="jax").tolist() == [-1]
+    empty = ray_backend("jax", b.vertices[:0], b.faces[:0], work=0.0, query="closest_hit")
+    assert empty.closest_hit(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]])).face_id.tolist() == [-1]
 
 
-def test_lean_mitsuba_segments_match_the_geometry_back_end():
-    # _segments_blocked_mitsuba rebuilds _drjit_backend.occluded's rays without its
-    # argument checks; on the same segments both must answer the same
-    from diffshade.visibility import _mitsuba as _drjit_backend
-    from diffshade.radiosity._form_factors import _segments_blocked_mitsuba
-    from diffshade.visibility import SHADOW_TMAX_SHRINK
+def test_segment_visibility_matches_the_slab_test_on_both_back_ends():
+    # radiosity's segments (_segments_blocked, through the ray interface) against a closed form:
+    # a segment is blocked by the cube [-1, 1]^3 iff it enters or leaves it strictly between its
+    # ends (slab test), or crosses the rectangle z = -1.5, |x|, |y| < 1. Segments within 1e-4 of
+    # an edge or of the shortened end are left out (either answer is right there).
+    from diffshade.radiosity._form_factors import _segments_blocked
+    from diffshade.visibility import SHADOW_TMAX_SHRINK, ray_backend
 
     rng = np.random.default_rng(3)
     p = make_patches([box(), rectangle(translate([0.0, 0.0, -1.5]))], size=0.5)
@@ -528,8 +533,31 @@ def test_lean_mitsuba_segments_match_the_geometry_back_end():
     start = rng.uniform(-2.5, 2.5, size=(3, 3000))
     end = rng.uniform(-2.5, 2.5, size=(3, 3000))
     seg = (end - start).T
-    length = np.linalg.norm(seg, axis=1)
-    expected = _drjit_backend.occluded(start.T, seg / length[:, None], (1.0 - SHADOW_TMAX_SHRINK) * length, v, f)
-    got = _segments_blocked_mitsuba(start, end, v, f)
-    assert 0.2 < expected.mean() < 0.8  # a real mix of blocked and free segments
-    np.testing.assert_array_equal(got, expected)
+    o, length = start.T, np.linalg.norm(seg, axis=1)
+    d, reach = seg / length[:, None], (1.0 - SHADOW_TMAX_SHRINK) * length
+
+    def crossings(half):
+        t1, t2 = (-half - o) / d, (half - o) / d
+        t_in, t_out = np.minimum(t1, t2).max(axis=1), np.maximum(t1, t2).min(axis=1)
+        meets = t_in < t_out
+        return [np.where(meets, t_in, np.nan), np.where(meets, t_out, np.nan)]
+
+    def rect(half):
+        t = (-1.5 - o[:, 2]) / d[:, 2]
+        q = o + t[:, None] * d
+        return np.where(np.abs(q[:, :2]).max(axis=1) < half, t, np.nan)
+
+    def blocked_by(ts):
+        return np.any([(t > 0) & (t < reach) for t in ts], axis=0)
+
+    def ambiguous_t(ts):
+        return np.any([np.abs(t) < 1e-4 for t in ts] + [np.abs(t - reach) < 1e-4 for t in ts], axis=0)
+
+    inner, outer = crossings(1 - 1e-4) + [rect(1 - 1e-4)], crossings(1 + 1e-4) + [rect(1 + 1e-4)]
+    sure = blocked_by(inner) == blocked_by(outer)
+    sure &= ~ambiguous_t(crossings(1.0) + [rect(1.0)])
+    expected = blocked_by(inner)
+    assert sure.mean() > 0.95 and 0.2 < expected[sure].mean() < 0.8  # a real mix of blocked and free
+    for be in ("jax", "mitsuba"):
+        got = _segments_blocked(ray_backend(be, v, f, work=1.0, query="occluded"), start, end)
+        np.testing.assert_array_equal(got[sure], expected[sure], err_msg=be)

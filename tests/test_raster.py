@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from diffshade import geometry
-from diffshade.visibility._raster import T_MIN_REL_EPS, Fragments, rasterize
+from diffshade.visibility import T_MIN_REL_EPS, Fragments, rasterize
 from diffshade.scene.camera import Camera
 
 # ----------------------------------------------------------------------------

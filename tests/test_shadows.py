@@ -4,8 +4,6 @@ exact ray/square tests (and Howell's closed form), no acne at grazing light, no 
 contact, the brute-force ray caster against an independent numpy test, the convexity
 rule behind the ``shadows`` effect, and shadowed images against sums of unshadowed ones."""
 
-import sys
-import types
 
 import jax
 import jax.numpy as jnp
@@ -14,8 +12,8 @@ import pytest
 
 import diffshade as ds
 from diffshade import geometry
-from diffshade.visibility import _jax_rays as _rays
-from diffshade.visibility import _gbuffer as visibility
+from diffshade.visibility import _backends, _jax_rays
+from diffshade.visibility import JaxBackend, MitsubaBackend, ray_backend
 from diffshade.shading.illumination import local_illumination
 from diffshade.scene import mesh_is_convex
 from diffshade.shading import shading_points
@@ -337,7 +335,7 @@ def test_occluded_against_numpy_plane_test():
     # of an edge, of t = 0 or of t = tmax are left out (either answer is right there). Sizes
     # exceed one ray block and one triangle chunk, to exercise the padding.
     rng = np.random.default_rng(3)
-    n_rays, n_tri = _rays.RAY_BLOCK + 937, _rays.TRIANGLE_CHUNK * 2 + 77
+    n_rays, n_tri = _jax_rays.RAY_BLOCK + 937, _jax_rays.TRIANGLE_CHUNK * 2 + 77
     centres = rng.uniform(-2, 2, size=(n_tri, 1, 3))
     tri = centres + rng.normal(scale=0.25, size=(n_tri, 3, 3))
     vertices, faces = tri.reshape(-1, 3), np.arange(3 * n_tri).reshape(-1, 3)
@@ -346,7 +344,7 @@ def test_occluded_against_numpy_plane_test():
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     tmax = rng.uniform(0.5, 4.0, size=n_rays)
     tmax[:50] = np.inf
-    got = _rays.occluded(o, d, tmax, vertices, faces)
+    got = JaxBackend(vertices, faces).occluded(o, d, tmax)
 
     a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
     n = np.cross(b - a, c - a)
@@ -369,24 +367,23 @@ def test_occluded_against_numpy_plane_test():
 
 
 def test_shadow_backend_dispatch(monkeypatch):
-    # "jax" and small "auto" queries use the brute-force caster; "mitsuba" and large "auto"
-    # queries use diffshade._drjit_backend.occluded (a stand-in module here, so this checks the
-    # dispatch whatever the real back-end's state).
+    # "jax" and small "auto" queries get the JAX back-end; "mitsuba" and large "auto" queries the
+    # Mitsuba one, whose occluded is counted here (a stand-in that reports nothing blocked).
     calls = []
-    fake = types.ModuleType("diffshade.visibility._mitsuba")
 
-    def fake_occluded(origins, directions, tmax, vertices, faces):
+    def fake_occluded(self, origins, directions, tmax):
         calls.append(len(origins))
         return np.zeros(len(origins), dtype=bool)
 
-    fake.occluded = fake_occluded
-    monkeypatch.setitem(sys.modules, "diffshade.visibility._mitsuba", fake)
-    ray = (np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]), np.ones(1), np.eye(3), np.array([[0, 1, 2]]))
-    assert visibility._occlusion_function("jax", 1e12) is _rays.occluded
-    assert visibility._occlusion_function("auto", visibility.JAX_SHADOW_RAY_LIMIT) is _rays.occluded
-    visibility._occlusion_function("auto", 2 * visibility.JAX_SHADOW_RAY_LIMIT)(*ray)
-    visibility._occlusion_function("mitsuba", 1.0)(*ray)
-    assert calls == [1, 1]  # both went to the (stand-in) Mitsuba back-end
+    monkeypatch.setattr(MitsubaBackend, "_occluded", fake_occluded)
+    ray = (np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]), np.ones(1))
+    mesh = (np.eye(3), np.array([[0, 1, 2]]))
+    limit = _backends.JAX_RAY_LIMIT
+    assert type(ray_backend("jax", *mesh, work=1e12, query="occluded")) is JaxBackend
+    assert type(ray_backend("auto", *mesh, work=limit, query="occluded")) is JaxBackend
+    ray_backend("auto", *mesh, work=2 * limit, query="occluded").occluded(*ray)
+    ray_backend("mitsuba", *mesh, work=1.0, query="occluded").occluded(*ray)
+    assert calls == [1, 1]  # both went to the Mitsuba back-end
     calls.clear()
     scene = sphere_on_floor_scene([ds.PointLight((0.8, 2.5, 0.5), 10.0)], width=8, height=8, level=0)
     renderer = ds.prepare(scene, shadow_backend="mitsuba")
@@ -487,7 +484,8 @@ def test_diffuse_directional_convex_scene_traces_no_shadow_rays(monkeypatch):
     def fail(*args, **kwargs):
         raise AssertionError("a shadow ray was traced")
 
-    monkeypatch.setattr(_rays, "occluded", fail)
+    monkeypatch.setattr(JaxBackend, "_occluded", fail)
+    monkeypatch.setattr(MitsubaBackend, "_occluded", fail)
     renderer = ds.prepare(scene)
     assert renderer.visibility is None and renderer.shadow_lights is None
     assert renderer.with_shading("gouraud").visibility is None

@@ -53,15 +53,14 @@ Three layers, each exact where the layer below is:
 
 Neighbours: _numerics.py (``angle_over_sin``, ``safe_unit3``: the singular
 edge terms), _patches.py (what the matrix is over), _hemicube.py,
-visibility.py (back-end choice, ray offsets), _rays.py / _drjit_backend.py
-(the rays), illumination.py (``lambert_polygon``: the same formula for area
+``diffshade.visibility`` (the segments' ``occluded`` query through its one
+ray-query interface, and the ray offsets), illumination.py (``lambert_polygon``: the same formula for area
 lights, pi times ``point_to_polygon``), _solve.py (uses the matrix).
 """
 
 from __future__ import annotations
 
 import functools
-import importlib
 import math
 import time
 import warnings
@@ -72,6 +71,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._numerics import angle_over_sin, safe_div, safe_normalize, safe_sqrt, safe_unit3
+from ..visibility import SHADOW_TMAX_SHRINK, ray_backend, shadow_ray_offset
 from ._patches import Patches
 
 __all__ = [
@@ -792,67 +792,18 @@ def _contour_matrix(patches, samples, visibility, backend, tol, near, far, progr
     return F, info
 
 
-def _ray_backend(backend, work, what, jax_fn, mitsuba_fn):
-    """``jax_fn`` or ``mitsuba_fn`` by ``visibility._backend_function``'s rule.
+def _segments_blocked(caster, start, end):
+    """Whether a triangle lies on each segment ``start -> end`` ((3, n) component arrays): (n,) bool.
 
-    ``"jax"``, ``"mitsuba"``, or ``"auto"``: JAX up to
-    ``visibility.JAX_SHADOW_RAY_LIMIT`` ray x triangle pairs, Mitsuba beyond,
-    and JAX with a warning should Mitsuba fail to start: ``visibility._backend_function``
-    itself, given the Mitsuba-side callable.
+    ``caster.occluded`` (the geometry stage's interface) on the segment's unit
+    direction, stopped ``SHADOW_TMAX_SHRINK`` short of ``end`` so that the
+    patch the segment ends on does not block it. A zero-length segment (two
+    coincident sample points) has nothing in between.
     """
-    from ..visibility import JAX_SHADOW_RAY_LIMIT, _backend_function  # noqa: PLC0415
-
-    return _backend_function(backend, work, JAX_SHADOW_RAY_LIMIT, what, jax_fn, mitsuba_fn)
-
-
-def _segment_rays(start, end):
-    """Unit directions (3, n) and lengths (n,) of segments given as (3, n) component arrays."""
     seg = end - start
     length = np.sqrt(seg[0] * seg[0] + seg[1] * seg[1] + seg[2] * seg[2])
-    return seg / np.where(length > 0.0, length, 1.0), length
-
-
-def _segments_blocked_jax(start, end, vertices, faces):
-    """Whether a triangle lies on each segment (3, n) -> (n,) bool: ``_rays.occluded``, stopped short of ``end``."""
-    from ..visibility import occluded  # noqa: PLC0415
-    from ..visibility import SHADOW_TMAX_SHRINK  # noqa: PLC0415
-
-    d, length = _segment_rays(start, end)
-    return np.asarray(occluded(start.T, d.T, (1.0 - SHADOW_TMAX_SHRINK) * length, vertices, faces), dtype=bool)
-
-
-def _segments_blocked_mitsuba(start, end, vertices, faces):
-    """``_segments_blocked_jax`` by Mitsuba's BVH: ``_drjit_backend.occluded``'s rays without its checks.
-
-    The same rays as ``_drjit_backend.occluded`` (both ends pulled in by
-    ``RAY_EPSILON (1 + max |x|)`` of the end point, against float32 rounding)
-    built straight from component arrays: its argument checks and (N, 3)
-    transposes cost 3x the ray casting itself (measured 1.2 against 0.33 s per
-    1e6 rays), and the segments here are valid by construction (finite, unit
-    directions, non-negative lengths).
-    """
-    from ..visibility import SHADOW_TMAX_SHRINK  # noqa: PLC0415
-
-    dj = importlib.import_module("diffshade.visibility._mitsuba")
-    v, f = dj._validate_mesh(vertices, faces, "radiosity visibility")
-    n = start.shape[1]
-    if n == 0 or f.shape[0] == 0:
-        return np.zeros(n, dtype=bool)
-    d, length = _segment_rays(start, end)
-    tmax = (1.0 - SHADOW_TMAX_SHRINK) * length
-    eps_start = dj.RAY_EPSILON * (1.0 + np.max(np.abs(start), axis=0))
-    eps_end = dj.RAY_EPSILON * (1.0 + np.max(np.abs(start + tmax * d), axis=0))
-    span = tmax - eps_start - eps_end
-    active = span > 0.0
-    origin = start + eps_start * d
-    with dj._mitsuba_variant() as mi:
-        scene = dj._scene(mi, v, f)
-        f32 = lambda a: np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731
-        maxt = mi.Float(f32(np.maximum(span, 0.0)))
-        ray = mi.Ray3f(mi.Point3f(f32(origin)), mi.Vector3f(f32(d)), maxt, mi.Float(0.0), mi.Color0f())
-        hit = scene.ray_test(ray)
-        dj._drjit().eval(hit)
-        return active & hit.numpy().astype(bool)
+    d = np.where(length > 0.0, seg / np.where(length > 0.0, length, 1.0), np.array([[1.0], [0.0], [0.0]]))
+    return caster.occluded(start.T, d.T, (1.0 - SHADOW_TMAX_SHRINK) * length)
 
 
 def _apply_visibility(F, P, n, order, samples, patches, backend, progress, N):
@@ -862,8 +813,6 @@ def _apply_visibility(F, P, n, order, samples, patches, backend, progress, N):
     batch's segment ends are gathered straight into the (3, n) layout the
     back-ends cast from.
     """
-    from ..visibility import shadow_ray_offset  # noqa: PLC0415
-
     vertices, faces = patches.mesh()
     eps = shadow_ray_offset(vertices)
     lifted = _sample_points(P, samples, order) + eps * n[:, None, :]  # (N, s, 3); shifts by original index
@@ -871,13 +820,7 @@ def _apply_visibility(F, P, n, order, samples, patches, backend, progress, N):
     n_pairs = int(np.count_nonzero(F))
     if n_pairs == 0:
         return 0
-    blocked_fn = _ray_backend(
-        backend,
-        float(n_pairs) * samples * faces.shape[0],
-        "radiosity visibility",
-        _segments_blocked_jax,
-        _segments_blocked_mitsuba,
-    )
+    caster = ray_backend(backend, vertices, faces, work=float(n_pairs) * samples * faces.shape[0], query="occluded")
     pair_batch = max(1, _RAY_BATCH // samples)
     k = np.arange(samples)
     rays = 0
@@ -893,7 +836,7 @@ def _apply_visibility(F, P, n, order, samples, patches, backend, progress, N):
         shift = (order[ii] + order[jj]) % samples  # original indices: independent of the sort
         at_i = (k[:, None] * N + ii[None, :]).reshape(-1)  # (s P,): sample k of pair p at k P + p
         at_j = (((k[:, None] + shift[None, :]) % samples) * N + jj[None, :]).reshape(-1)
-        blocked = blocked_fn(lifted[:, at_i], lifted[:, at_j], vertices, faces)
+        blocked = _segments_blocked(caster, lifted[:, at_i], lifted[:, at_j])
         F[ii, jj] *= 1.0 - blocked.reshape(samples, -1).mean(axis=0)
         rays += at_i.size
 

@@ -12,38 +12,37 @@ formula (``point_to_polygon``) on each square, so that they sum to 1 over the
 hemicube to rounding: the hemicube's only errors are then its pixels
 (aliasing: a patch is counted by whole pixels) and the centroid (every row is
 seen from one point). The item seen through a pixel is the patch the ray
-through its centre hits first (the geometry stage's ray back-ends, cast
-against the patches themselves, so the triangle hit *is* the patch);
+through its centre hits first (the geometry stage's ``closest_hit`` query,
+cast against the patches themselves, so the triangle hit *is* the patch);
 visibility is inherent. A patch hit from behind blocks the ray but receives
 nothing (one-sided patches). Rows sum to at most 1 (equality in a closed
 scene). Each patch's hemicube is turned about the normal by its own angle
 ``2 pi frac((i + 1) phi)`` (``phi`` the golden ratio) so that pixel grids of
 neighbouring patches do not alias alike.
 
-Back-ends for the first-hit query: ``"jax"`` (brute force over all
-triangles, the plane/barycentric test of ``_rays.py`` with a nearest-hit
-reduction) and ``"mitsuba"`` (Mitsuba's BVH, ``ray_intersect_preliminary``,
-through ``_drjit_backend``'s scene cache), chosen by ``"auto"`` as shadow rays
-are (``visibility.JAX_SHADOW_RAY_LIMIT``).
+The rays go through the geometry stage's one ray-query interface
+(``visibility.ray_backend(backend, ..., query="closest_hit")``: brute force in
+JAX or Mitsuba's BVH, chosen by the same rule as every other ray query); they
+start ``visibility.shadow_ray_offset`` off the patch along its normal.
 
 Neighbours: _form_factors.py (``form_factor_matrix(method="hemicube")``
 calls ``hemicube_matrix``; ``point_to_polygon``), _patches.py,
-visibility.py (ray offsets, back-end limits), _rays.py, _drjit_backend.py.
+``diffshade.visibility`` (the rays and their offsets).
 """
 
 from __future__ import annotations
 
 import functools
-import importlib
 import math
 import time
-import warnings
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["hemicube_pixels", "hemicube_matrix", "first_hit"]
+from ..visibility import ray_backend, shadow_ray_offset
+
+__all__ = ["hemicube_pixels", "hemicube_matrix"]
 
 #: Rays per back-end call (as visibility.py: few BVH lookups, ~200 MiB of rays).
 _RAY_BATCH = 1 << 22
@@ -103,124 +102,6 @@ def hemicube_pixels(resolution: int):
 
 
 # ----------------------------------------------------------------------------------
-# First hits: which triangle does each ray hit first
-# ----------------------------------------------------------------------------------
-
-
-@jax.jit
-def _nearest_block(origins, directions, tris):
-    """Index of the nearest triangle hit (or -1) per ray, ``tris`` of shape (chunks, fields, T)."""
-    from ..visibility import BARY_EPS  # noqa: PLC0415
-
-    ox, oy, oz = (origins[:, k : k + 1] for k in range(3))
-    dx, dy, dz = (directions[:, k : k + 1] for k in range(3))
-    width = tris.shape[2]
-
-    def step(carry, item):
-        best_t, best_i = carry
-        f, chunk = item
-        nx, ny, nz, n_a, ux, uy, uz, u0, vx, vy, vz, v0, eps = (f[k][None, :] for k in range(13))
-        den = nx * dx + ny * dy + nz * dz
-        ok = jnp.abs(den) > eps
-        t = (n_a - (nx * ox + ny * oy + nz * oz)) / jnp.where(ok, den, 1.0)
-        qx, qy, qz = ox + t * dx, oy + t * dy, oz + t * dz
-        u = ux * qx + uy * qy + uz * qz + u0
-        v = vx * qx + vy * qy + vz * qz + v0
-        hit = ok & (u >= -BARY_EPS) & (v >= -BARY_EPS) & (u + v <= 1.0 + BARY_EPS) & (t > 0.0)
-        t_hit = jnp.where(hit, t, jnp.inf)
-        k = jnp.argmin(t_hit, axis=1)
-        t_k = jnp.take_along_axis(t_hit, k[:, None], axis=1)[:, 0]
-        better = t_k < best_t
-        return (jnp.where(better, t_k, best_t), jnp.where(better, chunk * width + k, best_i)), None
-
-    init = (jnp.full(origins.shape[0], jnp.inf), jnp.full(origins.shape[0], -1, dtype=jnp.int64))
-    (_, best_i), _ = jax.lax.scan(step, init, (tris, jnp.arange(tris.shape[0], dtype=jnp.int64)))
-    return best_i
-
-
-def _first_hit_jax(origins, directions, vertices, faces):
-    """Brute-force nearest hit in JAX (float64): ``_rays.py``'s two-sided test, nearest ``t > 0``."""
-    from ..visibility import RAY_BLOCK, TRIANGLE_CHUNK, _FIELDS, _triangle_fields  # noqa: PLC0415
-
-    o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
-    d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
-    n, f = o.shape[0], np.asarray(faces).reshape(-1, 3)
-    if n == 0 or f.size == 0:
-        return np.full(n, -1, dtype=np.int64)
-    fields = _triangle_fields(np.asarray(vertices, dtype=np.float64), f)
-    n_tri = fields.shape[0]
-    width = min(TRIANGLE_CHUNK, 1 << max(0, n_tri - 1).bit_length())
-    ray_block = RAY_BLOCK * (TRIANGLE_CHUNK // width)
-    chunks = 1 << max(0, -(-n_tri // width) - 1).bit_length()
-    padded = np.zeros((chunks * width, _FIELDS))
-    padded[:, -1] = np.inf  # padding triangles never pass the parallel test
-    padded[:n_tri] = fields
-    tris = padded.reshape(chunks, width, _FIELDS).transpose(0, 2, 1)
-    blocks = -(-n // ray_block)
-    ob, db = np.zeros((blocks * ray_block, 3)), np.zeros((blocks * ray_block, 3))
-    ob[:n], db[:n] = o, d
-    with jax.enable_x64(True):
-        tj = jnp.asarray(tris)
-        starts = range(0, blocks * ray_block, ray_block)
-        parts = [_nearest_block(jnp.asarray(ob[k : k + ray_block]), jnp.asarray(db[k : k + ray_block]), tj) for k in starts]
-        out = np.concatenate([np.asarray(p) for p in parts])
-    return out[:n].astype(np.int64)
-
-
-def _first_hit_mitsuba(origins, directions, vertices, faces):
-    """Nearest hit by Mitsuba's BVH (float32 rays; its scene cache shared with the shadow rays)."""
-    dj = importlib.import_module("diffshade.visibility._mitsuba")
-    o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
-    d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
-    v, f = dj._validate_mesh(vertices, faces, "hemicube first hits")
-    if o.shape[0] == 0 or f.shape[0] == 0:
-        return np.full(o.shape[0], -1, dtype=np.int64)
-    with dj._mitsuba_variant() as mi:
-        scene = dj._scene(mi, v, f)
-        ray = dj._rays(mi, o, d, np.full(o.shape[0], np.inf))
-        pi = scene.ray_intersect_preliminary(ray, coherent=False)
-        valid = pi.is_valid()
-        dj._drjit().eval(pi.prim_index, valid)
-        valid = valid.numpy().astype(bool)
-        # misses carry no meaningful index (uninitialised memory): mask first
-        return np.where(valid, pi.prim_index.numpy().astype(np.int64), -1)
-
-
-def first_hit(origins, directions, vertices, faces, *, backend="auto"):
-    """Index of the first triangle each ray hits (``t > 0``), -1 for a miss.
-
-    Args:
-        origins: (n, 3) ray origins (offset off their surface by the caller).
-        directions: (n, 3) unit directions.
-        vertices: (V, 3), faces: (F, 3) the triangles.
-        backend: ``"auto"`` (JAX up to ``visibility.JAX_SHADOW_RAY_LIMIT`` ray x
-            triangle pairs, Mitsuba beyond, JAX with a warning if Mitsuba fails),
-            ``"jax"`` or ``"mitsuba"``.
-
-    Returns:
-        (n,) int64 face indices.
-    """
-    from ..visibility import GEOMETRY_BACKENDS, JAX_SHADOW_RAY_LIMIT  # noqa: PLC0415
-
-    if backend not in GEOMETRY_BACKENDS:
-        raise ValueError(f"first_hit: unknown back-end {backend!r}; choose one of {GEOMETRY_BACKENDS}")
-    work = float(np.shape(origins)[0]) * float(np.shape(faces)[0])
-    if backend == "jax" or (backend == "auto" and work <= JAX_SHADOW_RAY_LIMIT):
-        return _first_hit_jax(origins, directions, vertices, faces)
-    if backend == "mitsuba":
-        return _first_hit_mitsuba(origins, directions, vertices, faces)
-    try:
-        return _first_hit_mitsuba(origins, directions, vertices, faces)
-    except (ImportError, RuntimeError) as err:
-        warnings.warn(
-            f"hemicube rays: {work:.3g} pairs exceed the JAX limit {JAX_SHADOW_RAY_LIMIT:.3g}, but the Mitsuba back-end "
-            f"failed ({type(err).__name__}: {err}); using the JAX back-end",
-            stacklevel=2,
-        )
-        return _first_hit_jax(origins, directions, vertices, faces)
-
-
-# ----------------------------------------------------------------------------------
 # The matrix
 # ----------------------------------------------------------------------------------
 
@@ -244,13 +125,12 @@ def hemicube_matrix(patches, *, resolution=64, backend="auto", progress=None):
     Args:
         patches: from ``make_patches``.
         resolution: pixels across a full hemicube face (even).
-        backend: ``"auto"``, ``"jax"`` or ``"mitsuba"`` (``first_hit``).
+        backend: ``"auto"``, ``"jax"`` or ``"mitsuba"`` (``visibility.ray_backend``).
         progress: optional ``callable(done, total)`` in patches.
 
     Returns:
         ``(F (N, N) float64, FormFactorInfo)``.
     """
-    from ..visibility import shadow_ray_offset  # noqa: PLC0415
     from ._form_factors import FormFactorInfo  # noqa: PLC0415
 
     t0 = time.perf_counter()
@@ -261,6 +141,7 @@ def hemicube_matrix(patches, *, resolution=64, backend="auto", progress=None):
     frames = _frames(patches)
     origins = patches.centroids + eps * patches.normals
     F = np.zeros((N, N))
+    rays = ray_backend(backend, vertices, faces, work=float(N) * K * faces.shape[0], query="closest_hit")
     block = max(1, _RAY_BATCH // K)
     cast = 0.0
     for lo in range(0, N, block):
@@ -268,7 +149,7 @@ def hemicube_matrix(patches, *, resolution=64, backend="auto", progress=None):
         d = np.einsum("kc,bcx->bkx", directions, frames[lo:hi])  # (B, K, 3) world directions
         o = np.repeat(origins[lo:hi], K, axis=0)
         t = time.perf_counter()
-        hit = first_hit(o, d.reshape(-1, 3), vertices, faces, backend=backend).reshape(hi - lo, K)
+        hit = rays.closest_hit(o, d.reshape(-1, 3)).face_id.reshape(hi - lo, K)
         cast += time.perf_counter() - t
         hit_safe = np.where(hit >= 0, hit, 0)
         front = (hit >= 0) & (np.einsum("bkx,bkx->bk", d, patches.normals[hit_safe]) < 0.0)

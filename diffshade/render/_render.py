@@ -14,8 +14,10 @@ stays fixed; the lights' intensities remain differentiable. The Renderer keeps
 those lights (``shadow_lights``) so that ``with_shading`` can trace the shadow
 rays again from the new algorithm's points (pixels, vertices or faces).
 
-Neighbours: visibility.py (geometry stage), shading.py (shading stage),
-scene.py (``effects``).
+Neighbours: ``diffshade.visibility`` (geometry stage: the G-buffer and shadow
+rays, through its one ray-query interface), ``diffshade.shading`` (shading
+stage: reads V and everything else from the G-buffer), ``diffshade.scene``
+(``effects``).
 """
 
 from __future__ import annotations
@@ -150,7 +152,6 @@ def _shade_impl(renderer: Renderer, params):
         renderer.gbuffer,
         renderer.geometry,
         params,
-        renderer.eye,
         shading=renderer.shading,
         effects=renderer.effects,
         visibility=renderer.visibility,
@@ -196,7 +197,7 @@ def prepare(
             rasterizer for small scenes, Mitsuba's BVH beyond
             ``visibility.JAX_PRIMARY_LIMIT`` triangles x pixels), ``"jax"`` or ``"mitsuba"``.
         shadow_backend: shadow-ray back-end, ``"auto"`` (default: brute-force JAX
-            for small scenes, Mitsuba's BVH beyond ``visibility.JAX_SHADOW_RAY_LIMIT``),
+            for small scenes, Mitsuba's BVH beyond ``visibility.JAX_RAY_LIMIT``),
             ``"jax"`` or ``"mitsuba"``. Used only with ``"shadows"``.
     """
     if not isinstance(scene, Scene):

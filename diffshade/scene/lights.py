@@ -2,7 +2,7 @@
 
 A local light answers "what intensity arrives at point p, and from which
 direction?" (`illuminate`), already including its distance attenuation and spot
-falloff; `illumination.py` turns that into reflected light. Intensities are RGB
+falloff; `shading/illumination.py` turns that into reflected light. Intensities are RGB
 ``I_p`` in the seed formula's units (DESIGN.md): a Mitsuba ``point``/``spot`` of
 intensity ``I_m`` is ``I_p = I_m / pi``, a ``directional`` of irradiance ``E`` is
 ``E / pi``, a ``constant`` emitter of radiance ``L`` is an ambient ``I_a = L``.
@@ -10,18 +10,25 @@ intensity ``I_m`` is ``I_p = I_m / pi``, a ``directional`` of irradiance ``E`` i
 An ``AreaLight`` (Mitsuba's ``area`` emitter on a ``rectangle``) is not a delta
 light: it answers the same question once per sample point of its surface
 (``illuminate_samples``), each sample acting as a point light, and it also
-exposes its corners so that illumination.py can integrate its diffuse term
+exposes its corners so that shading/illumination.py can integrate its diffuse term
 exactly (Lambert's polygon formula).
 
 Every field that is a number is a differentiable leaf; what selects code paths
 (the spot profile) is static. Construction validates values (negative
 intensities, negative attenuation coefficients, bad angles) and names the field.
 
-Neighbours: _numerics.py (all clamps), illumination.py (uses `illuminate`),
-scene.py (derives `effects` from which light types are present).
+Each light also answers where its shadow rays go (``shadow_targets``), so
+that the geometry stage (``visibility.shadow_visibility``) traces them without
+asking which type of light it has.
+
+Neighbours: _numerics.py (all clamps), shading/illumination.py (uses `illuminate`),
+_scene.py (derives `effects` from which light types are present),
+visibility/_gbuffer.py (uses `shadow_targets`).
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -38,6 +45,7 @@ __all__ = [
     "Attenuation",
     "DepthCue",
     "AbstractLight",
+    "ShadowTargets",
     "rgb",
     "concrete",
     "as_float",
@@ -145,6 +153,37 @@ class AmbientLight(eqx.Module):
         self.intensity = nonnegative(rgb(intensity, "AmbientLight.intensity"), "AmbientLight.intensity")
 
 
+class ShadowTargets(NamedTuple):
+    """Where a light's shadow rays go: the geometry stage's (float64 numpy) view of the light.
+
+    Attributes:
+        targets: (S, 3) the points the rays end at (just short of them), or,
+            for a light at infinity, (1, 3) the unit vector towards it.
+        at_infinity: the rays go in the direction ``targets[0]`` out of the scene.
+        sampled: visibility is kept per target ((P, S): an area light's
+            samples) rather than as one value per point ((P,)).
+        plane: None, or ``(point (3,), unit normal (3,))`` of a one-sided
+            emitter: nothing arrives at ``x`` with ``(x - point) . normal <= 0``.
+    """
+
+    targets: np.ndarray
+    at_infinity: bool = False
+    sampled: bool = False
+    plane: tuple | None = None
+
+    def reaches(self, x):
+        """(P,) bool: which points ``x`` (P, 3) the light can reach at all (in front of a one-sided emitter)."""
+        x = np.asarray(x, dtype=np.float64)
+        if self.plane is None:
+            return np.ones(x.shape[0], dtype=bool)
+        point, normal = self.plane
+        return (x - point) @ normal > 0.0
+
+
+def _point_targets(position) -> ShadowTargets:
+    return ShadowTargets(np.asarray(position, dtype=np.float64).reshape(1, 3))
+
+
 class AbstractLight(eqx.Module):
     """A local light: directional, point, spot (delta lights) or area.
 
@@ -153,12 +192,17 @@ class AbstractLight(eqx.Module):
     ``illuminate_samples(p) -> (l (S, 3), I (S, 3))``: the same per light sample;
     a delta light has one sample (``num_samples = 1``), an ``AreaLight`` many.
     ``effects`` names what evaluating it costs (``attenuation``, ``spot``, ``area``).
+    ``shadow_targets() -> ShadowTargets``: where its shadow rays go (positions
+    are read as fixed values: shadows belong to the geometry stage).
     """
 
     intensity: eqx.AbstractVar[jnp.ndarray]
 
     def illuminate(self, p):
         raise NotImplementedError
+
+    def shadow_targets(self) -> ShadowTargets:
+        raise TypeError(f"shadow rays: {type(self).__name__} does not say where its shadow rays go")
 
     def illuminate_samples(self, p):
         l_hat, intensity = self.illuminate(p)
@@ -186,6 +230,10 @@ class DirectionalLight(AbstractLight):
     def illuminate(self, p):
         return -safe_normalize(self.direction), self.intensity
 
+    def shadow_targets(self) -> ShadowTargets:
+        d = np.asarray(self.direction, dtype=np.float64)
+        return ShadowTargets((-d / np.linalg.norm(d)).reshape(1, 3), at_infinity=True)
+
 
 class PointLight(AbstractLight):
     """An isotropic point light at ``position`` with distance ``attenuation``."""
@@ -202,6 +250,9 @@ class PointLight(AbstractLight):
     def illuminate(self, p):
         to_light = self.position - p
         return safe_normalize(to_light), self.attenuation(safe_norm(to_light)) * self.intensity
+
+    def shadow_targets(self) -> ShadowTargets:
+        return _point_targets(self.position)
 
     @property
     def effects(self):
@@ -284,6 +335,9 @@ class SpotLight(AbstractLight):
         cos_gamma = -dot3(l, safe_normalize(self.direction))
         f = self.attenuation(safe_norm(to_light)) * self.falloff(cos_gamma)
         return l, f * self.intensity
+
+    def shadow_targets(self) -> ShadowTargets:
+        return _point_targets(self.position)
 
     @property
     def effects(self):
@@ -410,6 +464,11 @@ class AreaLight(AbstractLight):
 
     def illuminate(self, p):
         raise TypeError("AreaLight has many samples: use illuminate_samples(p) (or the exact diffuse formula)")
+
+    def shadow_targets(self) -> ShadowTargets:
+        """Its sample points, per sample; one-sided: nothing arrives behind the emitter's plane."""
+        plane = (np.asarray(self.vertices, dtype=np.float64)[0], np.asarray(self.normal, dtype=np.float64))
+        return ShadowTargets(np.asarray(self.sample_points(), dtype=np.float64), sampled=True, plane=plane)
 
     def illuminate_samples(self, p):
         """Per sample: the unit direction to it (S, 3) and ``I_p,j / r_j^2`` (S, 3).

@@ -1,23 +1,25 @@
 """Mitsuba/Dr.Jit back-end of the geometry stage: BVH ray casting for large meshes and many rays.
 
-The geometry stage has two back-ends with one interface (DESIGN.md, "two
-back-ends"): the pure-JAX one (``_raster.rasterize`` for primary visibility,
-brute-force ray/triangle tests in ``_rays.py``) costs ``O(pixels x triangles
-per tile)`` and runs wherever JAX runs; this one hands the triangles to
-Mitsuba 3 (variant ``llvm_ad_rgb``: vectorised over rays; this build's BVH is
-Embree's, ``mi.MI_ENABLE_EMBREE``), whose
-cost grows with ``log(triangles)``, for large meshes and many shadow rays.
+The geometry stage has one ray-query interface with two implementations
+(``_backends.py``): the pure-JAX one (``_raster.rasterize`` for primary
+visibility, the brute-force kernel of ``_jax_rays.py`` for other rays) costs
+``O(rays x triangles)`` (per tile for primary rays) and runs wherever JAX runs;
+this one, ``MitsubaBackend``'s casting, hands the triangles to Mitsuba 3
+(variant ``llvm_ad_rgb``: vectorised over rays; this build's BVH is
+Embree's, ``mi.MI_ENABLE_EMBREE``), whose cost grows with ``log(triangles)``,
+for large meshes and many shadow rays.
 
 - ``trace_primary(camera, vertices, faces) -> Fragments``: what each pixel ray
   of ``camera`` hits first, the same ``Fragments`` as ``_raster.rasterize``
   (numpy arrays here).
-- ``occluded(origins, directions, tmax, vertices, faces) -> (N,) bool``: shadow
-  rays.
+- ``closest_hit(scene, origins, directions, tmax)``: first hits of any rays.
+- ``occluded(scene, origins, directions, tmax) -> (N,) bool``: shadow rays.
 
-Both take plain numpy arrays and build one ``mi.Mesh`` / ``mi.Scene`` per
-distinct ``(vertices, faces)`` (content-hashed, a few kept), so the shadow rays
-of several lights reuse one BVH. Mitsuba's variant is switched to
-``llvm_ad_rgb`` for the call and restored afterwards.
+``mesh_scene`` builds one ``mi.Mesh`` / ``mi.Scene`` per distinct
+``(vertices, faces)`` (content-hashed, a few kept), so the queries of several
+lights, passes and renderers reuse one BVH. Mitsuba's variant is switched to
+``llvm_ad_rgb`` for each call and restored afterwards. This is the only place
+that casts rays with Dr.Jit.
 
 Accuracy. Mitsuba stores vertices and rays in float32 and intersects in
 float32. Which face a ray hits can therefore differ from the float64 JAX
@@ -40,10 +42,12 @@ vertices 0, 1, 2 are ``(1 - u - v, u, v)`` (checked against ``_raster``).
 Clip interval. Primary rays follow Mitsuba's ``perspective`` sensor: the ray
 starts on the near plane, ``o + t_near d``, with ``maxt = t_far - t_near``
 (``camera.clip_range()``), and the returned ``t`` is measured from the pinhole.
-Shadow rays see ``RAY_EPSILON``-shrunk intervals (``occluded``).
+Shadow rays see ``RAY_EPSILON``-shrunk intervals (``occluded``; the constant is in
+``_epsilons.py``).
 
-Neighbours: ``camera.py`` makes the rays; ``_raster.py`` is the JAX back-end it
-must agree with; ``visibility.py`` chooses between the back-ends.
+Neighbours: ``scene/camera.py`` makes the rays; ``_raster.py`` and
+``_jax_rays.py`` are the JAX back-end it must agree with; ``_backends.py`` is
+the interface and the rule that chooses between the back-ends.
 """
 
 from __future__ import annotations
@@ -55,20 +59,13 @@ from collections import OrderedDict
 import numpy as np
 
 from .._validate import validate_mesh
+from ._epsilons import RAY_EPSILON
 from ._raster import Fragments, edge_records
 
-__all__ = ["trace_primary", "occluded", "build_scene", "VARIANT", "RAY_EPSILON"]
+__all__ = ["trace_primary", "occluded", "closest_hit", "mesh_scene", "build_scene", "VARIANT"]
 
 #: Mitsuba variant used: vectorised over rays on the CPU (LLVM), float32, Embree BVH.
 VARIANT = "llvm_ad_rgb"
-
-#: Mitsuba's ``math::RayEpsilon<float>`` (1500 float32 epsilons, ~8.9e-5): the
-#: relative offset with which Mitsuba spawns rays off surfaces, its margin for
-#: float32 rounding of hit points. ``occluded`` ignores hits within
-#: ``RAY_EPSILON * (1 + max |coordinate|)`` of either end of a shadow ray, so
-#: that the surface the ray starts or ends on, which float32 rounding can put
-#: ``~1e-7 |x|`` to either side of the end point, is not taken for a blocker.
-RAY_EPSILON = 1500.0 * float(np.finfo(np.float32).eps)
 
 # Built scenes kept: building one costs ~0.3-1 s at 300k triangles
 # (benchmarks/results/backend_speed.json); a renderer needs one or two meshes
@@ -106,8 +103,8 @@ def _drjit():
     return drjit
 
 
-def _validate_mesh(vertices, faces, where):
-    """``_raster.validate_mesh``, plus Mitsuba's uint32 limit on vertex and face counts."""
+def validate_mitsuba_mesh(vertices, faces, where):
+    """``_validate.validate_mesh``, plus Mitsuba's uint32 limit on vertex and face counts."""
     v, f = validate_mesh(vertices, faces, where)
     if f.shape[0] >= 2**32 or v.shape[0] >= 2**32:
         raise ValueError(f"{where}: Mitsuba indexes vertices and faces with uint32; got {v.shape[0]} / {f.shape[0]}")
@@ -144,16 +141,22 @@ def _scene(mi, v, f):
     return scene
 
 
+def mesh_scene(v, f):
+    """Mitsuba's scene of the validated mesh ``(v, f)`` (from the cache), None for ``F = 0``."""
+    if f.shape[0] == 0:
+        return None
+    with _mitsuba_variant() as mi:
+        return _scene(mi, v, f)
+
+
 def build_scene(vertices, faces):
     """Build (or find in the cache) Mitsuba's scene for this mesh; returns nothing.
 
-    Calls to ``trace_primary`` and ``occluded`` with the same arrays' contents
-    reuse it. Benchmarks call this to time the BVH build apart from the casts.
+    Back-ends (``MitsubaBackend``) and ``trace_primary`` calls over the same
+    arrays' contents reuse it. Benchmarks call this to time the BVH build
+    apart from the casts.
     """
-    v, f = _validate_mesh(vertices, faces, "build_scene")
-    if f.shape[0]:
-        with _mitsuba_variant() as mi:
-            _scene(mi, v, f)
+    mesh_scene(*validate_mitsuba_mesh(vertices, faces, "build_scene"))
 
 
 def _rays(mi, origins, directions, maxt):
@@ -186,19 +189,26 @@ def _cast_primary(camera, v, f, dirs=None):
         scene = _scene(mi, v, f)
         # Mitsuba's perspective sensor: start on the near plane, stop on the far one.
         ray = _rays(mi, o + t_near[:, None] * d, d, t_far - t_near)
-        pi = scene.ray_intersect_preliminary(ray, coherent=True)
-        valid = pi.is_valid()
-        # One kernel for all outputs, then plain copies (reading each lazily
-        # through np.asarray costs several times the cast itself).
-        _drjit().eval(pi.t, pi.prim_index, pi.prim_uv, valid)
-        valid = valid.numpy().astype(bool)
-        # Misses carry no meaningful index or uv (uninitialised memory, possibly
-        # signalling-NaN bit patterns): mask before any arithmetic or cast.
-        prim = np.where(valid, pi.prim_index.numpy().astype(np.int64), -1)
-        t = np.where(valid, pi.t.numpy(), np.inf).astype(np.float64)
-        t[valid] += t_near[valid]
-        uv = np.where(valid[:, None], pi.prim_uv.numpy().T, 0.0).astype(np.float64)
+        prim, t, uv = _first_hits(scene, ray, coherent=True)
+    hit = prim >= 0
+    t[hit] += t_near[hit]
     return prim.reshape(H, W), t.reshape(H, W), uv.reshape(H, W, 2)
+
+
+def _first_hits(scene, ray, coherent):
+    """Mitsuba's preliminary first hits of ``ray``: ``(prim (N,) int64 (-1: miss), t (N,) (inf: miss), uv (N, 2))``."""
+    pi = scene.ray_intersect_preliminary(ray, coherent=coherent)
+    valid = pi.is_valid()
+    # One kernel for all outputs, then plain copies (reading each lazily
+    # through np.asarray costs several times the cast itself).
+    _drjit().eval(pi.t, pi.prim_index, pi.prim_uv, valid)
+    valid = valid.numpy().astype(bool)
+    # Misses carry no meaningful index or uv (uninitialised memory, possibly
+    # signalling-NaN bit patterns): mask before any arithmetic or cast.
+    prim = np.where(valid, pi.prim_index.numpy().astype(np.int64), -1)
+    t = np.where(valid, pi.t.numpy(), np.inf).astype(np.float64)
+    uv = np.where(valid[:, None], pi.prim_uv.numpy().T, 0.0).astype(np.float64)
+    return prim, t, uv
 
 
 def trace_primary(camera, vertices, faces) -> Fragments:
@@ -227,7 +237,7 @@ def trace_primary(camera, vertices, faces) -> Fragments:
         ``Fragments(face_id (H, W) int32 (-1: miss), t (H, W) float64 (+inf: miss),
         barycentric (H, W, 3) float64 (0: miss))`` as numpy arrays.
     """
-    v, f = _validate_mesh(vertices, faces, "trace_primary")
+    v, f = validate_mitsuba_mesh(vertices, faces, "trace_primary")
     _, dirs = camera.rays(np.float64)
     prim, t_mi, uv = _cast_primary(camera, v, f, dirs)
     H, W = camera.height, camera.width
@@ -258,56 +268,32 @@ def trace_primary(camera, vertices, faces) -> Fragments:
     return Fragments(np.where(hit, prim, -1).astype(np.int32), t, w)
 
 
-def occluded(origins, directions, tmax, vertices, faces) -> np.ndarray:
-    """Shadow rays: does ``origin + t * direction`` hit a triangle for some ``0 < t < tmax``?
+def occluded(scene, origins, directions, tmax) -> np.ndarray:
+    """Shadow rays in ``scene``: does ``origin + t * direction`` hit a triangle for some ``0 < t < tmax``?
 
-    ``directions`` are unit vectors, so ``t`` and ``tmax`` are distances;
-    ``tmax`` may be ``inf`` (a directional light). Both ends of the interval are
-    pulled in by ``RAY_EPSILON * (1 + max_k |x_k|)`` of the end point ``x``
-    (Mitsuba's own spawn offset; with float32 vertices and rays a surface the ray
-    starts on, or a light sample on a surface it ends at, can otherwise be hit
-    at ``t ~ +-1e-7 |x|``): blockers nearer than that to either end are not
-    seen. A ray that leaves its surface at a grazing angle ``theta`` (from the
+    ``MitsubaBackend.occluded`` (``_backends.py``) checks the rays and builds
+    ``scene`` (``mesh_scene``). Both ends of the interval are pulled in by
+    ``RAY_EPSILON * (1 + max_k |x_k|)`` of the end point ``x`` (Mitsuba's own
+    spawn offset; with float32 vertices and rays a surface the ray starts on,
+    or a light sample on a surface it ends at, can otherwise be hit at
+    ``t ~ +-1e-7 |x|``): blockers nearer than that to either end are not seen.
+    A ray that leaves its surface at a grazing angle ``theta`` (from the
     surface plane) can still hit it once ``sin(theta) < ~1 / 1500``.
 
     Arguments:
-        origins: ``(N, 3)`` finite ray origins.
-        directions: ``(N, 3)`` unit directions (``| |d| - 1 | <= 1e-6``).
-        tmax: ``(N,)`` or a scalar, ``>= 0`` (``inf`` allowed); ``tmax`` at or
-            below the two offsets gives ``False``.
-        vertices: ``(V, 3)`` finite world positions of the occluders.
-        faces: ``(F, 3)`` integer vertex indices (``F = 0``: nothing occludes).
+        scene: from ``mesh_scene``, or None for an empty mesh (nothing occludes).
+        origins: ``(N, 3)`` finite float64 ray origins.
+        directions: ``(N, 3)`` unit directions.
+        tmax: ``(N,)``, ``>= 0`` (``inf`` allowed); ``tmax`` at or below the
+            two offsets gives ``False``.
 
     Returns:
         ``(N,)`` bool numpy array.
     """
-    o = np.asarray(origins, np.float64)
-    d = np.asarray(directions, np.float64)
-    if o.ndim != 2 or o.shape[1] != 3:
-        raise ValueError(f"occluded: origins must have shape (N, 3), got {o.shape}")
-    if d.shape != o.shape:
-        raise ValueError(f"occluded: directions must have the origins' shape {o.shape}, got {d.shape}")
+    o, d, tm = origins, directions, tmax
     N = o.shape[0]
-    tm = np.asarray(tmax, np.float64)
-    if tm.ndim == 0:
-        tm = np.full(N, float(tm))
-    if tm.shape != (N,):
-        raise ValueError(f"occluded: tmax must be a scalar or have shape ({N},), got {tm.shape}")
-    for name, x in (("origins", o), ("directions", d)):
-        if not np.all(np.isfinite(x)):
-            bad = int(np.flatnonzero(~np.all(np.isfinite(x), axis=1))[0])
-            raise ValueError(f"occluded: {name} must be finite; ray {bad} has {x[bad].tolist()}")
-    length = np.linalg.norm(d, axis=1)
-    if N and np.max(np.abs(length - 1.0)) > 1e-6:
-        bad = int(np.argmax(np.abs(length - 1.0)))
-        raise ValueError(f"occluded: directions must be unit vectors; ray {bad} has |d| = {length[bad]}")
-    if np.any(np.isnan(tm)) or np.any(tm < 0):
-        bad = int(np.flatnonzero(np.isnan(tm) | (tm < 0))[0])
-        raise ValueError(f"occluded: tmax must be >= 0 (inf allowed); ray {bad} has tmax = {tm[bad]}")
-    v, f = _validate_mesh(vertices, faces, "occluded")
-    if N == 0 or f.shape[0] == 0:
+    if N == 0 or scene is None:
         return np.zeros(N, bool)
-
     eps_start = RAY_EPSILON * (1.0 + np.max(np.abs(o), axis=1))
     with np.errstate(invalid="ignore"):  # inf tmax: the end point is at infinity, no end offset
         end = o + np.where(np.isfinite(tm), tm, 0.0)[:, None] * d
@@ -318,10 +304,32 @@ def occluded(origins, directions, tmax, vertices, faces) -> np.ndarray:
     if not np.any(active):
         return out
     with _mitsuba_variant() as mi:
-        scene = _scene(mi, v, f)
         oa, da = o[active], d[active]
         ray = _rays(mi, oa + eps_start[active][:, None] * da, da, span[active])
         hit = scene.ray_test(ray)
         _drjit().eval(hit)
         out[active] = hit.numpy().astype(bool)
     return out
+
+
+def closest_hit(scene, origins, directions, tmax):
+    """First hits in ``scene`` of ``origin + t * direction``, ``0 < t < tmax`` (Mitsuba's float32 BVH).
+
+    No end offsets: the caller starts the rays off their surface (as the
+    hemicube does, by ``shadow_ray_offset``). Barycentrics are Mitsuba's
+    ``(1 - u - v, u, v)`` (module docstring), in float32 precision.
+
+    Arguments:
+        scene: from ``mesh_scene``, or None for an empty mesh (nothing is hit).
+        origins, directions: ``(N, 3)`` float64, unit directions; tmax: ``(N,)`` (``inf`` allowed).
+
+    Returns:
+        ``(t (N,) float64 (inf: miss), face (N,) int64 (-1: miss), barycentric (N, 3) float64 (0: miss))``.
+    """
+    N = origins.shape[0]
+    if N == 0 or scene is None:
+        return np.full(N, np.inf), np.full(N, -1, np.int64), np.zeros((N, 3))
+    with _mitsuba_variant() as mi:
+        face, t, uv = _first_hits(scene, _rays(mi, origins, directions, tmax), coherent=False)
+    bary = np.where((face >= 0)[:, None], np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1), 0.0)
+    return t, face, bary

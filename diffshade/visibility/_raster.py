@@ -43,15 +43,18 @@ which is symmetric in the edge's endpoints: the two triangles sharing an edge
 get exactly negated edge vectors and so exactly negated edge values, and with
 inclusive edges every ray through a closed mesh hits at least one of them (no
 cracks). A hit needs ``t > t_min``, with ``t_min = 64 eps |v - o|_max`` of the
-face (``eps`` of the compute dtype): relative to the face's distance, it only
-rejects hits lost in rounding at the camera origin. The camera's near/far clip
+face (``eps`` of the compute dtype, ``T_MIN_REL_EPS`` in ``_epsilons.py``):
+relative to the face's distance, it only rejects hits lost in rounding at the
+camera origin. The camera's near/far clip
 (``camera.clip_range()``, Mitsuba's perspective sensor) adds, per pixel,
 ``t_near <= t <= t_far``: surfaces nearer than the near plane or beyond the far
 plane are not seen, and the ray goes on to what lies behind them. The nearest
 hit wins; an exact tie in ``t`` goes to the smaller face index.
 
-Neighbours: ``camera.py`` makes the rays; ``visibility.py`` builds the G-buffer
-from these fragments (and has the Mitsuba back-end that must agree with it).
+Neighbours: ``scene/camera.py`` makes the rays; ``_backends.py`` makes this
+``JaxBackend.primary``; ``_gbuffer.py`` builds the G-buffer from these
+fragments; ``_mitsuba.py`` is the back-end that must agree with it;
+``_epsilons.py`` holds its tolerances.
 """
 
 from __future__ import annotations
@@ -63,24 +66,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._validate import validate_mesh
+from ._epsilons import NEAR_PLANE_REL, T_MIN_REL_EPS
 
-__all__ = [
-    "Fragments",
-    "rasterize",
-    "T_MIN_REL_EPS",
-    "NEAR_PLANE_REL",
-    "edge_records",
-]
-
-#: ``t_min`` of a face is this many machine epsilons (of the compute dtype) times
-#: the largest distance from the camera origin to one of its vertices.
-T_MIN_REL_EPS = 64.0
-
-#: A vertex with depth ``<= NEAR_PLANE_REL * |v - o|`` counts as on/behind the
-#: camera plane: its projection is unbounded or unreliable, so its triangle is
-#: sent to every tile. (Above this the projection is at most ~1e6 / tan(fov/2)
-#: film widths away and accurate to far below the one-pixel padding.)
-NEAR_PLANE_REL = 1e-6
+__all__ = ["Fragments", "rasterize", "edge_records"]
 
 # Per-face record: three edge vectors, the normal, the plane offset n . A, t_min.
 _N_FIELDS = 14

@@ -1,0 +1,242 @@
+"""The one ray-query interface of the geometry stage: two back-ends over one mesh, and one rule between them.
+
+Every ray query of diffshade goes through an ``AbstractRayBackend`` built over
+one triangle mesh ``(vertices (V, 3), faces (F, 3))``, with three methods:
+``primary(camera)`` gives what each pixel-centre ray of the camera hits first
+(``Fragments``: face id, distance, barycentrics; the G-buffer is built from
+it), ``closest_hit(origins, directions, tmax)`` the first hit of arbitrary
+rays in ``0 < t < tmax`` (``Hits``: distance, face id, barycentrics, with
+``-1`` / ``inf`` / 0 where nothing is hit; the hemicube, a ray tracer's
+secondary rays) and ``occluded(origins, directions, tmax)`` whether anything
+lies on each segment (bool; shadow rays and radiosity's visibility segments).
+Hits are two-sided; directions are unit, so ``t`` is a distance; ties go to the
+smaller face index. ``JaxBackend`` answers in pure JAX and float64 (the tiled
+z-buffer ``_raster.rasterize`` for primary rays, one brute-force ray/triangle
+kernel with an any/closest switch, ``_jax_rays``, for the others; runs
+wherever JAX runs, O(rays x triangles)); ``MitsubaBackend`` answers with
+Mitsuba 3's BVH (``_mitsuba``: float32 casting, O(rays x log triangles), ~0.4 s
+to start Mitsuba once per process). Both give the same answers on shared
+scenes up to float32 rounding of near-edge rays (tests/test_backends.py).
+``ray_backend(name, vertices, faces, work=, query=)`` is the one rule that
+picks: ``"jax"``, ``"mitsuba"``, or ``"auto"``: JAX while the query's
+ray x triangle pairs ``work`` stay within ``JAX_PRIMARY_LIMIT`` (primary) or
+``JAX_RAY_LIMIT`` (the other two), Mitsuba beyond, and JAX with a warning
+should Mitsuba fail to start. Callers offset their rays off surfaces with the
+constants of ``_epsilons.py``, where every ray tolerance lives.
+
+Neighbours: _jax_rays.py, _raster.py, _mitsuba.py (the implementations),
+_epsilons.py, _gbuffer.py (primary visibility and shadow rays through this),
+``diffshade.radiosity`` (segment visibility and the hemicube through this).
+"""
+
+from __future__ import annotations
+
+import abc
+import warnings
+from typing import NamedTuple, final
+
+import numpy as np
+
+from .._validate import validate_mesh
+from . import _jax_rays, _mitsuba
+from ._raster import Fragments, rasterize
+
+__all__ = [
+    "AbstractRayBackend",
+    "JaxBackend",
+    "MitsubaBackend",
+    "Hits",
+    "ray_backend",
+    "GEOMETRY_BACKENDS",
+    "RAY_QUERIES",
+    "JAX_PRIMARY_LIMIT",
+    "JAX_RAY_LIMIT",
+]
+
+#: Back-end names understood by ``ray_backend`` (and everything that takes ``backend=``).
+GEOMETRY_BACKENDS = ("auto", "jax", "mitsuba")
+#: The interface's queries; ``ray_backend``'s ``query`` picks the JAX limit by them.
+RAY_QUERIES = ("primary", "closest_hit", "occluded")
+
+#: ``"auto"`` rasterises with JAX while triangles x pixels is at most this.
+#: Mitsuba's BVH is faster per call at every size measured (benchmarks/backend_speed.py:
+#: 4.6 against 1.2 ms at 64^2 x 20 triangles), but starting Mitsuba costs ~0.4 s per
+#: process and casts in float32; below 1e8 pairs the JAX rasterizer takes < ~60 ms,
+#: needs nothing but JAX and picks faces in float64.
+JAX_PRIMARY_LIMIT = 1e8
+
+#: ``"auto"`` casts other rays (shadow rays, segments, hemicube pixels) by brute force in
+#: JAX while rays x triangles is at most this (~0.3 s at the measured ~1.5e8 tests/s,
+#: comparable to Mitsuba's start-up), and with Mitsuba's BVH beyond.
+JAX_RAY_LIMIT = 5e7
+
+
+class Hits(NamedTuple):
+    """First hits of ``N`` rays (``closest_hit``).
+
+    Attributes:
+        t: (N,) float64 distance along the ray, ``inf`` where nothing is hit.
+        face_id: (N,) int64 index into the back-end's faces, -1 where nothing is hit.
+        barycentric: (N, 3) float64 weights of the face's vertices 0, 1, 2
+            (non-negative, summing to 1), 0 where nothing is hit.
+    """
+
+    t: np.ndarray
+    face_id: np.ndarray
+    barycentric: np.ndarray
+
+
+def _check_rays(origins, directions, tmax, where):
+    """``(origins (N, 3), unit directions (N, 3), tmax (N,))`` as float64, or a ValueError naming the fault."""
+    o = np.asarray(origins, np.float64)
+    d = np.asarray(directions, np.float64)
+    if o.ndim != 2 or o.shape[1] != 3:
+        raise ValueError(f"{where}: origins must have shape (N, 3), got {o.shape}")
+    if d.shape != o.shape:
+        raise ValueError(f"{where}: directions must have the origins' shape {o.shape}, got {d.shape}")
+    N = o.shape[0]
+    tm = np.asarray(tmax, np.float64)
+    if tm.ndim == 0:
+        tm = np.full(N, float(tm))
+    if tm.shape != (N,):
+        raise ValueError(f"{where}: tmax must be a scalar or have shape ({N},), got {tm.shape}")
+    for name, x in (("origins", o), ("directions", d)):
+        if not np.isfinite(x).all():
+            bad = int(np.flatnonzero(~np.all(np.isfinite(x), axis=1))[0])
+            raise ValueError(f"{where}: {name} must be finite; ray {bad} has {x[bad].tolist()}")
+    if N:
+        length2 = np.einsum("nc,nc->n", d, d)
+        worst = int(np.argmax(np.abs(length2 - 1.0)))
+        if abs(np.sqrt(length2[worst]) - 1.0) > 1e-6:
+            raise ValueError(f"{where}: directions must be unit vectors; ray {worst} has |d| = {np.sqrt(length2[worst])}")
+    if np.isnan(tm).any() or (tm < 0).any():
+        bad = int(np.flatnonzero(np.isnan(tm) | (tm < 0))[0])
+        raise ValueError(f"{where}: tmax must be >= 0 (inf allowed); ray {bad} has tmax = {tm[bad]}")
+    return o, d, tm
+
+
+class AbstractRayBackend(abc.ABC):
+    """Ray queries against one triangle mesh (module docstring); built by ``ray_backend``.
+
+    Attributes:
+        vertices: (V, 3) float64; faces: (F, 3) int64 (validated; ``F = 0``: nothing is hit).
+        name: ``"jax"`` or ``"mitsuba"``.
+    """
+
+    name: str
+    vertices: np.ndarray
+    faces: np.ndarray
+
+    @abc.abstractmethod
+    def primary(self, camera) -> Fragments:
+        """First hit of every pixel-centre ray of ``camera`` (``camera.rays()``, inside ``camera.clip_range()``)."""
+
+    @abc.abstractmethod
+    def _closest_hit(self, o, d, tm) -> Hits: ...
+
+    @abc.abstractmethod
+    def _occluded(self, o, d, tm) -> np.ndarray: ...
+
+    def closest_hit(self, origins, directions, tmax=np.inf) -> Hits:
+        """First hit of each ray ``origins + t directions`` with ``0 < t < tmax``.
+
+        Args:
+            origins: (N, 3) finite ray origins (offset off their surface by the caller).
+            directions: (N, 3) unit directions.
+            tmax: scalar or (N,), ``>= 0`` (``inf``, the default, allowed).
+
+        Returns:
+            ``Hits(t (N,), face_id (N,), barycentric (N, 3))``.
+        """
+        return Hits(*self._closest_hit(*_check_rays(origins, directions, tmax, f"{self.name} closest_hit")))
+
+    def occluded(self, origins, directions, tmax) -> np.ndarray:
+        """Whether a triangle lies on each ray ``origins + t directions``, ``0 < t < tmax``: (N,) bool.
+
+        Arguments as ``closest_hit``; ``tmax`` usually the distance to the
+        light, shortened by ``SHADOW_TMAX_SHRINK``.
+        """
+        return self._occluded(*_check_rays(origins, directions, tmax, f"{self.name} occluded"))
+
+
+@final
+class JaxBackend(AbstractRayBackend):
+    """Pure JAX, float64: the tiled z-buffer for primary rays, the brute-force kernel for the others."""
+
+    name = "jax"
+
+    def __init__(self, vertices, faces):
+        self.vertices, self.faces = validate_mesh(vertices, faces, "JaxBackend")
+        self._table = None  # the kernel's triangle rows, built on the first non-primary query
+
+    def _triangles(self):
+        if self._table is None:
+            self._table = _jax_rays.triangle_table(self.vertices, self.faces)
+        return self._table
+
+    def primary(self, camera) -> Fragments:
+        return rasterize(camera, self.vertices, self.faces)
+
+    def _closest_hit(self, o, d, tm):
+        return _jax_rays.cast(o, d, tm, self._triangles(), closest=True)
+
+    def _occluded(self, o, d, tm):
+        return _jax_rays.cast(o, d, tm, self._triangles(), closest=False)
+
+
+@final
+class MitsubaBackend(AbstractRayBackend):
+    """Mitsuba 3's BVH (float32; ``_mitsuba.py``). Building it starts Mitsuba and builds the BVH (cached by content).
+
+    Raises ``RuntimeError`` (or ``ImportError``) when Mitsuba's LLVM variant cannot start.
+    """
+
+    name = "mitsuba"
+
+    def __init__(self, vertices, faces):
+        self.vertices, self.faces = _mitsuba.validate_mitsuba_mesh(vertices, faces, "MitsubaBackend")
+        self._scene = _mitsuba.mesh_scene(self.vertices, self.faces)
+
+    def primary(self, camera) -> Fragments:
+        return _mitsuba.trace_primary(camera, self.vertices, self.faces)
+
+    def _closest_hit(self, o, d, tm):
+        return _mitsuba.closest_hit(self._scene, o, d, tm)
+
+    def _occluded(self, o, d, tm):
+        return _mitsuba.occluded(self._scene, o, d, tm)
+
+
+def ray_backend(name: str, vertices, faces, *, work: float, query: str) -> AbstractRayBackend:
+    """The back-end that answers ``query`` over the mesh: the one rule of the geometry stage.
+
+    Args:
+        name: ``"jax"``, ``"mitsuba"`` or ``"auto"`` (``GEOMETRY_BACKENDS``).
+        vertices: (V, 3), faces: (F, 3) the mesh.
+        work: ray x triangle pairs the caller will ask for (pixels x faces for primary rays).
+        query: ``"primary"``, ``"closest_hit"`` or ``"occluded"``: which limit ``"auto"`` compares
+            ``work`` with (``JAX_PRIMARY_LIMIT``, else ``JAX_RAY_LIMIT``).
+
+    Returns:
+        A ``JaxBackend`` for ``"jax"`` or for ``"auto"`` within the limit; else a
+        ``MitsubaBackend`` (for ``"auto"``, a ``JaxBackend`` and a warning if
+        Mitsuba fails to start; by name, the error).
+    """
+    if name not in GEOMETRY_BACKENDS:
+        raise ValueError(f"unknown geometry back-end {name!r} for {query}; choose one of {GEOMETRY_BACKENDS}")
+    if query not in RAY_QUERIES:
+        raise ValueError(f"unknown ray query {query!r}; choose one of {RAY_QUERIES}")
+    limit = JAX_PRIMARY_LIMIT if query == "primary" else JAX_RAY_LIMIT
+    if name == "jax" or (name == "auto" and work <= limit):
+        return JaxBackend(vertices, faces)
+    if name == "mitsuba":
+        return MitsubaBackend(vertices, faces)
+    try:
+        return MitsubaBackend(vertices, faces)
+    except (ImportError, RuntimeError) as err:
+        warnings.warn(
+            f"{query}: {work:.3g} pairs exceed the JAX limit {limit:.3g}, but the Mitsuba back-end failed "
+            f"({type(err).__name__}: {err}); using the JAX back-end",
+            stacklevel=3,
+        )
+        return JaxBackend(vertices, faces)
