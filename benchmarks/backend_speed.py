@@ -12,8 +12,8 @@
    ``once_ms = build_ms + median_ms`` is what a geometry stage that runs once
    pays. ``cast_ms`` is Mitsuba's cast alone (``_cast_primary``, float32 hits,
    no float64 refinement), to show where the rest of ``trace_primary`` goes.
-2. **Shadow rays.** ``_drjit_backend.occluded`` against the brute-force JAX
-   ``diffshade.visibility._jax_rays.occluded`` (when that module exists; same signature), for
+2. **Shadow rays.** ``MitsubaBackend.occluded`` against the brute-force JAX
+   ``JaxBackend.occluded`` (``diffshade.visibility``'s one ray-query interface), for
    N rays from points on a floor under the sphere toward a point light, with
    tmax the distance to the light, over N x F.
 
@@ -67,7 +67,7 @@ MEASURES = GEOMETRY_STAGE
 
 from diffshade.visibility import _mitsuba as drjit_backend  # noqa: E402
 from diffshade import geometry  # noqa: E402
-from diffshade.visibility._raster import rasterize  # noqa: E402
+from diffshade.visibility import JaxBackend, MitsubaBackend, rasterize  # noqa: E402
 from diffshade.scene.camera import Camera  # noqa: E402
 
 LEVELS = (0, 1, 2, 3, 4, 5, 6, 7)  # icosphere: 20 * 4**level triangles, 20 .. 327,680
@@ -95,12 +95,13 @@ def build_ms(vertices, faces, repeats=3):
 
 
 def jax_occluded():
-    """C's brute-force JAX ``occluded`` if ``diffshade/_rays.py`` has one, else None."""
-    try:
-        from diffshade.visibility import _jax_rays as _rays  # noqa: PLC0415
-    except ImportError:
-        return None
-    return getattr(_rays, "occluded", None)
+    """The JAX back-end's brute-force ``occluded`` query, as a function of (o, d, tmax, v, f)."""
+    return lambda o, d, tmax, v, f: JaxBackend(v, f).occluded(o, d, tmax)
+
+
+def mitsuba_occluded(o, d, tmax, v, f):
+    """The Mitsuba back-end's ``occluded`` query (its BVH found in the scene cache)."""
+    return MitsubaBackend(v, f).occluded(o, d, tmax)
 
 
 def crossover(rows, size_key, faces_key="faces", mitsuba="mitsuba_ms", jax_key="jax_ms"):
@@ -190,13 +191,13 @@ def shadow(repeats, budget):
             to_light = LIGHT - o
             tmax = np.linalg.norm(to_light, axis=1)
             d = to_light / tmax[:, None]
-            fns = {"mitsuba": lambda: drjit_backend.occluded(o, d, tmax, v, f)}
+            fns = {"mitsuba": lambda: mitsuba_occluded(o, d, tmax, v, f)}
             predicted = None if rate is None else N * F / rate
             run_jax = brute is not None and (predicted is None or predicted <= budget)
             if run_jax:
                 fns["jax"] = lambda: brute(o, d, tmax, v, f)
             t = time_interleaved(fns, repeats=repeats)
-            ours = drjit_backend.occluded(o, d, tmax, v, f)
+            ours = mitsuba_occluded(o, d, tmax, v, f)
             row = {
                 "rays": N, "faces": F, "level": level, "build_ms": b_ms,
                 "mitsuba_ms": t["mitsuba"]["median_ms"], "mitsuba_min_ms": t["mitsuba"]["min_ms"],
@@ -213,7 +214,7 @@ def shadow(repeats, budget):
                 if brute is not None:
                     skipped.append({"rays": N, "faces": F, "predicted_jax_s": predicted})
             rows.append(row)
-            jax_txt = f"{row['jax_ms']:9.1f}" if run_jax else ("  skipped" if brute is not None else "  (no _rays.occluded)")
+            jax_txt = f"{row['jax_ms']:9.1f}" if run_jax else ("  skipped" if brute is not None else "  (no JAX occluded)")
             print(
                 f"shadow {N:7d} rays x {F:7d} tris: jax {jax_txt} ms   mitsuba {row['mitsuba_ms']:8.1f} ms"
                 f" (build {b_ms:7.1f})   disagree {row.get('disagree', '-')}",
@@ -236,7 +237,7 @@ def main(argv=None):
     v0, f0 = sphere(0)
     drjit_backend.build_scene(v0, f0)
     drjit_backend.trace_primary(Camera.look_at((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), width=8, height=8), v0, f0)
-    drjit_backend.occluded(np.array([[0.0, 0.0, 3.0]]), np.array([[0.0, 0.0, -1.0]]), np.inf, v0, f0)
+    mitsuba_occluded(np.array([[0.0, 0.0, 3.0]]), np.array([[0.0, 0.0, -1.0]]), np.inf, v0, f0)
     mitsuba_startup_ms = 1e3 * (time.perf_counter() - t0)
     prim_rows, prim_skipped = primary(args.repeats, args.budget)
     shadow_rows, shadow_skipped, have_brute = shadow(args.repeats, args.budget)
@@ -253,7 +254,7 @@ def main(argv=None):
                      "shadow_rays": SHADOW_RAYS, "shadow_levels": SHADOW_LEVELS, "jax_dtype": "float64",
                      "camera": "look_at((0, 0.5, 3), (0, 0, 0)), fov_x 45; unit icosphere",
                      "shadow_setup": "origins uniform on the floor y = -1.2, |x|, |z| < 3; point light at (2, 4, 1.5)",
-                     "jax_shadow_baseline": "diffshade._rays.occluded" if have_brute else None},  # fmt: skip
+                     "jax_shadow_baseline": "diffshade.visibility.JaxBackend.occluded" if have_brute else None},  # fmt: skip
         "primary": prim_rows,
         "shadow": shadow_rows,
         "skipped_by_budget": {"primary": prim_skipped, "shadow": shadow_skipped},

@@ -67,7 +67,7 @@ def run_one(resolution, frequency, dtype):
         jax.config.update("jax_enable_x64", True)
     import numpy as np
 
-    from diffshade.visibility._raster import rasterize
+    from diffshade.visibility import rasterize
     from diffshade.scene.camera import Camera
 
     vertices, faces = geodesic_sphere(frequency)
