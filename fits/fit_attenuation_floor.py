@@ -100,21 +100,8 @@ def _rel(a, b) -> np.ndarray:
     return np.abs(a - b) / np.abs(b)
 
 
-def main(argv=None) -> dict:
-    """Run both fits; print and write the results. Returns truth, fitted, stderr, errors, seconds per fit."""
-    args = _parser().parse_args(argv)
-    size = args.size or (64 if args.quick else 128)
-
-    jax.config.update("jax_enable_x64", True)  # the 1e-6 recovery of synthetic targets is a float64 claim
-
-    os.makedirs(args.out, exist_ok=True)
-    truth_scene = ds.scenes.builtin("floor", width=size, height=size)
-    light = truth_scene.lights[0]
-    att = light.attenuation
-    true_att = np.array([float(att.c), float(att.l), float(att.q)])
-    true_kd = np.asarray(truth_scene.shapes[0].material.kd, float)
-    mask = metrics.scene_interior_mask(truth_scene)
-
+def _target(args, truth_scene, mask):
+    """The target image, one Mitsuba render's noise (None for diffshade's), a description and the seconds."""
     t0 = time.perf_counter()
     noise_rms = None
     if args.target == "mitsuba":
@@ -130,7 +117,36 @@ def main(argv=None) -> dict:
     else:
         target = np.asarray(ds.render(truth_scene, supersample=args.supersample), np.float64)
         what = f"diffshade ({args.supersample}x{args.supersample} samples per pixel, noise-free)"
-    render_s = time.perf_counter() - t0
+    return target, noise_rms, what, time.perf_counter() - t0
+
+
+def _figures(out, target, fitted_image, mask, what, alone, both, S, worst, reference_both, reference_alone) -> None:
+    """residuals.png (the kd fit), convergence.png (the kd fit) and convergence_alone.png in ``out``."""
+    fitplots.residual_figure(
+        target, fitted_image, os.path.join(out, "residuals.png"), masks=mask,
+        titles=[f"target: {what.split(' (')[0]}"],
+        title=f"{NAME}: kd and (c, l, q) with c + l + q = {S:g}; largest error {worst:.2%}",
+    )
+    fitplots.convergence_figure(both, os.path.join(out, "convergence.png"), reference=reference_both)
+    fitplots.convergence_figure(alone, os.path.join(out, "convergence_alone.png"), reference=reference_alone)
+
+
+def main(argv=None) -> dict:
+    """Run both fits; print and write the results. Returns truth, fitted, stderr, errors, seconds per fit."""
+    args = _parser().parse_args(argv)
+    size = args.size or (64 if args.quick else 128)
+
+    jax.config.update("jax_enable_x64", True)  # the 1e-6 recovery of synthetic targets is a float64 claim
+
+    os.makedirs(args.out, exist_ok=True)
+    truth_scene = ds.scenes.builtin("floor", width=size, height=size)
+    light = truth_scene.lights[0]
+    att = light.attenuation
+    true_att = np.array([float(att.c), float(att.l), float(att.q)])
+    true_kd = np.asarray(truth_scene.shapes[0].material.kd, float)
+    mask = metrics.scene_interior_mask(truth_scene)
+
+    target, noise_rms, what, render_s = _target(args, truth_scene, mask)
     print(
         f"{NAME}: the built-in 'floor', {size}x{size}, point light at {np.asarray(light.position).tolist()} with "
         f"(c, l, q) = {true_att.tolist()}, kd = {true_kd[0]:g}; target by {what} in {render_s:.2f} s; "
@@ -182,14 +198,8 @@ def main(argv=None) -> dict:
     else:
         print(f"\nlargest relative error {worst:.2e} (noise-free target: float64 rounding expected)")
 
-    fitplots.residual_figure(
-        target, fitted_image, os.path.join(args.out, "residuals.png"), masks=mask,
-        titles=[f"target: {what.split(' (')[0]}"],
-        title=f"{NAME}: kd and (c, l, q) with c + l + q = {S:g}; largest error {worst:.2%}",
-    )
-    fitplots.convergence_figure(both, os.path.join(args.out, "convergence.png"),
-                                reference={"kd": kd_expected, "attenuation": true_shape * S})
-    fitplots.convergence_figure(alone, os.path.join(args.out, "convergence_alone.png"), reference={"attenuation": true_att})
+    _figures(args.out, target, fitted_image, mask, what, alone, both, S, worst,
+             {"kd": kd_expected, "attenuation": true_shape * S}, {"attenuation": true_att})
 
     data = {
         "alone": alone.as_dict(),

@@ -143,6 +143,23 @@ def _z_figure(path, z, labels, coverage, draws, sigma, size):
     write_figure(fig, path, (), f"{NAME}: {draws} draws of {sigma:.1%} relative noise on a {size}x{size} sphere")
 
 
+def _print_calibration(labels, true, values, mean_se, spread, z, covered) -> list:
+    """The calibration table, one row per coordinate; returns each coordinate's binomial tail probability."""
+    draws = values.shape[0]
+    coverage = covered.mean(axis=0)
+    print(f"{'value':<7} {'true':>6} {'mean fitted':>12} {'mean stderr':>12} {'spread':>10} {'ratio':>6} "
+          f"{'mean z':>7} {'sd z':>6} {'|z|<=2':>7} {'P(count <= this)':>17}")
+    tails = []
+    for j, label in enumerate(labels):
+        count = int(covered[:, j].sum())
+        tail = binomial_cdf(count, draws, COVERAGE_2SIGMA)
+        tails.append(tail)
+        print(f"{label:<7} {true[j]:>6.3g} {values[:, j].mean():>12.6g} {mean_se[j]:>12.3g} {spread[j]:>10.3g} "
+              f"{mean_se[j] / spread[j]:>6.3f} {z[:, j].mean():>7.3f} {z[:, j].std(ddof=1):>6.3f} "
+              f"{coverage[j]:>7.1%} {tail:>17.3g}")
+    return tails
+
+
 def main(argv=None) -> dict:
     """Fit every draw; print and write the calibration. Returns truth, fitted, stderr, errors (z), coverage, seconds."""
     args = _parser().parse_args(argv)
@@ -191,16 +208,7 @@ def main(argv=None) -> dict:
     mean_se = errors.mean(axis=0)
     spread = values.std(axis=0, ddof=1)
 
-    print(f"{'value':<7} {'true':>6} {'mean fitted':>12} {'mean stderr':>12} {'spread':>10} {'ratio':>6} "
-          f"{'mean z':>7} {'sd z':>6} {'|z|<=2':>7} {'P(count <= this)':>17}")
-    tails = []
-    for j, label in enumerate(labels):
-        count = int(covered[:, j].sum())
-        tail = binomial_cdf(count, draws, COVERAGE_2SIGMA)
-        tails.append(tail)
-        print(f"{label:<7} {true[j]:>6.3g} {values[:, j].mean():>12.6g} {mean_se[j]:>12.3g} {spread[j]:>10.3g} "
-              f"{mean_se[j] / spread[j]:>6.3f} {z[:, j].mean():>7.3f} {z[:, j].std(ddof=1):>6.3f} "
-              f"{coverage[j]:>7.1%} {tail:>17.3g}")
+    tails = _print_calibration(labels, true, values, mean_se, spread, z, covered)
     print(
         f"coverage of +-2 stderr: {coverage.min():.1%} ... {coverage.max():.1%} over the coordinates, "
         f"pooled {covered.mean():.2%} (calibrated: {COVERAGE_2SIGMA:.2%}; bar: >= 90 %); "

@@ -119,6 +119,22 @@ def _rows(truth: dict, result, spread: dict | None):
     return rows
 
 
+def _targets(args, truth_scene, seeds: int):
+    """The target images (one per seed; one for a diffshade target), a description and the seconds."""
+    t0 = time.perf_counter()
+    if args.target == "mitsuba":
+        # Mitsuba on first use (it costs seconds, and a diffshade target does not need it);
+        # importing diffshade.mitsuba registers the phong plugin with Mitsuba
+        import diffshade.mitsuba  # noqa: F401
+
+        targets = [ds.mitsuba.reference(truth_scene, spp=args.spp, seed=s) for s in range(seeds)]
+        what = f"Mitsuba ({args.spp} spp per pass, box filter, seed 0 of {seeds})"
+    else:
+        targets = [np.asarray(ds.render(truth_scene, supersample=args.supersample), np.float64)]
+        what = f"diffshade ({args.supersample}x{args.supersample} samples per pixel, noise-free)"
+    return targets, what, time.perf_counter() - t0
+
+
 def main(argv=None) -> dict:
     """Run the fit; print and write the results. Returns truth, fitted, stderr, errors, seconds (and the noise measures)."""
     args = _parser().parse_args(argv)
@@ -133,18 +149,7 @@ def main(argv=None) -> dict:
     truth_scene, truth, start_scene = _truth_and_start(size, args.form)
     mask = metrics.scene_interior_mask(truth_scene)
 
-    t0 = time.perf_counter()
-    if args.target == "mitsuba":
-        # Mitsuba on first use (it costs seconds, and a diffshade target does not need it);
-        # importing diffshade.mitsuba registers the phong plugin with Mitsuba
-        import diffshade.mitsuba  # noqa: F401
-
-        targets = [ds.mitsuba.reference(truth_scene, spp=args.spp, seed=s) for s in range(seeds)]
-        what = f"Mitsuba ({args.spp} spp per pass, box filter, seed 0 of {seeds})"
-    else:
-        targets = [np.asarray(ds.render(truth_scene, supersample=args.supersample), np.float64)]
-        what = f"diffshade ({args.supersample}x{args.supersample} samples per pixel, noise-free)"
-    render_s = time.perf_counter() - t0
+    targets, what, render_s = _targets(args, truth_scene, seeds)
     print(
         f"{NAME}: the built-in 'sphere' ({args.form} Phong), {size}x{size}, target by {what} in {render_s:.2f} s; "
         f"diffshade fits {', '.join(PARAMS)} from {START} on {int(mask.sum())} interior pixels, "

@@ -43,7 +43,7 @@ BOXES = [
     ("mitsuba/", 2.875, 0.5, 2.25, 1.2, ["load, to_mitsuba, reference,", "compare, plugins"], "top"),
     ("cli/", 5.25, 0.5, 2.25, 1.2, ["diffshade render, fit,", "compare, demo, scenes"], "top"),
     ("io/", 8.1, 0.5, 2.7, 3.0, ["images (ds.imageio)", "metrics (ds.metrics)", "results (JSON)", "", "used by fit, mitsuba, cli"], "edge"),
-    ("root modules", 8.1, 4.1, 2.7, 5.3, ["_numerics: safe maths", "_validate: input checks", "_xla: XLA CPU workarounds", "color: YUV, YIQ, HSV", "", "imported by any package;", "import nothing of diffshade"], "edge"),
+    ("root modules", 8.1, 4.1, 2.7, 5.3, ["_numerics: safe maths", "_lambert: Lambert contour", "_validate: input checks", "_xla: XLA CPU workarounds", "color: YUV, YIQ, HSV", "", "imported by any package,", "import none of them"], "edge"),
 ]
 
 # Arrows between the rows of the flow: (from y, to y, label). Each stage builds on the one above.

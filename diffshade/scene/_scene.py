@@ -244,6 +244,8 @@ def mesh_is_convex(vertices, faces, rtol=CONVEXITY_RTOL) -> bool:
     Args:
         vertices: (V, 3) positions; faces: (F, 3) vertex indices.
     """
+    # scipy.sparse on first use: only this test needs its graph routines, and importing
+    # it would add to every ``import diffshade``
     from scipy.sparse import coo_matrix  # noqa: PLC0415
     from scipy.sparse.csgraph import connected_components  # noqa: PLC0415
 
