@@ -70,6 +70,27 @@ def callback_unless(condition, callback, *args):
     lax.cond(jnp.all(condition), lambda *a: None, lambda *a: jax.debug.callback(callback, *a), *args)
 
 
+# ------------------------------------------------------------------ the geometry stage's ray kernels
+
+def xyz_columns(a):
+    """The x, y, z components of ``a`` (N, 3) as three (N, 1) columns, for kernels written per component.
+
+    What XLA does: on its CPU back-end an elementwise expression over arrays with
+    a trailing axis of length 3, and any length-3 reduction, runs several times
+    slower than the same arithmetic on separate component arrays (measured: the
+    Lambert contour kernel 1.2e7 against 1.6e6 triangle pairs/s,
+    ``radiosity/_form_factors.py``; ``_numerics.dot3`` in the shading stage,
+    docs/benchmarks.md). What diffshade does: the brute-force ray/triangle
+    kernel (``visibility/_jax_rays.py``) keeps every ray and triangle quantity
+    as separate x, y, z arrays, broadcast (rays, 1) against (1, triangles),
+    and the z-buffer (``visibility/_raster.py``) lays its blocks out with the
+    pixels innermost, so that the reduction over triangles runs across rows.
+    Throughput of both: ``benchmarks/backend_speed.py`` (``jax_ms``) and
+    ``benchmarks/raster_speed.py``.
+    """
+    return tuple(a[:, k : k + 1] for k in range(3))
+
+
 # ------------------------------------------------------------------ the fit's cold start
 
 #: Environment variable: ``0`` (or ``off``, ``false``, ``no``) keeps the persistent cache off;

@@ -25,7 +25,7 @@ smallest ``t``; an exact tie goes to the smaller face index. Its weights are
 ``(1 - u - v, u, v)`` of the face's vertices 0, 1, 2 (Mitsuba's and the
 z-buffer's convention). All quantities are laid out as separate x, y, z
 arrays (no trailing axis of 3, which XLA's CPU back-end handles slowly; see
-``_numerics.dot3``).
+``_xla.xyz_columns``).
 
 Memory stays bounded: rays are processed in blocks of ``RAY_BLOCK`` and, inside
 one jit-compiled kernel, the triangles are scanned in chunks of
@@ -53,6 +53,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._xla import xyz_columns
 from ._epsilons import BARY_EPS, DET_REL_EPS
 
 __all__ = ["TriangleTable", "triangle_table", "cast", "RAY_BLOCK", "TRIANGLE_CHUNK"]
@@ -73,8 +74,8 @@ def _cast_block(origins, directions, tmax, tris, *, closest):
     ``closest=True``: ``(t, face, u, v)`` of the nearest such hit, each (R,)
     (``t = inf``, ``face = -1`` where none).
     """
-    ox, oy, oz = (origins[:, k : k + 1] for k in range(3))
-    dx, dy, dz = (directions[:, k : k + 1] for k in range(3))
+    ox, oy, oz = xyz_columns(origins)
+    dx, dy, dz = xyz_columns(directions)
     t_end = tmax[:, None]
     width = tris.shape[2]
 

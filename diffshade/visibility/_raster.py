@@ -227,7 +227,7 @@ def _trace_items(d, t_clip, rec):
     S = rec.shape[1]
     # (B, S, P) blocks, pixels innermost: the reduction over the triangles then
     # runs across rows of vectors, which XLA vectorises (several times faster
-    # than reducing over the minor axis).
+    # than reducing over the minor axis; _xla.py, "the geometry stage's ray kernels").
     d_t = jnp.moveaxis(d, -1, 0)[:, :, None, :]  # (3, B, 1, P)
     rc = jnp.moveaxis(rec, -1, 0)[..., None]  # (14, B, S, 1)
     e0, e1, e2, nd = _edge_values(d_t, rc)
