@@ -44,7 +44,7 @@ from ..visibility import ray_backend, shadow_ray_offset
 
 __all__ = ["hemicube_pixels", "hemicube_matrix"]
 
-#: Rays per back-end call (as visibility.py: few BVH lookups, ~200 MiB of rays).
+#: Rays per back-end call (as for shadow rays, visibility/_gbuffer.py: few calls, ~200 MiB of rays).
 _RAY_BATCH = 1 << 22
 #: Golden-ratio step of the per-patch rotation about the normal.
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0

@@ -22,7 +22,7 @@ from that point to the G-buffer's ``eye``, the origin of its primary rays.
 
 Shadows: ``shading_points`` says where each algorithm evaluates the model
 (pixels, vertices or face centroids), which is also where the geometry stage
-traces shadow rays (render.py glues the two). The resulting visibility (one
+traces shadow rays (``diffshade.render`` glues the two). The resulting visibility (one
 array per light, leading axis = those points) multiplies each light's, or
 light sample's, arriving intensity. An area light's visible surface adds its
 emitted radiance ``L_e`` to the pixels of its shape (``emission``), as Mitsuba

@@ -243,6 +243,59 @@ def _trace_items(d, t_clip, rec):
     return t_best, jnp.where(t_best < inf, k_best, -1)
 
 
+def _zbuffer(d_tiles, clip_tiles, rec, tile_of_pair, face_of_pair, n_tiles, P, S, F, dtype):
+    """Per-tile z-buffer ``(t_best, f_best)``, each ``(n_tiles + 1, P)``: the kernel over work items, merged.
+
+    ``f_best`` is ``F`` (the dummy face) where no face is hit.
+    """
+    # Work items: each tile's list cut into pieces of S triangles (the last one
+    # padded with the dummy face F), in (tile, position) order. One shape for
+    # every item keeps to one compiled kernel per (tile, chunk, dtype).
+    count = np.bincount(tile_of_pair, minlength=n_tiles)
+    start = np.cumsum(count) - count
+    rank = np.arange(tile_of_pair.size) - start[tile_of_pair]
+    n_items = -(-count // S)
+    item_start = np.cumsum(n_items) - n_items
+    B = max(1, _PAIRS_PER_CALL // (P * S))
+    n_rows = -(-int(n_items.sum()) // B) * B
+    item_faces = np.full((n_rows, S), F, np.int64)
+    item_faces[item_start[tile_of_pair] + rank // S, rank % S] = face_of_pair
+    item_tile = np.full(n_rows, n_tiles, np.int64)
+    item_tile[: n_items.sum()] = np.repeat(np.arange(n_tiles), n_items)
+
+    # Per-tile z-buffer (t, face), merged item by item. Items of a tile are
+    # consecutive and in ascending face order, so "smaller t, then smaller face"
+    # keeps the tie rule across items.
+    t_best = np.full((n_tiles + 1, P), np.inf, dtype)
+    f_best = np.full((n_tiles + 1, P), F, np.int64)
+
+    def merge(b, out):
+        t_b, k_b = (np.asarray(x) for x in out)
+        ids = item_faces[b : b + B]
+        f_b = np.where(k_b >= 0, np.take_along_axis(ids, np.maximum(k_b, 0), axis=1), F)
+        tiles = item_tile[b : b + B]
+        first = np.flatnonzero(np.r_[True, tiles[1:] != tiles[:-1]])
+        t_g = np.minimum.reduceat(t_b, first, axis=0)
+        group = np.repeat(np.arange(first.size), np.diff(np.r_[first, tiles.size]))
+        f_g = np.minimum.reduceat(np.where(t_b == t_g[group], f_b, F), first, axis=0)
+        ut = tiles[first]
+        t_old, f_old = t_best[ut], f_best[ut]
+        better = (t_g < t_old) | ((t_g == t_old) & (f_g < f_old))
+        t_best[ut] = np.where(better, t_g, t_old)
+        f_best[ut] = np.where(better, f_g, f_old)
+
+    pending = None
+    for b in range(0, n_rows, B):
+        tiles_b = item_tile[b : b + B]
+        out = _trace_items(d_tiles[tiles_b], clip_tiles[tiles_b], rec[item_faces[b : b + B]])
+        if pending is not None:  # merge the previous call while this one runs
+            merge(*pending)
+        pending = (b, out)
+    if pending is not None:
+        merge(*pending)
+    return t_best, f_best
+
+
 def rasterize(camera, vertices, faces, *, tile=16, chunk=32, dtype=None) -> Fragments:
     """First hit of every pixel-centre ray of ``camera`` on the triangle mesh.
 
@@ -301,51 +354,7 @@ def rasterize(camera, vertices, faces, *, tile=16, chunk=32, dtype=None) -> Frag
         padded_clip.reshape(n_ty, tile, n_tx, tile, 2).transpose(0, 2, 1, 3, 4).reshape(n_tiles, P, 2)
     )
 
-    # Work items: each tile's list cut into pieces of S triangles (the last one
-    # padded with the dummy face F), in (tile, position) order. One shape for
-    # every item keeps to one compiled kernel per (tile, chunk, dtype).
-    count = np.bincount(tile_of_pair, minlength=n_tiles)
-    start = np.cumsum(count) - count
-    rank = np.arange(tile_of_pair.size) - start[tile_of_pair]
-    n_items = -(-count // S)
-    item_start = np.cumsum(n_items) - n_items
-    B = max(1, _PAIRS_PER_CALL // (P * S))
-    n_rows = -(-int(n_items.sum()) // B) * B
-    item_faces = np.full((n_rows, S), F, np.int64)
-    item_faces[item_start[tile_of_pair] + rank // S, rank % S] = face_of_pair
-    item_tile = np.full(n_rows, n_tiles, np.int64)
-    item_tile[: n_items.sum()] = np.repeat(np.arange(n_tiles), n_items)
-
-    # Per-tile z-buffer (t, face), merged item by item. Items of a tile are
-    # consecutive and in ascending face order, so "smaller t, then smaller face"
-    # keeps the tie rule across items.
-    t_best = np.full((n_tiles + 1, P), np.inf, dtype)
-    f_best = np.full((n_tiles + 1, P), F, np.int64)
-
-    def merge(b, out):
-        t_b, k_b = (np.asarray(x) for x in out)
-        ids = item_faces[b : b + B]
-        f_b = np.where(k_b >= 0, np.take_along_axis(ids, np.maximum(k_b, 0), axis=1), F)
-        tiles = item_tile[b : b + B]
-        first = np.flatnonzero(np.r_[True, tiles[1:] != tiles[:-1]])
-        t_g = np.minimum.reduceat(t_b, first, axis=0)
-        group = np.repeat(np.arange(first.size), np.diff(np.r_[first, tiles.size]))
-        f_g = np.minimum.reduceat(np.where(t_b == t_g[group], f_b, F), first, axis=0)
-        ut = tiles[first]
-        t_old, f_old = t_best[ut], f_best[ut]
-        better = (t_g < t_old) | ((t_g == t_old) & (f_g < f_old))
-        t_best[ut] = np.where(better, t_g, t_old)
-        f_best[ut] = np.where(better, f_g, f_old)
-
-    pending = None
-    for b in range(0, n_rows, B):
-        tiles_b = item_tile[b : b + B]
-        out = _trace_items(d_tiles[tiles_b], clip_tiles[tiles_b], rec[item_faces[b : b + B]])
-        if pending is not None:  # merge the previous call while this one runs
-            merge(*pending)
-        pending = (b, out)
-    if pending is not None:
-        merge(*pending)
+    t_best, f_best = _zbuffer(d_tiles, clip_tiles, rec, tile_of_pair, face_of_pair, n_tiles, P, S, F, dtype)
 
     def untile(a):
         a = a[:n_tiles].reshape((n_ty, n_tx, tile, tile) + a.shape[2:])
