@@ -366,6 +366,34 @@ def test_occluded_against_numpy_plane_test():
     assert (hit | clear).mean() > 0.99
 
 
+def test_lights_answer_their_own_shadow_targets():
+    # each light's ShadowTargets against its definition: the unit vector towards a
+    # directional light, the position of point and spot lights, the cell centres of an
+    # area light (closed form for a 2 x 2 grid on a square) and its one-sided plane
+    t = ds.DirectionalLight((1.0, -2.0, 2.0)).shadow_targets()
+    assert t.at_infinity and not t.sampled and t.plane is None
+    np.testing.assert_allclose(t.targets, [[-1.0 / 3.0, 2.0 / 3.0, -2.0 / 3.0]], rtol=1e-15)
+    for light in (ds.PointLight((1.0, 2.0, 3.0)), ds.SpotLight((1.0, 2.0, 3.0), direction=(0.0, 0.0, -1.0))):
+        t = light.shadow_targets()
+        assert not t.at_infinity and not t.sampled
+        np.testing.assert_array_equal(t.targets, [[1.0, 2.0, 3.0]])
+        assert t.reaches(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 9.0]])).all()
+    # (v1 - v0) x (v3 - v0) = (0, 2, 0) x (2, 0, 0): the square at z = 2 emits towards -z
+    square = np.array([[-1.0, -1.0, 2.0], [-1.0, 1.0, 2.0], [1.0, 1.0, 2.0], [1.0, -1.0, 2.0]])
+    t = ds.AreaLight(square, samples=4).shadow_targets()
+    assert t.sampled and not t.at_infinity
+    np.testing.assert_allclose(t.targets, [[-0.5, -0.5, 2.0], [0.5, -0.5, 2.0], [-0.5, 0.5, 2.0], [0.5, 0.5, 2.0]], atol=1e-15)
+    assert t.reaches(np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 2.0 - 1e-9], [0.0, 0.0, 2.0], [0.0, 0.0, 3.0]])).tolist() == [
+        True, True, False, False
+    ]
+
+    class SilentLight(ds.scene.AbstractLight):
+        intensity: jnp.ndarray
+
+    with pytest.raises(TypeError, match="SilentLight does not say where its shadow rays go"):
+        SilentLight(jnp.ones(3)).shadow_targets()
+
+
 def test_shadow_backend_dispatch(monkeypatch):
     # "jax" and small "auto" queries get the JAX back-end; "mitsuba" and large "auto" queries the
     # Mitsuba one, whose occluded is counted here (a stand-in that reports nothing blocked).

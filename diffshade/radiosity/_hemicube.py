@@ -62,7 +62,7 @@ def hemicube_pixels(resolution: int):
         read-only float64; the frame's ``z`` is the patch normal; ``centres``
         and ``corners`` are the pixels on the cube of half-width 1.
     """
-    from ._form_factors import point_to_polygon  # noqa: PLC0415
+    from ._form_factors import point_to_polygon  # noqa: PLC0415 (cycle: _form_factors imports this module)
 
     R = int(resolution)
     if R < 2 or R % 2:
@@ -131,7 +131,7 @@ def hemicube_matrix(patches, *, resolution=64, backend="auto", progress=None):
     Returns:
         ``(F (N, N) float64, FormFactorInfo)``.
     """
-    from ._form_factors import FormFactorInfo  # noqa: PLC0415
+    from ._form_factors import FormFactorInfo  # noqa: PLC0415 (cycle: _form_factors imports this module)
 
     t0 = time.perf_counter()
     directions, delta, _, _ = hemicube_pixels(int(resolution))

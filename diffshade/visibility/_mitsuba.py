@@ -98,7 +98,7 @@ def _mitsuba_variant():
 
 def _drjit():
     """Dr.Jit (imported lazily, like Mitsuba)."""
-    import drjit  # noqa: PLC0415
+    import drjit  # noqa: PLC0415 (optional, like Mitsuba: imported only when its back-end is used)
 
     return drjit
 
