@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import diffshade as ds
 from diffshade import AmbientLight, Attenuation, DepthCue, DirectionalLight, Phong, PointLight, SpotLight
 from diffshade.shading.illumination import local_illumination
 from diffshade.scene import EFFECTS
@@ -118,6 +119,38 @@ class TestClosedForms:
         for d, alpha in [(0.5, 1.0), (3.0, 0.6), (7.0, 0.2)]:
             out = total(ORIGIN, UP, (0, 0, d), m, (light,), depth_cue=cue)
             np.testing.assert_allclose(out, alpha, rtol=1e-13)
+
+    @pytest.mark.parametrize("d, s", [(0.5, 0.9), (3.0, 0.6), (7.0, 0.3)])
+    def test_depth_cue_blends_towards_the_cue_colour(self, d, s):
+        # Foley, van Dam, Feiner and Hughes, Computer Graphics (2nd ed.), eq. 16.11:
+        # I' = s_o I + (1 - s_o) I_dc, s_o linear in the distance between s_f (front)
+        # and s_b (back). Here s = 0.9 up to distance 1, 0.3 beyond 5, linear between;
+        # the eye straight above the lit point at height d, a light from straight
+        # above: I = k_a I_a + k_d I_p + k_s I_p (R = V = N, cos(alpha) = 1).
+        cue = DepthCue(near=1.0, far=5.0, alpha_near=0.9, alpha_far=0.3, color=(0.2, 0.4, 0.6))
+        m = Phong(ka=0.5, kd=(0.2, 0.3, 0.4), ks=0.25, n=7.0)
+        light = DirectionalLight(direction=(0, 0, -1), intensity=2.0)
+        intensity = 0.5 * 0.1 + 2.0 * np.array([0.2, 0.3, 0.4]) + 2.0 * 0.25
+        out = total(ORIGIN, UP, (0, 0, d), m, (light,), AmbientLight(0.1), depth_cue=cue)
+        np.testing.assert_allclose(out, s * intensity + (1 - s) * np.array([0.2, 0.4, 0.6]), rtol=1e-13)
+
+    def test_rendered_image_uses_the_same_depth_cue(self):
+        # The renderer applies the depth cue per pixel (shading.algorithms); each pixel of a
+        # Phong-shaded image must be local_illumination with the cue at that pixel's hit.
+        floor = ds.geometry.rectangle(ds.geometry.rotate((1, 0, 0), -90.0) @ ds.geometry.scale(4.0))
+        cam = ds.Camera.look_at((0, 2.0, 5.0), (0, 0, 0), fov=50.0, width=12, height=12)
+        cue = ds.DepthCue(near=3.0, far=8.0, alpha_near=0.8, alpha_far=0.1, color=(0.3, 0.2, 0.1))
+        m = Phong(ka=0.2, kd=0.6, ks=0.3, n=5.0)
+        light = PointLight(position=(1.0, 3.0, 1.0), intensity=4.0)
+        scene = ds.Scene(cam, [ds.Shape(floor, m)], [light], ambient=AmbientLight(0.5), depth_cue=cue)
+        renderer = ds.prepare(scene, shading="phong")
+        image = np.asarray(renderer(scene.params))
+        g = renderer.gbuffer
+        front = np.asarray(g.front)
+        one = lambda p, n_hat: sum(local_illumination(p, n_hat, g.eye, m, (light,), AmbientLight(0.5), cue, ALL))  # noqa: E731
+        expected = np.asarray(jax.vmap(jax.vmap(one))(g.position, g.shading_normal))
+        assert front.sum() > 50
+        np.testing.assert_allclose(image[front], expected[front], rtol=1e-12)
 
     def test_effects_drop_terms(self):
         m = Phong(kd=0.5, ks=0.5, n=2.0, ka=0.5)

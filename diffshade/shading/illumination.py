@@ -33,9 +33,11 @@ Written for one point and ``vmap``ped once by shading.py; the ``effects`` set
 (static) decides which terms are traced at all, so a diffuse-only renderer has
 no ``pow`` in its compiled code.
 
-Neighbours: lights.py (``illuminate`` / ``illuminate_samples`` give L and the
-arriving intensity), materials.py, _numerics.py (``angle_over_sin``: the
-singular edge terms), shading.py (decides *where* this is evaluated).
+Neighbours: ``diffshade.scene`` (lights: ``illuminate`` / ``illuminate_samples``
+give L and the arriving intensity; materials), ``diffshade/_lambert.py``
+(Lambert's contour kernel, shared with radiosity's form factors),
+``_numerics.py``, ``algorithms.py`` (decides *where* this is evaluated, and
+applies the depth cue per pixel in a rendered image).
 """
 
 from __future__ import annotations
@@ -43,7 +45,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .._numerics import angle_over_sin, clamp_min, cross3, dot3, safe_div, safe_norm, safe_normalize, safe_pow
+from .._lambert import components, projected_solid_angle
+from .._numerics import clamp_min, dot3, safe_norm, safe_normalize, safe_pow
 from ..scene import AreaLight
 
 __all__ = ["local_illumination", "specular_lobe", "apply_depth_cue", "lambert_polygon"]
@@ -69,25 +72,14 @@ def specular_lobe(form, n_hat, l_hat, v_hat, cos_theta, exponent):
     return jnp.where(cos_theta > 0.0, lobe, 0.0)
 
 
-def _edge_term(a, b, n_hat):
-    """``gamma (b x a)/|b x a| . N`` for the edge seen from the origin as ``a -> b`` (relative vectors)."""
-    a_hat, b_hat = safe_normalize(a), safe_normalize(b)
-    c = cross3(b_hat, a_hat)
-    return angle_over_sin(safe_norm(c), dot3(a_hat, b_hat)) * dot3(c, n_hat)
-
-
 def lambert_polygon(p, n_hat, corners, n_emit):
     """``integral max(0, cos theta) cos theta' / r^2 dA`` over a one-sided convex polygon, exactly.
 
     Lambert's formula ``1/2 sum_i gamma_i u_i . N`` (see the module docstring)
-    is the projected solid angle of the polygon, which equals the integral only
-    for the part above the receiver's tangent plane; so the polygon is first
-    clipped to ``(y - p) . N >= 0`` (Sutherland-Hodgman against one plane,
-    written edge by edge with masks so it ``vmap``s: each original edge keeps
-    its inside part, possibly empty, and one closing edge runs along the plane
-    from the exit to the entry point; at most ``k + 1`` vertices). Zero when
-    ``p`` is on or behind the emitter's plane (it emits on the ``n_emit`` side
-    only).
+    over the polygon clipped to the receiver's side of its tangent plane
+    (``_lambert.projected_solid_angle``, the kernel radiosity's form factors
+    use too). Zero when ``p`` is on or behind the emitter's plane (it emits on
+    the ``n_emit`` side only).
 
     Args:
         p: (3,) receiving point; n_hat: (3,) its unit normal.
@@ -97,22 +89,8 @@ def lambert_polygon(p, n_hat, corners, n_emit):
     Returns:
         The scalar integral (``pi`` times the form factor from ``p`` to the polygon).
     """
-    rel = corners - p  # (k, 3) corners relative to the receiver
-    nxt = jnp.roll(rel, -1, axis=0)
-    h, h_next = dot3(rel, n_hat), dot3(nxt, n_hat)  # heights above the tangent plane
-    inside, inside_next = h >= 0.0, h_next >= 0.0
-    t = safe_div(h, h - h_next)[:, None]  # where edge k crosses the plane (used only where it does)
-    q = rel + t * (nxt - rel)
-    start = jnp.where(inside[:, None], rel, q)
-    end = jnp.where(inside_next[:, None], nxt, q)
-    kept = inside | inside_next
-    total = jnp.sum(jnp.where(kept, _edge_term(start, end, n_hat), 0.0))
-    exits, entries = inside & ~inside_next, ~inside & inside_next
-    q_exit = jnp.sum(jnp.where(exits[:, None], q, 0.0), axis=0)
-    q_entry = jnp.sum(jnp.where(entries[:, None], q, 0.0), axis=0)
-    total = total + jnp.where(jnp.any(exits), _edge_term(q_exit, q_entry, n_hat), 0.0)
-    front = dot3(p - corners[0], n_emit) > 0.0
-    return jnp.where(front, 0.5 * total, 0.0)
+    polygon = [components(corners[i]) for i in range(corners.shape[0])]
+    return projected_solid_angle(components(p), components(n_hat), polygon, components(n_emit))
 
 
 def local_illumination(p, n_hat, eye, material, lights, ambient, depth_cue, effects, visibility=None):
@@ -125,7 +103,8 @@ def local_illumination(p, n_hat, eye, material, lights, ambient, depth_cue, effe
         material: a ``Phong`` whose fields are this point's values.
         lights: tuple of ``AbstractLight``.
         ambient: an ``AmbientLight`` or None.
-        depth_cue: a ``DepthCue`` or None.
+        depth_cue: a ``DepthCue`` or None (the renderer passes None and applies
+            it per pixel, ``algorithms.shade_components``, with the same formula).
         effects: frozenset of the terms to simulate (see ``scene.effects``). An
             ``AreaLight`` contributes only with ``"area"``; with ``"shadows"``
             its diffuse term is the sampled sum, else Lambert's exact formula.
@@ -133,7 +112,11 @@ def local_illumination(p, n_hat, eye, material, lights, ambient, depth_cue, effe
             light: a scalar for a delta light, (S,) for an area light.
 
     Returns:
-        ``(ambient, diffuse, specular)``, each an RGB (3,) array.
+        ``(ambient, diffuse, specular)``, each an RGB (3,) array. With a depth
+        cue each is scaled by ``alpha(|eye - p|)`` and the blend term
+        ``(1 - alpha) I_dc`` is added to the ambient one (like ambient light it
+        comes from no light and no direction), so that the sum is the cued
+        intensity ``I' = alpha I + (1 - alpha) I_dc``.
     """
     zero = jnp.zeros(3, dtype=p.dtype)
     amb = ambient.intensity * material.ka if ("ambient" in effects and ambient is not None) else zero
@@ -160,7 +143,8 @@ def local_illumination(p, n_hat, eye, material, lights, ambient, depth_cue, effe
                 lobe = specular_lobe(material.form, n_hat, l_hat, v_hat, cos_theta, material.n)
                 spec = spec + intensity * material.ks * lobe
     if "depth_cue" in effects and depth_cue is not None:
-        amb, diff, spec, _ = apply_depth_cue((amb, diff, spec), safe_norm(to_eye), depth_cue)
+        amb, diff, spec, fog = apply_depth_cue((amb, diff, spec), safe_norm(to_eye), depth_cue)
+        amb = amb + fog
     return amb, diff, spec
 
 
