@@ -179,7 +179,7 @@ def angle_over_sin(s, c):
 
     With ``s = |a x b|`` and ``c = a . b`` this is ``gamma / |a x b|``, the weight
     that turns ``a x b`` into ``gamma * normalize(a x b)``: each edge term of
-    Lambert's polygon formula (shading/illumination.py). It is singular where ``s = 0``:
+    Lambert's polygon formula (_lambert.py). It is singular where ``s = 0``:
 
     - ``c > 0`` (parallel edge vectors, a zero-length edge): the limit ``1 / c`` is
       finite; for ``s < ANGLE_SERIES_REL c`` the series
