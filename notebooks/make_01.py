@@ -49,10 +49,8 @@ print("diffshade", ds.__version__, "| jax", jax.__version__, "|", jax.devices()[
 """)
 
 code(r"""
-def srgb(image):
-    # Renders are linear radiance; clip to [0, 1] and apply the sRGB transfer curve for display.
-    x = np.clip(np.asarray(image, dtype=np.float64), 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
+# Renders are linear radiance; for display, clip to [0, 1] and apply the sRGB transfer curve (8 bits).
+srgb = ds.imageio.to_srgb8
 
 
 def show(images, titles, *, rows=1, size=2.6, suptitle=None):

@@ -61,10 +61,8 @@ print("diffshade", ds.__version__)
 """)
 
 code(r"""
-def srgb(image):
-    # linear radiance -> clipped sRGB for display
-    x = np.clip(np.asarray(image, dtype=np.float64), 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
+# Renders are linear radiance; for display, clip to [0, 1] and apply the sRGB transfer curve (8 bits).
+srgb = ds.imageio.to_srgb8
 
 
 def gallery(rows, title):

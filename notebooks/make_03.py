@@ -41,7 +41,7 @@ This notebook fits Mitsuba renders and diffshade's own, and looks at:
 6. what accuracy costs: film size and float32 / float64;
 7. noise, and whether the error bars are calibrated.
 
-Films are small (32 to 256 pixels a side) so that the whole notebook runs in
+Films are small (32 to 128 pixels a side) so that the whole notebook runs in
 about a minute on a laptop CPU.
 """)
 
@@ -71,10 +71,8 @@ print("diffshade", ds.__version__, "| jax", jax.__version__, "|", jax.devices()[
 """)
 
 code(r"""
-def srgb(image):
-    # linear radiance -> clipped sRGB for display
-    x = np.clip(np.asarray(image, dtype=np.float64), 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
+# Renders are linear radiance; for display, clip to [0, 1] and apply the sRGB transfer curve (8 bits).
+srgb = ds.imageio.to_srgb8
 
 
 def with_material(scene, material):
@@ -387,8 +385,8 @@ start, solve, standard errors).
 
 code(r"""
 rows = []
-SIZES = (32, 64, 128, 256)
-DTYPES = {32: ("float64", "float32"), 64: ("float64",), 128: ("float64",), 256: ("float64", "float32")}
+SIZES = (32, 64, 128)
+DTYPES = {32: ("float64", "float32"), 64: ("float64",), 128: ("float64", "float32")}
 for size in SIZES:
     scene = ds.scenes.builtin("sphere", width=size, height=size)
     size_mask = scene_interior_mask(scene)
