@@ -20,6 +20,7 @@ __all__ = [
     "face_index_array",
     "check_face_range",
     "validate_mesh",
+    "validate_image",
     "json_ready",
 ]
 
@@ -89,6 +90,29 @@ def validate_mesh(vertices, faces, where: str):
         raise ValueError(f"{where}: vertices must be finite; vertex {bad} is {v[bad].tolist()}")
     check_face_range(f, v.shape[0], where)
     return v, f.astype(np.int64)
+
+
+def validate_image(image, where: str, dtype=np.float64) -> np.ndarray:
+    """``image`` as a ``dtype`` numpy ``(H, W, 3)`` array of finite real numbers, or a ValueError naming ``where``.
+
+    The finiteness check runs after the cast, so a value too large for ``dtype``
+    is reported as the infinity it would become.
+    """
+    a = np.asarray(image)
+    if a.ndim != 3 or a.shape[-1] != 3 or a.shape[0] == 0 or a.shape[1] == 0:
+        raise ValueError(f"{where} must be an (H, W, 3) image with H, W > 0, got shape {a.shape}")
+    if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+        raise ValueError(f"{where} must hold real numbers, got dtype {a.dtype}")
+    a = a.astype(dtype)
+    bad = ~np.isfinite(a)
+    if bad.any():
+        n_nan = int(np.isnan(a).sum())
+        rows, cols = np.nonzero(bad.any(axis=-1))
+        raise ValueError(
+            f"{where} holds {int(bad.sum())} non-finite values ({n_nan} NaN, {int(bad.sum()) - n_nan} inf) in "
+            f"{rows.size} pixels, the first at (row {rows[0]}, column {cols[0]})"
+        )
+    return a
 
 
 def json_ready(x):

@@ -32,6 +32,8 @@ import warnings
 import jax
 import numpy as np
 
+from .._validate import validate_image
+
 __all__ = [
     "write_figure",
     "write_image",
@@ -102,26 +104,6 @@ def check_extension(path) -> str:
     return ext
 
 
-def _validated(image) -> np.ndarray:
-    """``image`` as a float32 NumPy ``(H, W, 3)`` array, or a clear error."""
-    arr = np.asarray(image)
-    if arr.ndim != 3 or arr.shape[-1] != 3 or arr.shape[0] == 0 or arr.shape[1] == 0:
-        raise ValueError(f"an image must have shape (H, W, 3) with H, W > 0, got {arr.shape}")
-    if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
-        raise ValueError(f"an image must hold real numbers, got dtype {arr.dtype}")
-    arr = arr.astype(np.float32)
-    bad = ~np.isfinite(arr)
-    if bad.any():
-        n_nan = int(np.isnan(arr).sum())
-        n_inf = int(bad.sum()) - n_nan
-        rows, cols = np.nonzero(bad.any(axis=-1))
-        raise ValueError(
-            f"image has non-finite values ({n_nan} NaN, {n_inf} inf) in {rows.size} pixels, "
-            f"first at (row {rows[0]}, column {cols[0]}); refusing to write it"
-        )
-    return arr
-
-
 def _umask() -> int:
     # The only portable way to read the umask is to set it; done once per write.
     mask = os.umask(0)
@@ -179,7 +161,7 @@ def _mitsuba():
 
 def to_srgb8(image) -> np.ndarray:
     """Linear ``(H, W, 3)`` -> display ``uint8``: clip to [0, 1], sRGB-encode, round to 8 bits."""
-    encoded = srgb_encode(np.clip(_validated(image).astype(np.float64), 0.0, 1.0))
+    encoded = srgb_encode(np.clip(validate_image(image, "image", np.float32).astype(np.float64), 0.0, 1.0))
     return np.round(encoded * 255.0).astype(np.uint8)
 
 
@@ -195,7 +177,7 @@ def write_image(path, image) -> str:
     """
     path = os.fspath(path)
     ext = check_extension(path)
-    arr = _validated(image)
+    arr = validate_image(image, "image", np.float32)
     with atomic_output(path) as tmp:
         if ext == ".png":
             from PIL import Image  # pillow: for PNG files only

@@ -30,6 +30,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .._validate import validate_image
 from ..visibility import gbuffer, scene_geometry
 
 __all__ = ["ImageErrors", "interior_mask", "scene_interior_mask", "image_errors", "RELATIVE_FLOOR", "CREASE_ANGLE"]
@@ -98,13 +99,9 @@ def scene_interior_mask(scene, border: int = 1, crease_angle: float | None = CRE
 
 
 def _checked_image(x, name, shape=None):
-    a = np.asarray(x, dtype=np.float64)
-    if a.ndim != 3 or a.shape[-1] != 3:
-        raise ValueError(f"{name} must be an (H, W, 3) image, got shape {a.shape}")
+    a = validate_image(x, name)
     if shape is not None and a.shape != shape:
         raise ValueError(f"{name} has shape {a.shape}, but the render has shape {shape}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} contains {int(np.sum(~np.isfinite(a)))} non-finite values")
     return a
 
 
