@@ -10,7 +10,9 @@ material and light value.
     >>> scene = ds.scenes.builtin("sphere")
     >>> image = ds.render(scene, shading="phong")      # (H, W, 3) linear radiance
 
-See DESIGN.md for the architecture and the public contract.
+See DESIGN.md for the design and the public contract, and docs/architecture.md
+for the map of the packages (scene/, visibility/, shading/, render/, radiosity/,
+fit/, mitsuba/, io/, cli/) and the way their imports point.
 """
 
 from . import color as color
