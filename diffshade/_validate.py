@@ -16,6 +16,7 @@ import numpy as np
 __all__ = [
     "positive_int",
     "positive_int_arg",
+    "number_arg",
     "check_mesh_shapes",
     "face_index_array",
     "check_face_range",
@@ -43,6 +44,17 @@ def positive_int_arg(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def number_arg(text: str) -> float:
+    """argparse ``type=``: a finite real number from the command line."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
     return value
 
 

@@ -57,7 +57,7 @@ import jax
 import numpy as np
 
 import diffshade as ds
-from diffshade.cli import positive_int_arg
+from diffshade.cli import number_arg, positive_int_arg
 from diffshade.fit import plots as fitplots
 from diffshade.io import write_figure, write_json
 
@@ -84,10 +84,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _fraction(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    value = number_arg(text)
     if not 0.0 < value < 0.2:
         # noise must exist to be calibrated against, and stay far from making pixels negative
         # (x (1 + sigma e) < 0 needs e < -1 / sigma: a 5-sigma event at 0.2)

@@ -51,7 +51,7 @@ import jax
 import numpy as np
 
 import diffshade as ds
-from diffshade.cli import positive_int_arg
+from diffshade.cli import number_arg, positive_int_arg
 from diffshade.fit import plots as fitplots
 from diffshade.io import write_json
 
@@ -77,10 +77,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _fraction(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    value = number_arg(text)
     if not 0.0 <= value < 0.5:
         # at 0.5 a pixel would go negative once in ~40 draws: radiance targets must be >= 0
         raise argparse.ArgumentTypeError(f"sigma must be in [0, 0.5), got {value}")
