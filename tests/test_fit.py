@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import warnings
 
+import jax
 import numpy as np
 import optimistix as optx
 import pytest
 
 import diffshade as ds
-from diffshade.fit import SCAN_EXPONENTS, fit
+from diffshade import _xla
+from diffshade.fit import SCAN_EXPONENTS, ScaledSimplex, Sigmoid, Softplus, fit
 
 # The built-in sphere's material (scenes.py) is the truth of most tests.
 TRUTH = {"ka": np.array([0.9, 0.3, 0.2]), "kd": np.array([0.7, 0.25, 0.15]), "ks": np.array([0.4, 0.4, 0.4]), "n": 50.0}
@@ -73,10 +75,15 @@ def test_recovers_ka_kd_ks_n_from_a_wrong_start(sphere_target):
     assert set(r.seconds) >= {"geometry", "compile", "solve", "total"}
 
 
-def test_high_exponent_from_a_low_start():
-    """n = 200 fitted from n = 5: the exponent scan starts LM next to the answer."""
+@pytest.fixture(scope="module")
+def sharp_target():
     scene = _sphere(64, n=200.0)
-    target = _render(scene)
+    return scene, _render(scene)
+
+
+def test_high_exponent_from_a_low_start(sharp_target):
+    """n = 200 fitted from n = 5: the exponent scan starts LM next to the answer."""
+    scene, target = sharp_target
     start = _with_material(scene, ka=0.5, kd=0.5, ks=0.1, n=5.0)
     r = fit(start, target, ["ka", "kd", "ks", "n"])
     assert r.converged
@@ -88,8 +95,33 @@ def test_high_exponent_from_a_low_start():
     assert abs(np.log(r.history[0]["params"]["n"] / 200.0)) <= 0.5 * np.log(np.sqrt(2.0)) + 1e-9
 
 
+def test_high_exponent_from_a_true_start_at_n_5(sharp_target):
+    """n = 200 from the true ka, kd, ks and n = 5, without the scan: LM itself must climb to n = 200.
+
+    With ka, kd, ks at the truth the only error is the lobe's width, so the residual
+    in n is large exactly where the highlight is and LM follows it; every value is
+    asserted, because a fit that trades ks against n would move ks too.
+    """
+    scene, target = sharp_target
+    start = _with_material(scene, ka=TRUTH["ka"], kd=TRUTH["kd"], ks=TRUTH["ks"], n=5.0)
+    r = fit(start, target, ["ka", "kd", "ks", "n"], init="start")
+    assert r.converged
+    assert r.history[0]["params"]["n"] == pytest.approx(5.0, rel=1e-12)  # no scan moved the start
+    for k, v in {**TRUTH, "n": 200.0}.items():
+        assert _rel(r.params[k], v) < EXACT, k
+
+
 def test_fifty_random_starts_reach_the_truth():
-    """Starts drawn across the whole box: ka, kd, ks in (0, 1) per channel, n log-uniform in [1, 1000]."""
+    """From 50 starts across the whole box, with ``init="start"`` (no scan), LM alone reaches the truth.
+
+    Starts: ka, kd, ks uniform in (0.01, 0.99) per channel, n log-uniform in [1, 1000].
+    ``init="start"`` because the exponent scan would solve ka, kd, ks exactly and make
+    the start almost irrelevant. Threshold: at least 48 of 50 to 1e-6. With this seed
+    49 arrive; the one that does not parks a channel of ka at its lower bound, where the
+    sigmoid is saturated by a long first step and the restart does not bring it back (a
+    local minimum of the bounded problem, not an error of the solver). One more is
+    allowed for rounding that differs between machines' BLAS.
+    """
     scene = _sphere(32)
     target = _render(scene)
     rng = np.random.default_rng(2026)
@@ -97,7 +129,9 @@ def test_fifty_random_starts_reach_the_truth():
     for _ in range(50):
         ka, kd, ks = rng.uniform(0.01, 0.99, (3, 3))
         n = float(np.exp(rng.uniform(0.0, np.log(1000.0))))
-        r = fit(_with_material(scene, ka=ka, kd=kd, ks=ks, n=n), target, ["ka", "kd", "ks", "n"])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # a start on the far side may end unconverged: it counts as a miss
+            r = fit(_with_material(scene, ka=ka, kd=kd, ks=ks, n=n), target, ["ka", "kd", "ks", "n"], init="start")
         reached += all(_rel(r.params[k], v) < EXACT for k, v in TRUTH.items())
     assert reached >= 48
 
@@ -426,3 +460,78 @@ def test_a_non_finite_step_ends_the_fit_at_the_last_finite_iterate():
     assert not r.converged
     _no_nan(r)
     assert np.isfinite(r.loss) and len(r.history) == r.iterations + 1
+
+
+# --------------------------------------------------------------------------- maps and the compile cache
+
+
+@pytest.mark.parametrize(
+    "fmap, u",
+    [
+        (Sigmoid(0.0, 2.0), np.array([-3.0, 0.1, 4.0])),
+        (Softplus(1.0), np.array([-5.0, 0.0, 30.0])),
+        (ScaledSimplex(1.5), np.array([0.3, -1.2])),
+    ],
+)
+def test_maps_invert_and_differentiate(fmap, u):
+    """forward o inverse = id, the Jacobian against float64 central differences, report against forward."""
+    xi = np.asarray(fmap.forward(u, np))
+    np.testing.assert_allclose(fmap.inverse(xi), u, rtol=1e-9, atol=1e-9)
+    h = 1e-6
+    fd = np.stack([(np.asarray(fmap.forward(u + h * e, np)) - np.asarray(fmap.forward(u - h * e, np))) / (2 * h) for e in np.eye(u.size)], axis=1)
+    # central differences at h = 1e-6 on O(1) values: ~1e-10 truncation and rounding
+    np.testing.assert_allclose(fmap.jacobian(u), fd, rtol=1e-6, atol=1e-9)
+    L, off = fmap.report(u.size)
+    np.testing.assert_allclose(L @ xi + off, np.asarray(fmap.expand(xi, np)), rtol=1e-12)
+    lo, hi = fmap.range
+    full = L @ xi + off
+    assert np.all(full > lo) and np.all(full < hi)
+    assert not fmap.saturated(u).any()
+
+
+def test_map_saturation_and_interior():
+    sig, soft, simplex = Sigmoid(0.0, 1.0), Softplus(0.0), ScaledSimplex(1.0)
+    # sigmoid'(40) = e^-40 ~ 4e-18, below the 1e-8 threshold; softplus' slope is the sigmoid
+    np.testing.assert_array_equal(sig.saturated(np.array([40.0, -40.0, 3.0])), [True, True, False])
+    np.testing.assert_array_equal(soft.saturated(np.array([-40.0, 40.0])), [True, False])
+    # one vanishing part of the simplex freezes all its coordinates
+    np.testing.assert_array_equal(simplex.saturated(np.array([0.0, 40.0])), [True, True])
+    # starts on a bound move EDGE (1e-3) of the range inside
+    np.testing.assert_allclose(sig.interior(np.array([0.0, 0.5, 1.0])), [1e-3, 0.5, 1.0 - 1e-3])
+    np.testing.assert_allclose(soft.interior(np.array([0.0, 2.0])), [2e-3, 2.0])
+    inside = simplex.interior(np.array([0.0, 1.0]))  # c = 0, l = 1 leaves q = 0
+    # c is lifted to EDGE, then (c, l) shrunk until q = S - c - l is EDGE of the sum
+    np.testing.assert_allclose(inside, np.array([1e-3, 1.0]) * (1.0 - 1e-3) / 1.001, rtol=1e-12)
+    assert 1.0 - inside.sum() == pytest.approx(1e-3, rel=1e-9)
+    with pytest.raises(ValueError, match="finite lo < hi"):
+        Sigmoid(1.0, 1.0)
+    with pytest.raises(ValueError, match="total > 0"):
+        ScaledSimplex(0.0)
+
+
+def test_compilation_cache_switch(tmp_path, monkeypatch):
+    """On by default under $XDG_CACHE_HOME/diffshade/jax, off with DIFFSHADE_JAX_CACHE=0, a user's folder kept."""
+    saved = {k: getattr(jax.config, k) for k in ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs")}
+    try:
+        for env, user_dir, expected in [
+            ({"XDG_CACHE_HOME": str(tmp_path)}, None, str(tmp_path / "diffshade" / "jax")),
+            ({"XDG_CACHE_HOME": str(tmp_path), "DIFFSHADE_JAX_CACHE": "0"}, None, None),
+            ({"DIFFSHADE_JAX_CACHE": str(tmp_path / "mine")}, None, str(tmp_path / "mine")),
+            ({"XDG_CACHE_HOME": str(tmp_path)}, str(tmp_path / "user"), str(tmp_path / "user")),
+        ]:
+            monkeypatch.delenv("DIFFSHADE_JAX_CACHE", raising=False)
+            for k, v in env.items():
+                monkeypatch.setenv(k, v)
+            monkeypatch.setattr(_xla, "_cache", {"checked": False, "dir": None})
+            jax.config.update("jax_compilation_cache_dir", user_dir)
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+            assert _xla.enable_compilation_cache() == expected
+            assert jax.config.jax_compilation_cache_dir == expected
+            # diffshade lowers JAX's 1 s threshold only in a folder it set itself
+            own = expected is not None and user_dir is None
+            assert jax.config.jax_persistent_cache_min_compile_time_secs == (0.0 if own else 1.0)
+            if own:
+                assert (tmp_path / expected).is_dir()
+    finally:
+        for k, v in saved.items():
+            jax.config.update(k, v)

@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._xla import enable_compilation_cache
 from ..scene import AreaLight
 from ..scene import EFFECTS, Scene, ShadingParams, effects as scene_effects
 from ..shading import SHADING_ALGORITHMS, shade_components, shading_points
@@ -200,6 +201,7 @@ def prepare(
             for small scenes, Mitsuba's BVH beyond ``visibility.JAX_RAY_LIMIT``),
             ``"jax"`` or ``"mitsuba"``. Used only with ``"shadows"``.
     """
+    enable_compilation_cache()  # lazily, at the first prepare of a process (diffshade/_xla.py)
     if not isinstance(scene, Scene):
         raise TypeError(f"prepare/render take a diffshade Scene, got {type(scene).__name__}")
     if shading not in SHADING_ALGORITHMS:

@@ -1,0 +1,75 @@
+"""The sentences of a fit's diagnostics, built from _uncertainty's numbers.
+
+One sentence per thing the images do not determine:
+
+* a value whose column of the Jacobian is zero: "ks does not change the fitted
+  pixels (no highlight falls on the fitted pixels): the images do not determine
+  it", with a hint per field (``HINTS``);
+* a null direction shared by two values with equal relative weights: their
+  product (opposite signs: "kd and intensity: only their product is
+  determined") or their ratio (equal signs);
+* within one value: "only a combination of its channels is determined";
+* fewer residuals than coordinates: no uncertainty can be estimated.
+
+Neighbours: _uncertainty.py (the numbers), _fit.py (warns with these).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._problem import Spec
+from ._uncertainty import NullDirection, Uncertainty
+
+__all__ = ["HINTS", "diagnostics"]
+
+HINTS = {
+    "ka": "no ambient light reaches the fitted pixels, or it is zero",
+    "ks": "no highlight falls on the fitted pixels",
+    "n": "no highlight falls on the fitted pixels, or ks is 0",
+    "kd": "no light reaches the fitted pixels",
+    "intensity": "the light reaches none of the fitted pixels",
+    "attenuation": "the light reaches none of the fitted pixels",
+}
+
+#: Two values whose relative weights in a null direction agree to this are a product or a ratio.
+_EQUAL_SHARE = 0.95
+
+
+def _dead_sentences(owner, labels, dead) -> list:
+    out = []
+    for value in dict.fromkeys(owner[j] for j in np.flatnonzero(dead)):
+        cols = [j for j in np.flatnonzero(dead) if owner[j] is value]
+        which = "" if len(cols) == value.size else " (" + ", ".join(labels[j] for j in cols) + ")"
+        out.append(
+            f"{value.name}{which} does not change the fitted pixels ({HINTS.get(value.field, 'no effect')}): "
+            "the images do not determine it"
+        )
+    return out
+
+
+def _kind(owner, d: NullDirection, names: tuple) -> str:
+    mags = np.abs(d.relative) / np.max(np.abs(d.relative))
+    if len(names) == 2 and np.all(mags > _EQUAL_SHARE):
+        first = [owner[j].name == names[0] for j in d.coords]
+        signs = np.sign(d.relative)
+        opposite = all(signs[a] != signs[b] for a in range(len(first)) for b in range(len(first)) if first[a] != first[b])
+        return "only their product is determined" if opposite else "only their ratio is determined"
+    if len(names) == 1:
+        return "only a combination of its channels is determined"
+    return "only a combination of them is determined"
+
+
+def diagnostics(spec: Spec, labels: list, u: Uncertainty) -> list:
+    """The sentences for what ``u`` finds undetermined (empty when everything is determined)."""
+    owner = [v for v in spec.values for _ in range(v.size)]
+    out = _dead_sentences(owner, labels, u.dead)
+    groups: dict = {}
+    for d in u.null:
+        names = tuple(dict.fromkeys(owner[j].name for j in d.coords))
+        groups.setdefault((names, _kind(owner, d, names)), []).extend(labels[j] for j in d.coords)
+    for (names, kind), labs in groups.items():
+        out.append(f"{' and '.join(names)}: {kind} (coordinates {', '.join(dict.fromkeys(labs))})")
+    if not np.isfinite(u.sigma):
+        out.append(f"{u.residuals} residuals for {u.identified} coordinates: too few pixels to estimate the uncertainty")
+    return out
