@@ -115,7 +115,8 @@ def validate_image(image, where: str, dtype=np.float64) -> np.ndarray:
         raise ValueError(f"{where} must be an (H, W, 3) image with H, W > 0, got shape {a.shape}")
     if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
         raise ValueError(f"{where} must hold real numbers, got dtype {a.dtype}")
-    a = a.astype(dtype)
+    with np.errstate(over="ignore"):  # an overflow is reported below, as the inf it makes
+        a = a.astype(dtype)
     bad = ~np.isfinite(a)
     if bad.any():
         n_nan = int(np.isnan(a).sum())
