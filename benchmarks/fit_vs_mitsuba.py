@@ -40,7 +40,10 @@ image, ``dr.backward(loss)``, ``opt.step()``, reflectances clamped to [0, 1],
 step of 0.05 in ``log n`` is a 5 % change of n, as a step of 0.05 in k_d is for
 k_d ~ 1, where a step of 0.05 in n itself would need ~400 steps from 10 to 30.
 Learning rates 0.01, 0.02, 0.05, 0.1 x 4 and 16 samples per pixel, 300 iterations
-each (``--quick``: 0.02 and 0.05, 100 iterations).
+each (``--quick``: 0.02 and 0.05, 100 iterations), each with a constant rate and
+with one that decays exponentially to ``DECAY`` (0.1) of it by the last
+iteration, so that Adam gets its best chance: large steps early, small ones
+once the gradient's Monte Carlo noise dominates.
 Before the loops the script checks that ``prb`` differentiates the Python
 ``phong`` BSDF: the AD gradient of the mean image against a central finite
 difference of two renders with the same seed (common random numbers).
@@ -56,17 +59,21 @@ iteration from which the error stays <= 1 % for the rest of the run, with at
 least 10 iterations left to show it (and, separately, for at least the next 10
 iterations); diffshade's solver stops by itself, so its last step is its answer.
 Mitsuba's time to 1 %: wall time from just after ``mi.load_dict`` to the end of
-that iteration, kernel compilation included (Dr.Jit's on-disk kernel cache is
-pointed at an empty directory, so Mitsuba compiles from scratch as JAX does; set
-``DRJIT_CACHE_DIR`` to use another); "warm": iteration 1 counted at the median
-iteration time instead. diffshade's: the whole ``fit`` call with the interior
+that iteration, kernel compilation included (Dr.Jit's on-disk kernel cache and
+diffshade's persistent JAX cache are pointed at empty directories, so both
+compile from scratch; set ``DRJIT_CACHE_DIR`` / ``DIFFSHADE_JAX_CACHE`` to use
+others); "warm": iteration 1 counted at the median iteration time instead.
+Every configuration runs ``--repeats`` times (default 3) and its times are the
+medians (a run that never reaches 1 % counts as infinitely late); diffshade's
+cold time is its first fit's (later fits in the process reuse what it
+compiled), its warm times are medians. diffshade's: the whole ``fit`` call with the interior
 mask (geometry stage, compilation, start, solve, standard errors); "warm": its
 start and solve. Process CPU time is recorded beside wall time (less sensitive
 to other work on a shared machine). The ratios divide Mitsuba's best (learning
 rate, spp) by diffshade's best (supersampling 2 or 1) that ends within 1 %.
 
 Usage:
-    python benchmarks/fit_vs_mitsuba.py            # ~2 min on 2 idle cores
+    python benchmarks/fit_vs_mitsuba.py            # ~12 min on 2 idle cores (3 repeats)
     python benchmarks/fit_vs_mitsuba.py --quick    # 64 x 64, two learning rates, 100 iterations (< 1 min)
     python benchmarks/fit_vs_mitsuba.py --wait-load 3     # on a shared machine: time only while it is quiet
 
@@ -96,16 +103,23 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-# Dr.Jit keeps compiled kernels on disk (~/.drjit) across processes; JAX (by default) does not.
-# So that both fitters compile from scratch, as in a first run, Dr.Jit gets an empty cache
-# directory of its own unless DRJIT_CACHE_DIR is set (it is read when drjit is imported).
-if "DRJIT_CACHE_DIR" not in os.environ:
-    _FRESH_CACHE = tempfile.mkdtemp(prefix="drjit-cache-")
-    os.environ["DRJIT_CACHE_DIR"] = _FRESH_CACHE
-    atexit.register(shutil.rmtree, _FRESH_CACHE, True)
-    DRJIT_CACHE = "fresh (an empty temporary directory: every kernel compiled in this process)"
-else:
-    DRJIT_CACHE = f"DRJIT_CACHE_DIR={os.environ['DRJIT_CACHE_DIR']} (may hold kernels of earlier runs)"
+# Dr.Jit keeps compiled kernels on disk (~/.drjit) across processes, and diffshade keeps JAX's
+# compiled programs (~/.cache/diffshade/jax, diffshade._xla.enable_compilation_cache). So that both
+# fitters compile from scratch, as in a first run, each gets an empty cache directory of its own
+# unless DRJIT_CACHE_DIR / DIFFSHADE_JAX_CACHE is set (read at drjit's import, at diffshade's first fit).
+
+
+def _fresh_cache(variable: str, prefix: str) -> str:
+    if variable in os.environ:
+        return f"{variable}={os.environ[variable]} (may hold compiled code of earlier runs)"
+    folder = tempfile.mkdtemp(prefix=prefix)
+    os.environ[variable] = folder
+    atexit.register(shutil.rmtree, folder, True)
+    return "fresh (an empty temporary directory: everything compiled in this process)"
+
+
+DRJIT_CACHE = _fresh_cache("DRJIT_CACHE_DIR", "drjit-cache-")
+JAX_CACHE = _fresh_cache("DIFFSHADE_JAX_CACHE", "diffshade-jax-cache-")
 
 import drjit as dr  # noqa: E402
 import mitsuba as mi  # noqa: E402
@@ -127,6 +141,9 @@ ROOT = Path(__file__).resolve().parent.parent
 THRESHOLD = 0.01
 #: "Stays below" for at least this many iterations after first reaching THRESHOLD (the weaker criterion).
 HOLD = 10
+#: The learning-rate-decay variant of Mitsuba's Adam: the rate falls exponentially to this factor of its
+#: start by the last iteration, so that late iterations average out the Monte Carlo gradient's noise.
+DECAY = 0.1
 
 LIGHT_POSITION = (3.0, 4.0, 5.0)
 LIGHT_INTENSITY = 100.0  # Mitsuba units: I_p = 100 / pi in diffshade's
@@ -315,8 +332,12 @@ def gradient_check(problem, size, spp, seed=7):
     return rows
 
 
-def mitsuba_fit(problem, target, size, lr, spp, iterations):
+def mitsuba_fit(problem, target, size, lr, spp, iterations, decay=None):
     """Mitsuba's Adam loop (module docstring); per-iteration wall time, error and parameter values.
+
+    ``decay``: None for a constant learning rate, or the factor it falls to by the
+    last iteration, exponentially (``lr decay^(it / (iterations - 1))``): large steps
+    early, small ones once the noise of the gradient dominates (``DECAY``).
 
     Iteration 0 is the start. Times are cumulative seconds from just after
     ``mi.load_dict`` (traversal, optimiser set-up, every render, backward pass,
@@ -349,6 +370,8 @@ def mitsuba_fit(problem, target, size, lr, spp, iterations):
     history = {"t": [0.0], "cpu": [0.0], "err": [problem.error(problem.start)],
                "params": {k: [problem.start[k].tolist()] for k in problem.fitted}}
     for it in range(iterations):
+        if decay is not None:
+            opt.set_learning_rate(lr * decay ** (it / max(1, iterations - 1)))
         image = mi.render(scene, params, spp=spp, seed=it)
         loss = dr.mean(dr.square(image - target_t), axis=None)
         dr.backward(loss)
@@ -384,7 +407,7 @@ def first_reaching(errors, threshold=THRESHOLD, hold=None, evidence=HOLD):
     return None
 
 
-def summarise_mitsuba(history, lr, spp, jit_first):
+def summarise_mitsuba(history, lr, spp, jit_first, decay=None):
     """The numbers of one run: iteration and seconds to 1 % (both criteria), final and best error.
 
     ``jit_first``: ``{"t": s, "cpu": s}``, the first iteration of the problem's
@@ -393,7 +416,7 @@ def summarise_mitsuba(history, lr, spp, jit_first):
     reuse Dr.Jit's kernel cache). "warm" counts the first iteration at the
     median iteration time instead.
     """
-    out = {"lr": lr, "spp": spp, "iterations": len(history["t"]) - 1,
+    out = {"lr": lr, "spp": spp, "decay": decay, "iterations": len(history["t"]) - 1,
            "final_error": history["err"][-1], "best_error": min(history["err"])}
     for clock, suffix in (("t", "s"), ("cpu", "cpu_s")):
         t = np.asarray(history[clock])
@@ -481,6 +504,49 @@ def best(rows, key):
     return min(ok, key=lambda r: r[key]) if ok else None
 
 
+def _median_or_none(values):
+    """Median with "never" (None) counted as infinitely late; None when the median itself is never."""
+    x = statistics.median(math.inf if v is None else v for v in values)
+    return None if math.isinf(x) else x
+
+
+#: Per-run numbers of a Mitsuba configuration that repeats report as medians.
+MITSUBA_TIMES = tuple(f"reach_{w}{c}_{label}" for w in ("", "warm_") for c in ("s", "cpu_s") for label in ("rest", "hold10")) + (
+    "median_iteration_s", "median_iteration_cpu_s")
+
+
+def mitsuba_row(rows):
+    """One configuration's repeats as one row: the first run's history, medians of its times.
+
+    Every repeat renders with the same seeds, so the errors (and the iteration that
+    reaches 1 %) are the same; what varies is the machine's time.
+    """
+    out = dict(rows[0])
+    for key in MITSUBA_TIMES:
+        out[key] = _median_or_none(r[key] for r in rows)
+        out[f"{key}_runs"] = [r[key] for r in rows]
+    out["repeats"] = len(rows)
+    out["loadavg_after"] = rows[-1]["loadavg_after"]
+    return out
+
+
+def diffshade_row(rows):
+    """One supersampling's repeats as one row: the cold numbers are the first fit's, the warm ones medians.
+
+    The first fit of a configuration in this process compiles (from an empty
+    cache: ``JAX_CACHE``); later ones reuse the compiled pieces, so only the
+    first is a cold sample, and ``warm_total_s`` is the median whole call of the
+    others (geometry stage, start, solve, standard errors; nothing compiled).
+    """
+    out = dict(rows[0])
+    for key in ("warm_s", "seconds_solve"):
+        out[key] = statistics.median(r[key] for r in rows)
+        out[f"{key}_runs"] = [r[key] for r in rows]
+    out["warm_total_s"] = statistics.median(r["total_s"] for r in rows[1:]) if len(rows) > 1 else None
+    out["repeats"] = len(rows)
+    return out
+
+
 def run_problem(problem, cfg):
     log(f"== {problem.name}: fitting {', '.join(problem.fitted)} ==")
     grad = gradient_check(problem, cfg["grad_size"], cfg["grad_spp"])
@@ -491,33 +557,48 @@ def run_problem(problem, cfg):
 
     rows_ds = []
     for s in cfg["supersample"]:
-        wait_for_quiet()
-        r = diffshade_fit(problem, target, cfg["size"], s)
-        r["loadavg_after"] = load_average()
+        rows = []
+        for _ in range(cfg["repeats"]):
+            wait_for_quiet()
+            r = diffshade_fit(problem, target, cfg["size"], s)
+            r["loadavg_after"] = load_average()
+            rows.append(r)
+        r = diffshade_row(rows)
         rows_ds.append(r)
         log(f"  diffshade LM supersample {s}: {r['iterations']} steps, error {r['final_error']:.2e} "
-            f"(<= 1 % from step {r['reach_iter_rest']}), {r['total_s']:.2f} s total "
+            f"(<= 1 % from step {r['reach_iter_rest']}), {r['total_s']:.2f} s total cold "
             f"(geometry {r['seconds']['geometry']:.2f}, compile {r['seconds']['compile']:.2f}, "
-            f"init {r['seconds']['init']:.2f}, solve {r['seconds']['solve']:.3f})")
+            f"init {r['seconds']['init']:.2f}, solve {r['seconds']['solve']:.3f}); warm {r['warm_s']:.3f} s "
+            f"(median of {len(rows)})")
 
     runs, jit_first = [], {"t": 0.0, "cpu": 0.0}
     for spp in cfg["spps"]:
-        for k, lr in enumerate(cfg["lrs"]):
-            wait_for_quiet()
-            history = mitsuba_fit(problem, target, cfg["size"], lr, spp, cfg["iterations"])
-            if k == 0:
-                # the first run of each spp is the first to need its kernels: the slowest of those
-                # first iterations is the compilation every run is charged (summarise_mitsuba)
-                jit_first = {c: max(jit_first[c], history[c][1]) for c in jit_first}
-            runs.append((lr, spp, history, load_average()))  # the machine is shared: a busy one slows these loops
+        first_of_spp = True
+        for decay in cfg["decays"]:
+            for lr in cfg["lrs"]:
+                reps = []
+                for _ in range(cfg["repeats"]):
+                    wait_for_quiet()
+                    history = mitsuba_fit(problem, target, cfg["size"], lr, spp, cfg["iterations"], decay)
+                    if first_of_spp:
+                        # the first run of each spp is the first to need its kernels: the slowest of those
+                        # first iterations is the compilation every run is charged (summarise_mitsuba)
+                        jit_first = {c: max(jit_first[c], history[c][1]) for c in jit_first}
+                        first_of_spp = False
+                    reps.append((history, load_average()))  # the machine is shared: a busy one slows these loops
+                runs.append((lr, spp, decay, reps))
     rows_mi = []
-    for lr, spp, history, load in runs:
-        r = summarise_mitsuba(history, lr, spp, jit_first)
-        r["loadavg_after"] = load
+    for lr, spp, decay, reps in runs:
+        rows = []
+        for history, load in reps:
+            r = summarise_mitsuba(history, lr, spp, jit_first, decay)
+            r["loadavg_after"] = load
+            rows.append(r)
+        r = mitsuba_row(rows)
         rows_mi.append(r)
         reach = "never" if r["reach_iter_rest"] is None else f"iteration {r['reach_iter_rest']}, {r['reach_s_rest']:.2f} s"
-        log(f"  Mitsuba Adam lr={lr} spp={spp}: 1 % for good at {reach}; final error {r['final_error']:.2e}, "
-            f"{r['median_iteration_s'] * 1e3:.1f} ms/iteration")
+        log(f"  Mitsuba Adam lr={lr}{'' if decay is None else f' (decaying to x{decay:g})'} spp={spp}: 1 % for good at "
+            f"{reach}; final error {r['final_error']:.2e}, {r['median_iteration_s'] * 1e3:.1f} ms/iteration")
 
     out = {"truth": problem.truth, "start": problem.start, "fitted": list(problem.fitted),
            "mitsuba_keys": {k: list(v) for k, v in problem.mitsuba_keys.items()},
@@ -529,7 +610,7 @@ def run_problem(problem, cfg):
         for kind, mi_key, ds_key in (("", f"reach_s_{label}", "total_s"), ("warm_", f"reach_warm_s_{label}", "warm_s"),
                                      ("cpu_", f"reach_cpu_s_{label}", "cpu_s")):
             m, d = best(rows_mi, mi_key), best(ds_ok[label], ds_key)
-            out[f"best_{kind}{label}"] = None if m is None else {"lr": m["lr"], "spp": m["spp"], "seconds": m[mi_key],
+            out[f"best_{kind}{label}"] = None if m is None else {"lr": m["lr"], "spp": m["spp"], "decay": m["decay"], "seconds": m[mi_key],
                                                                  "iteration": m[f"reach_iter_{label}"]}
             out[f"diffshade_{kind}{label}"] = None if d is None else {"supersample": d["supersample"], "seconds": d[ds_key]}
             out[f"{kind}ratio_{label}"] = m[mi_key] / d[ds_key] if m and d else None
@@ -607,6 +688,7 @@ def main(argv=None):
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     ap.add_argument("--plot", default=None, help="PNG path (default docs/fit_vs_mitsuba.png; with --quick next to the JSON)")
     ap.add_argument("--problems", default="diffuse,phong")
+    ap.add_argument("--repeats", type=int, default=3, help="runs of every configuration (medians reported; --quick: 1)")
     ap.add_argument("--wait-load", type=float, default=None,
                     help="before each timed fit, wait until the 1-minute load average is below this (shared machines)")
     ap.add_argument("--wait-max", type=float, default=600.0, help="seconds of waiting allowed over the whole run")
@@ -614,10 +696,11 @@ def main(argv=None):
     _WAIT[:] = [args.wait_load, args.wait_max]
     t_start = time.perf_counter()
     if args.quick:
-        cfg = dict(size=64, target_spp=256, lrs=(0.02, 0.05), spps=(4, 16), iterations=100,
+        cfg = dict(size=64, target_spp=256, lrs=(0.02, 0.05), spps=(4, 16), iterations=100, repeats=1, decays=(None, DECAY),
                    supersample=(2,), grad_size=32, grad_spp=64)
     else:
-        cfg = dict(size=128, target_spp=1024, lrs=(0.01, 0.02, 0.05, 0.1), spps=(4, 16), iterations=300,
+        cfg = dict(size=128, target_spp=1024, lrs=(0.01, 0.02, 0.05, 0.1), spps=(4, 16), iterations=300, repeats=args.repeats,
+                   decays=(None, DECAY),
                    supersample=(2, 1), grad_size=64, grad_spp=256)
     mi.set_variant(VARIANT)
     names = [n for n in args.problems.split(",") if n]
@@ -628,7 +711,8 @@ def main(argv=None):
                "config": {**cfg, "threshold": THRESHOLD, "hold": HOLD, "integrator": PRB,
                           "light": {"position": LIGHT_POSITION, "intensity": LIGHT_INTENSITY},
                           "sky_radiance": SKY_RADIANCE, "optimiser": "mi.ad.Adam (beta1 0.9, beta2 0.999)",
-                          "exponent": "optimised as log n, clamped to log n >= 0", "drjit_kernel_cache": DRJIT_CACHE},
+                          "exponent": "optimised as log n, clamped to log n >= 0", "drjit_kernel_cache": DRJIT_CACHE,
+                          "jax_compilation_cache": JAX_CACHE, "lr_decay": f"exponential, to x{DECAY:g} by the last iteration"},
                "problems": {}}
     for n in names:
         results["problems"][n] = run_problem(PROBLEMS[n], cfg)
