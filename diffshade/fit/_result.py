@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .._validate import json_ready
+
 __all__ = ["FitResult"]
 
 
@@ -78,31 +80,26 @@ class FitResult:
         return [np.asarray(r(s.params)) for r, s in zip(self.renderers, self.scenes)]
 
     def as_dict(self) -> dict:
-        """JSON-ready: colour values as ``[r, g, b]`` lists, inf standard errors as ``None``."""
-
-        def js(v):
-            a = np.asarray(v, dtype=np.float64)
-            if a.ndim == 0:
-                return float(a) if np.isfinite(a) else None
-            return [float(x) if np.isfinite(x) else None for x in a]
-
-        return {
-            "params": {k: js(v) for k, v in self.params.items()},
-            "stderr": {k: js(v) for k, v in self.stderr.items()},
-            "loss": float(self.loss),
-            "iterations": int(self.iterations),
-            "seconds": {k: float(v) for k, v in self.seconds.items()},
-            "converged": bool(self.converged),
-            "identifiable": bool(self.identifiable),
-            "diagnostics": list(self.diagnostics),
-            "conventions": list(self.conventions),
-            "condition": float(self.condition) if np.isfinite(self.condition) else None,
-            "sigma": float(self.sigma) if np.isfinite(self.sigma) else None,
-            "solver": self.solver,
-            "residuals": int(self.residuals),
-            "start_loss": float(self.start_loss) if np.isfinite(self.start_loss) else None,
-            "history": [{"step": h["step"], "loss": float(h["loss"])} for h in self.history],
-        }
+        """JSON-ready: colour values as ``[r, g, b]`` lists, non-finite numbers (inf standard errors) as ``None``."""
+        return json_ready(
+            {
+                "params": self.params,
+                "stderr": self.stderr,
+                "loss": float(self.loss),
+                "iterations": int(self.iterations),
+                "seconds": self.seconds,
+                "converged": bool(self.converged),
+                "identifiable": bool(self.identifiable),
+                "diagnostics": list(self.diagnostics),
+                "conventions": list(self.conventions),
+                "condition": self.condition,
+                "sigma": self.sigma,
+                "solver": self.solver,
+                "residuals": int(self.residuals),
+                "start_loss": self.start_loss,
+                "history": [{"step": h["step"], "loss": float(h["loss"])} for h in self.history],
+            }
+        )
 
     def summary(self, truth=None) -> str:
         """A table of fitted values with standard errors (and the truth, if given)."""
