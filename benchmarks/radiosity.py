@@ -242,8 +242,8 @@ def run_config(M, scene, truth, *, count, form_factors="contour", samples=4, res
 
     np = M.np
     t0 = time.perf_counter()
-    renderer = M.rad.prepare(scene, count=count, samples=samples, form_factors=form_factors,
-                             hemicube_resolution=resolution)
+    method = M.rad.Contour(samples=samples) if form_factors == "contour" else M.rad.Hemicube(resolution)
+    renderer, timings = M.rad.prepare_with_timings(scene, count=count, form_factors=method)
     prepare_s = time.perf_counter() - t0
     params = scene.params
     rho, W = renderer.reflectance(params), renderer.emission(params)
@@ -251,7 +251,6 @@ def run_config(M, scene, truth, *, count, form_factors="contour", samples=4, res
     gouraud = renderer.display(B)
     flat = dataclasses.replace(renderer, interpolate=False).display(B)
     F = np.asarray(renderer.F)
-    timings = renderer.timings
     row = {
         "count_asked": count,
         "patches": renderer.count,

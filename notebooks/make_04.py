@@ -300,12 +300,11 @@ def wall_max(image):
 
 code(r"""
 COUNT = 2000
-renderer, t_prep = timed(rad.prepare, scene, count=COUNT)
+(renderer, tm), t_prep = timed(rad.prepare_with_timings, scene, count=COUNT)
 (image_gouraud, t_first) = timed(renderer, scene.params)
 (image_gouraud, t_warm) = timed(renderer, scene.params)
 flat_renderer = dataclasses.replace(renderer, interpolate=False)
 image_flat = np.asarray(flat_renderer(scene.params))
-tm = renderer.timings
 print(f"{renderer.count} patches: prepare {t_prep:.1f} s (patches {tm.patches:.2f}, unoccluded form factors "
       f"{tm.form_factors:.2f}, visibility {tm.visibility:.2f}, G-buffer {tm.gbuffer:.2f}); "
       f"solve + display {t_warm:.2f} s ({t_first:.1f} s the first time, compiling)")
@@ -365,16 +364,17 @@ closer to its peak speed (`benchmarks/radiosity.py` tabulates the GFLOP/s up to
 
 code(r"""
 study = []
-renderers = {COUNT: (renderer, t_prep)}
+renderers = {COUNT: (renderer, tm, t_prep)}
 for count in (300, 1000):
-    renderers[count] = timed(rad.prepare, scene, count=count)
+    (r, tm_r), t = timed(rad.prepare_with_timings, scene, count=count)
+    renderers[count] = (r, tm_r, t)
 for count in (300, 1000, COUNT):
-    r, t = renderers[count]
+    r, tm_r, t = renderers[count]
     image = np.asarray(r(scene.params))
     B, t_solve = timed(lambda: r.radiosities(scene.params)[0])  # warm (compiled by the call above)
     study.append(dict(count=r.count, walls=wall_max(image), flat=wall_max(dataclasses.replace(r, interpolate=False)(scene.params)),
                       boxes=max(float(np.max(np.abs(shape_errors(image)[b]))) for b in SHAPES[5:]),
-                      unoccluded=r.timings.form_factors, visibility=r.timings.visibility, solve=t_solve, prepare=t,
+                      unoccluded=tm_r.form_factors, visibility=tm_r.visibility, solve=t_solve, prepare=t,
                       pairs=int(np.count_nonzero(np.asarray(r.F))) // 2))
 print(f"{'patches':>8} {'walls max':>10} {'(flat)':>8} {'boxes max':>10} {'pairs F > 0':>12} {'unoccluded s':>13} "
       f"{'visibility s':>13} {'LU solve s':>11} {'prepare s':>10}")
@@ -479,13 +479,13 @@ def back_wall(kd_red, r):
 
 kd0 = jnp.asarray(scene.params.materials[k_red].kd)
 h = 1e-5
-lu = dataclasses.replace(r1000, solver="direct")
+lu = dataclasses.replace(r1000, solver=rad.Direct())
 fd = np.array([(back_wall(kd0.at[c].add(h), lu) - back_wall(kd0.at[c].add(-h), lu)) / (2 * h) for c in range(3)])
 print(f"central difference (LU)  {np.array2string(fd, precision=6)}")
-for solver in ("direct", "cg"):
+for solver in (rad.Direct(), rad.CG()):
     g, t_grad = timed(jax.grad(back_wall), kd0, dataclasses.replace(r1000, solver=solver))
     rel = np.max(np.abs(np.asarray(g) - fd)) / np.max(np.abs(fd))
-    print(f"jax.grad, {solver:<14} {np.array2string(np.asarray(g), precision=6)}  max rel. difference {rel:.1e} "
+    print(f"jax.grad, {solver.name:<14} {np.array2string(np.asarray(g), precision=6)}  max rel. difference {rel:.1e} "
           f"({t_grad:.1f} s incl. compilation)")
 """)
 

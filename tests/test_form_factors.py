@@ -23,7 +23,14 @@ import numpy as np
 import pytest
 
 from diffshade.scene.mesh import Mesh, box, rectangle, rotate, translate
-from diffshade.radiosity._form_factors import DEFAULT_TOL, form_factor, form_factor_matrix, point_to_polygon
+from diffshade.radiosity._form_factors import (
+    DEFAULT_TOL,
+    Contour,
+    Hemicube,
+    form_factor,
+    form_factor_matrix,
+    point_to_polygon,
+)
 from diffshade.radiosity._hemicube import hemicube_pixels
 from diffshade.radiosity._patches import make_patches
 from helpers import central_difference
@@ -429,11 +436,15 @@ def test_matrix_progress_and_errors(inner_cube):
         form_factor_matrix(inner_cube, method="monte-carlo")
     with pytest.raises(ValueError, match="samples"):
         form_factor_matrix(inner_cube, samples=0)
-    with pytest.raises(ValueError, match="hemicube_resolution"):
-        form_factor_matrix(inner_cube, method="hemicube", hemicube_resolution=15)
+    with pytest.raises(ValueError, match="Hemicube: resolution must be an even integer >= 2, got 15"):
+        form_factor_matrix(inner_cube, method=Hemicube(15))
+    with pytest.raises(ValueError, match=r"method 'contour' \(Contour\) has no option resolution"):
+        form_factor_matrix(inner_cube, resolution=32)
+    with pytest.raises(ValueError, match=r"Contour given with options \['samples'\]"):
+        form_factor_matrix(inner_cube, method=Contour(), samples=4)
     with pytest.raises(ValueError, match="back-end"):
         form_factor_matrix(inner_cube, backend="optix")
-    with pytest.raises(ValueError, match="visibility=False"):
+    with pytest.raises(ValueError, match="no option visibility .the hemicube sees only what is visible"):
         form_factor_matrix(inner_cube, method="hemicube", visibility=False)
     with pytest.raises(TypeError, match="progress"):
         form_factor_matrix(inner_cube, progress=3)
@@ -470,7 +481,7 @@ def test_hemicube_closure_and_accuracy(inner_cube):
     R = 16
     exact = None
     for backend in ("jax", "mitsuba"):
-        F, info = form_factor_matrix(p, method="hemicube", hemicube_resolution=R, backend=backend)
+        F, info = form_factor_matrix(p, method=Hemicube(R), backend=backend)
         assert info.rays_cast == p.count * 3 * R * R and info.method == "hemicube"
         # every pixel of a closed cube sees some patch's front: rows sum to 1 (float64
         # JAX: to rounding); Mitsuba's float32 rays may slip through an edge, each lost

@@ -151,10 +151,10 @@ def test_degenerate_faces_dropped_with_a_warning():
 @pytest.mark.parametrize(
     "kwargs, error, match",
     [
-        ({"count": 0}, ValueError, "positive"),
-        ({"count": -5}, ValueError, "positive"),
-        ({"count": 2.5}, ValueError, "integer"),
-        ({"count": True}, TypeError, "count"),
+        ({"count": 0}, ValueError, "make_patches: count must be an integer >= 1, got 0"),
+        ({"count": -5}, ValueError, "make_patches: count must be an integer >= 1, got -5"),
+        ({"count": 2.5}, ValueError, "make_patches: count must be an integer >= 1, got 2.5"),
+        ({"count": True}, ValueError, "make_patches: count must be an integer >= 1, got True"),
         ({"size": 0.0}, ValueError, "positive"),
         ({"size": -1.0}, ValueError, "positive"),
         ({"size": float("nan")}, ValueError, "positive"),

@@ -56,6 +56,12 @@ def cornell():
     return scene, refs
 
 
+@pytest.fixture(scope="module")
+def cornell_500(cornell):
+    """The Cornell box's radiosity renderer at 500 patches: its form factors serve three tests."""
+    return rad.prepare(cornell[0], count=500)
+
+
 def _wall_errors(scene, image, refs):
     mask = ds.metrics.scene_interior_mask(scene)
     material = np.asarray(ds.prepare(scene).gbuffer.material_id)
@@ -70,10 +76,10 @@ def _wall_errors(scene, image, refs):
     return errors, noise
 
 
-def test_cornell_box_walls_match_mitsuba_and_converge(cornell):
+def test_cornell_box_walls_match_mitsuba_and_converge(cornell, cornell_500):
     """Each wall's mean radiance within 3% of Mitsuba's path tracer, and closer with more patches."""
     scene, refs = cornell
-    coarse = np.asarray(ds.render(scene, method="radiosity", count=500))
+    coarse = np.asarray(cornell_500(scene.params))  # what render(scene, method="radiosity", count=500) shows
     fine = np.asarray(ds.render(scene, method="radiosity", count=4000))
     e_coarse, noise = _wall_errors(scene, coarse, refs)
     e_fine, _ = _wall_errors(scene, fine, refs)
@@ -84,9 +90,9 @@ def test_cornell_box_walls_match_mitsuba_and_converge(cornell):
     assert max(e_fine.values()) < 0.5 * max(e_coarse.values())
 
 
-def test_image_gradient_matches_finite_differences(cornell):
+def test_image_gradient_matches_finite_differences(cornell, cornell_500):
     scene, _ = cornell
-    renderer = rad.prepare(scene, count=300, samples=1)
+    renderer = cornell_500
     k = [s.name for s in scene.shapes].index("red-wall")
     weights = jnp.asarray(np.random.default_rng(0).uniform(0.0, 1.0, (32, 32, 3)))
 
@@ -104,13 +110,13 @@ def test_image_gradient_matches_finite_differences(cornell):
     np.testing.assert_allclose(J, fd, rtol=1e-6)
 
 
-def test_fit_recovers_wall_reflectances_from_its_own_render(cornell):
+def test_fit_recovers_wall_reflectances_from_its_own_render(cornell, cornell_500):
     scene, _ = cornell
-    target = np.asarray(ds.render(scene, method="radiosity", count=400))
+    target = np.asarray(cornell_500(scene.params))
     start = scene
     for w in WALLS:
         start = start.with_material(w, ds.lambertian(0.5))
-    r = ds.fit(start, target, [f"{w}.kd" for w in WALLS], method="radiosity", method_options={"count": 400})
+    r = ds.fit(start, target, [f"{w}.kd" for w in WALLS], method="radiosity", method_options={"count": 500})
     names = [s.name for s in scene.shapes]
     for w in WALLS:
         truth = np.asarray(scene.shapes[names.index(w)].material.kd, dtype=np.float64)
@@ -127,6 +133,35 @@ def test_fit_cornell_walls_script_within_two_percent(tmp_path):
     out = module.main(["--quick", "--out", str(tmp_path)])
     assert out["converged"]
     assert out["largest_error"] < 0.02, out["errors"]
+
+
+def test_renderers_of_one_structure_share_a_treedef():
+    # A fit's compile cache keys on the renderer's treedef: measurement data (the
+    # geometry stage's seconds) must not be in it, or no two renderers would match.
+    a, timings_a = rad.prepare_with_timings(_furnace(0.5), count=50, samples=1)
+    b, timings_b = rad.prepare_with_timings(_furnace(0.9, le=3.0), count=50, samples=1)
+    assert isinstance(timings_a, rad.RadiosityTimings) and not hasattr(a, "timings")
+    assert all(t >= 0.0 for t in (*timings_a, *timings_b)) and timings_a.form_factors > 0.0
+    assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
+    np.testing.assert_array_equal(np.asarray(a.F), np.asarray(b.F))  # same geometry, same form factors
+    # the solver is structure: another solver is another program
+    c = rad.prepare(_furnace(0.5), count=50, samples=1, solver=rad.CG(tol=1e-10))
+    assert jax.tree_util.tree_structure(c) != jax.tree_util.tree_structure(a)
+    assert c.solver == rad.as_solver("cg", tol=1e-10)
+    params = _furnace(0.5).params
+    np.testing.assert_allclose(np.asarray(c(params)), np.asarray(a(params)), rtol=1e-8)
+
+
+def test_form_factor_and_solver_objects_and_their_shorthands():
+    scene = _furnace(0.5)
+    by_name = rad.prepare(scene, count=50, form_factors="hemicube", solver="jacobi", tol=1e-10)
+    by_object = rad.prepare(scene, count=50, form_factors=rad.Hemicube(64), solver=rad.Jacobi(tol=1e-10))
+    np.testing.assert_array_equal(np.asarray(by_name.F), np.asarray(by_object.F))
+    assert by_name.solver == by_object.solver
+    with pytest.raises(ValueError, match=r"method 'hemicube' \(Hemicube\) has no option samples"):
+        rad.prepare(scene, count=50, form_factors="hemicube", samples=4)
+    with pytest.raises(ValueError, match=r"CG given with options \['tol'\]"):
+        rad.prepare(scene, count=50, solver=rad.CG(), tol=1e-8)
 
 
 def test_radiosity_bad_scenes():

@@ -546,7 +546,7 @@ def _bad_calls():
         (dict(areas=areas[:-1], method="cg"), r"areas must have shape \(10,\)"),
         (dict(areas=None, method="progressive"), "method='progressive' needs the patch areas"),
         (dict(areas=None, method="cg"), "method='cg' needs the patch areas"),
-        (dict(method="lu"), "unknown radiosity solver method 'lu'"),
+        (dict(method="lu"), "radiosity solver: unknown method 'lu'; choose one of"),
         (dict(F=nanF), r"F has 1 non-finite \(NaN or inf\) entries, the first at index \(3, 4\)"),
         (dict(emission=np.where(W > 0.5, np.inf, W)), "emission has .* non-finite"),
         (dict(F=negF), r"form factors must be >= 0: F\[1, 2\] = -0.001"),
@@ -562,8 +562,8 @@ def _bad_calls():
         (dict(max_iterations=0, method="jacobi"), "max_iterations must be an integer >= 1, got 0"),
         (dict(max_iterations=2.5, method="cg"), "max_iterations must be an integer >= 1, got 2.5"),
         (dict(block_size=True, method="gauss_seidel"), "block_size must be an integer >= 1, got True"),
-        (dict(max_iterations=10), r"solver 'direct' \(Direct\) has no option max_iterations"),
-        (dict(method=Jacobi(), tol=1e-8), r"Jacobi given with options \['tol'\]: set them on the solver object"),
+        (dict(max_iterations=10), r"radiosity solver: method 'direct' \(Direct\) has no option max_iterations"),
+        (dict(method=Jacobi(), tol=1e-8), r"Jacobi given with options \['tol'\]: set them on the object"),
         (dict(on_unconverged="shout"), "on_unconverged must be one of"),
     ], dict(F=F, rho=rho, emission=W, areas=areas)
 

@@ -14,11 +14,12 @@ Three layers, each exact where the layer below is:
    after clipping the polygon to ``x``'s upper hemisphere (Sutherland-Hodgman
    against one plane: the formula is the projected solid angle, which is the
    integral only above the horizon), and 0 when ``x`` is not in front of the
-   (one-sided) polygon. A convex polygon is summed as its fan of triangles
-   (projected solid angle is additive; shared fan edges cancel), so one
-   triangle kernel serves every polygon. The kernel keeps x, y, z in separate
-   arrays: XLA's CPU back-end runs it ~7x faster than with a trailing axis of
-   3 (measured 1.2e7 against 1.6e6 triangle pairs/s).
+   (one-sided) polygon: ``diffshade/_lambert.py``'s ``projected_solid_angle``
+   over ``pi``, the kernel that area lights use too. It keeps x, y, z in
+   separate arrays (XLA's CPU back-end runs it ~7x faster so). The quadrature
+   kernels below take a target polygon as its fan of triangles (projected
+   solid angle is additive; shared fan edges cancel), so that targets of any
+   corner count share one compiled shape.
 2. ``form_factor(a, b)``: the outer integral over ``a`` by adaptive
    quadrature. ``a`` is first clipped to the half-space in front of ``b``
    (where the integrand is not 0): that turns the integrand's jump across
@@ -48,48 +49,61 @@ Three layers, each exact where the layer below is:
    approximation, exact when a pair is fully visible or fully hidden; for a
    partly hidden pair the product of the averages is not the average of the
    product, so a row can exceed 1 by a little (measured up to 0.5 % with 16
-   samples, behind the Cornell box's large box). The hemicube
-   (``method="hemicube"``, _hemicube.py) is the alternative.
+   samples, behind the Cornell box's large box). This is ``Contour(...)``;
+   ``Hemicube(resolution)`` (_hemicube.py) is the alternative. Each method is
+   an object holding only its own options, and ``"contour"`` / ``"hemicube"``
+   are shorthands for the defaults (``as_form_factor_method``).
 
-Neighbours: _numerics.py (``angle_over_sin``, ``safe_unit3``: the singular
-edge terms), _patches.py (what the matrix is over), _hemicube.py,
+Neighbours: _patches.py (what the matrix is over), _hemicube.py,
 ``diffshade.visibility`` (the segments' ``occluded`` query through its one
-ray-query interface, and the ray offsets), illumination.py (``lambert_polygon``: the same formula for area
-lights, pi times ``point_to_polygon``), _solve.py (uses the matrix).
+ray-query interface, and the ray offsets), ``diffshade/_lambert.py`` (the
+Lambert-contour kernel, which ``shading.illumination.lambert_polygon`` uses
+for area lights too: pi times ``point_to_polygon``), _shorthand.py (the
+``"contour"`` / ``"hemicube"`` names), _solve.py (uses the matrix).
 """
 
 from __future__ import annotations
 
+import abc
 import functools
 import math
 import time
 import warnings
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._numerics import angle_over_sin, safe_div, safe_normalize, safe_sqrt, safe_unit3
-from ..visibility import SHADOW_TMAX_SHRINK, ray_backend, shadow_ray_offset
-from ._patches import Patches
+from .._lambert import components, projected_solid_angle
+from .._numerics import safe_normalize
+from .._validate import positive_int
+from ..visibility import GEOMETRY_BACKENDS, SHADOW_TMAX_SHRINK, ray_backend, shadow_ray_offset
+from ._hemicube import hemicube_matrix
+from ._patches import Patches, _cells
+from ._shorthand import from_shorthand
 
 __all__ = [
     "point_to_polygon",
     "form_factor",
     "form_factor_matrix",
     "FormFactorInfo",
+    "AbstractFormFactorMethod",
+    "Contour",
+    "Hemicube",
+    "as_form_factor_method",
     "METHODS",
     "DEFAULT_TOL",
     "MATRIX_TOL",
     "NEAR_DISTANCE",
     "FAR_DISTANCE",
     "PLANARITY_RTOL",
-    "CONVEXITY_RTOL",
+    "POLYGON_TURN_RTOL",
     "MAX_DEPTH",
 ]
 
-#: ``form_factor_matrix`` methods.
+#: ``form_factor_matrix``'s method shorthands (``as_form_factor_method``).
 METHODS = ("contour", "hemicube")
 
 #: ``form_factor``'s default absolute accuracy.
@@ -108,8 +122,13 @@ NEAR_DISTANCE = 2.0
 PLANARITY_RTOL = 1e-6
 
 #: A polygon is convex if every turn ``(e_k x e_{k+1}) . n`` is at least
-#: ``-CONVEXITY_RTOL * diameter^2`` (collinear corners, to rounding, are allowed).
-CONVEXITY_RTOL = 1e-9
+#: ``-POLYGON_TURN_RTOL * diameter^2``: a turn is an area (a cross product of two
+#: edges), so the allowance is one too, relative to the diameter squared. Collinear
+#: corners turn by ~eps diameter^2 (~1e-16) in float64, and a concavity below 1e-9
+#: diameter^2 changes a form factor by less than any tolerance asked of it. (The
+#: scene's ``CONVEXITY_RTOL`` is another measure: a length, relative to a mesh's
+#: bounding-box diagonal, for whether a mesh can shadow itself.)
+POLYGON_TURN_RTOL = 1e-9
 
 #: Refinement levels of the adaptive rule before it gives up with a warning:
 #: ``4^-MAX_DEPTH`` of a patch (~1e-12 at 20) is far below any accuracy asked for.
@@ -130,55 +149,13 @@ PLANE_EPS = 1e-12
 # ----------------------------------------------------------------------------------
 
 
-def _edge_term(a, b, n):
-    """``gamma n . unit(b x a)`` for the edge seen from the origin as ``a -> b`` (component triples)."""
-    ax, ay, az = safe_unit3(*a)
-    bx, by, bz = safe_unit3(*b)
-    cx, cy, cz = by * az - bz * ay, bz * ax - bx * az, bx * ay - by * ax  # b_hat x a_hat
-    s = safe_sqrt(cx * cx + cy * cy + cz * cz)  # sin gamma
-    c = ax * bx + ay * by + az * bz  # cos gamma
-    # gamma / sin gamma turns b_hat x a_hat into gamma unit(b x a); singular at s = 0
-    return angle_over_sin(s, c) * (cx * n[0] + cy * n[1] + cz * n[2])
+def _contour(x, n, corners):
+    """Form factor from points ``x`` (unit normals ``n``) to convex polygons ``corners``: component triples.
 
-
-def _triangle_contour(x, n, tri):
-    """Form factor from points ``x`` (normals ``n``, unit) to triangles ``tri``: component triples.
-
-    ``x``, ``n``: 3-tuples of broadcastable arrays; ``tri``: 3 corners, each a
-    3-tuple. The triangle is clipped to ``(y - x) . n >= 0``: each edge keeps
-    its part above the plane (possibly none), and one closing edge runs along
-    the plane from where the boundary leaves to where it comes back (a
-    triangle crosses a plane at most twice). Zero unless ``x`` is strictly in
-    front of the triangle (one-sided: ``(x - v0) . ((v1 - v0) x (v2 - v0)) > 0``).
+    ``projected_solid_angle / pi`` (``diffshade/_lambert.py``): clipped at
+    ``x``'s horizon, zero unless ``x`` is strictly in front.
     """
-    rel = [tuple(v[c] - x[c] for c in range(3)) for v in tri]
-    h = [r[0] * n[0] + r[1] * n[1] + r[2] * n[2] for r in rel]  # heights above x's tangent plane
-    up = [hk >= 0.0 for hk in h]
-    total, crossings = 0.0, []
-    for k in range(3):
-        k1 = (k + 1) % 3
-        t = safe_div(h[k], h[k] - h[k1])  # where edge k crosses the plane (used only where it does)
-        q = tuple(rel[k][c] + t * (rel[k1][c] - rel[k][c]) for c in range(3))
-        crossings.append(q)
-        start = tuple(jnp.where(up[k], rel[k][c], q[c]) for c in range(3))
-        end = tuple(jnp.where(up[k1], rel[k1][c], q[c]) for c in range(3))
-        total = total + jnp.where(up[k] | up[k1], _edge_term(start, end, n), 0.0)
-    exits = [up[k] & ~up[(k + 1) % 3] for k in range(3)]
-    entries = [~up[k] & up[(k + 1) % 3] for k in range(3)]
-    pick = lambda sel, c: jnp.where(sel[0], crossings[0][c], jnp.where(sel[1], crossings[1][c], crossings[2][c]))  # noqa: E731
-    q_exit = tuple(pick(exits, c) for c in range(3))
-    q_entry = tuple(pick(entries, c) for c in range(3))
-    total = total + jnp.where(exits[0] | exits[1] | exits[2], _edge_term(q_exit, q_entry, n), 0.0)
-    e1 = tuple(tri[1][c] - tri[0][c] for c in range(3))
-    e2 = tuple(tri[2][c] - tri[0][c] for c in range(3))
-    normal = (e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0])
-    front = sum((x[c] - tri[0][c]) * normal[c] for c in range(3)) > 0.0
-    return jnp.where(front, total / (2.0 * math.pi), 0.0)
-
-
-def _split(a):
-    """``a[..., c]`` for c = 0, 1, 2: an array with a trailing axis of 3 as a component triple."""
-    return tuple(a[..., c] for c in range(3))
+    return projected_solid_angle(x, n, corners) / math.pi
 
 
 def _fan(poly):
@@ -220,10 +197,8 @@ def point_to_polygon(x, n_x, poly):
 def _point_to_polygon(x, n_x, poly):
     # jit: one compile per shape instead of ~200 eagerly dispatched primitives per call
     n_hat = safe_normalize(n_x)
-    fan = _fan(poly)  # (..., k - 2, 3, 3)
-    corners = [_split(fan[..., v, :]) for v in range(3)]  # each component (..., k - 2)
-    per = _triangle_contour(_split(x[..., None, :]), _split(n_hat[..., None, :]), corners)
-    return jnp.sum(per, axis=-1)
+    corners = [components(poly[..., v, :]) for v in range(poly.shape[-2])]
+    return _contour(components(x), components(n_hat), corners)
 
 
 # ----------------------------------------------------------------------------------
@@ -275,7 +250,7 @@ def _items_to_fans(x, n, btris):
     xs = tuple(x[:, :, c][:, :, None] for c in range(3))  # (M, p, 1)
     ns = tuple(n[:, c][:, None, None] for c in range(3))
     tri = [tuple(btris[:, :, v, c][:, None, :] for c in range(3)) for v in range(3)]  # (M, 1, mb)
-    return jnp.sum(_triangle_contour(xs, ns, tri), axis=-1)
+    return jnp.sum(_contour(xs, ns, tri), axis=-1)
 
 
 def _item_values(x, n, btris):
@@ -416,7 +391,7 @@ def _polygon(poly, name):
         )
     e = np.roll(p, -1, axis=0) - p
     turns = np.cross(e, np.roll(e, -1, axis=0)) @ n
-    if np.any(turns < -CONVEXITY_RTOL * diam**2):
+    if np.any(turns < -POLYGON_TURN_RTOL * diam**2):
         raise ValueError(
             f"form_factor: polygon {name} is not convex (or not counter-clockwise around its normal): "
             f"corner {int(np.argmin(turns)) + 1} turns the wrong way"
@@ -563,7 +538,7 @@ def _far_kernel(x, n, tris):
     xs = tuple(x[:, :, c][:, :, None] for c in range(3))  # (B, q, 1)
     ns = tuple(n[:, c][:, None, None] for c in range(3))
     tri = [tuple(tris[:, v, c][None, None, :] for c in range(3)) for v in range(3)]  # (1, 1, C)
-    return jnp.mean(_triangle_contour(xs, ns, tri), axis=1)
+    return jnp.mean(_contour(xs, ns, tri), axis=1)
 
 
 def _far_block(x, n, tris):
@@ -614,8 +589,6 @@ def _sample_points(corners, samples, index=None):
     shift = np.mod((index[:, None] + 1.0) * _R2_ALPHA, 1.0)  # (N, 2) in the unit square
     m = math.isqrt(samples)
     if m * m == samples:
-        from ._patches import _cells  # noqa: PLC0415
-
         _, ab = _cells(m)  # (s, 3, 2) grid coordinates of the sub-triangles' corners
         sub = ab / m  # (s, 3, 2): corners' (b1, b2)
         u, v = shift[:, None, 0], shift[:, None, 1]  # (N, 1)
@@ -636,52 +609,39 @@ def _sample_points(corners, samples, index=None):
     return np.einsum("nsk,nkc->nsc", w, corners)
 
 
-def _check_args(patches, samples, method, hemicube_resolution, backend, tol, near, far, progress):
-    from ..visibility import GEOMETRY_BACKENDS  # noqa: PLC0415
-
-    if not isinstance(patches, Patches):
-        raise TypeError(f"form_factor_matrix: patches must be a Patches (from make_patches), got {type(patches).__name__}")
-    if method not in METHODS:
-        raise ValueError(f"form_factor_matrix: unknown method {method!r}; choose one of {METHODS}")
-    if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1:
-        raise ValueError(f"form_factor_matrix: samples must be a positive integer, got {samples!r}")
-    R = hemicube_resolution
-    if isinstance(R, bool) or not isinstance(R, (int, np.integer)) or R < 2 or R % 2:
-        raise ValueError(f"form_factor_matrix: hemicube_resolution must be an even integer >= 2, got {hemicube_resolution!r}")
-    if backend not in GEOMETRY_BACKENDS:
-        raise ValueError(f"form_factor_matrix: unknown back-end {backend!r}; choose one of {GEOMETRY_BACKENDS}")
-    for name, value in (("tol", tol), ("near", near), ("far", far)):
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not (value > 0 and math.isfinite(value)):
-            raise ValueError(f"form_factor_matrix: {name} must be a positive number, got {value!r}")
-    if not far >= near:
-        raise ValueError(f"form_factor_matrix: far ({far}) must be at least near ({near})")
-    if progress is not None and not callable(progress):
-        raise TypeError(f"form_factor_matrix: progress must be callable(done, total) or None, got {type(progress).__name__}")
+def _positive_number(value, name, where):
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not (
+        value > 0 and math.isfinite(value)
+    ):
+        raise ValueError(f"{where}: {name} must be a positive number, got {value!r}")
+    return float(value)
 
 
-def form_factor_matrix(
-    patches: Patches,
-    *,
-    samples: int = 4,
-    visibility: bool = True,
-    method: str = "contour",
-    hemicube_resolution: int = 64,
-    backend: str = "auto",
-    tol: float = MATRIX_TOL,
-    near: float = NEAR_DISTANCE,
-    far: float = FAR_DISTANCE,
-    progress=None,
-):
-    """All form factors ``F[i, j]`` from patch ``i`` to patch ``j``, with visibility.
+class AbstractFormFactorMethod(eqx.Module):
+    """How ``form_factor_matrix`` computes ``F``: ``Contour(...)`` or ``Hemicube(resolution)``.
 
-    ``method="contour"`` (module docstring): for each unordered pair the factor
-    from the smaller patch ``i`` (ties: the lower index) is computed -- by the
-    3-point rule over ``i`` when the centroids are at least ``far`` times the
-    larger diameter apart, by the 7-point rule from ``near`` to ``far``
-    diameters, else by the adaptive rule to ``tol`` -- and
-    ``F[j, i] = A_i F[i, j] / A_j`` (reciprocity). Pairs that cannot see each
-    other (one wholly behind or on the other's plane) and the diagonal
-    (planar patches) are 0. With ``visibility``, each pair's factor is
+    Each holds only its own options (static fields, so a method is hashable and
+    carries no arrays) and computes the matrix with ``matrix(patches, backend,
+    progress) -> (F, FormFactorInfo)``.
+    """
+
+    name: eqx.AbstractClassVar[str]
+
+    @abc.abstractmethod
+    def matrix(self, patches, backend, progress):
+        """``(F (N, N) float64 numpy, FormFactorInfo)`` for ``patches``."""
+
+
+class Contour(AbstractFormFactorMethod):
+    """Lambert's contour formula with quadrature over the receiver, times sampled visibility.
+
+    For each unordered pair the factor from the smaller patch ``i`` (ties: the
+    lower index) is computed -- by the 3-point rule over ``i`` when the
+    centroids are at least ``far`` times the larger diameter apart, by the
+    7-point rule from ``near`` to ``far`` diameters, else by the adaptive rule
+    to ``tol`` -- and ``F[j, i] = A_i F[i, j] / A_j`` (reciprocity). Pairs that
+    cannot see each other (one wholly behind or on the other's plane) and the
+    diagonal (planar patches) are 0. With ``visibility``, each pair's factor is
     multiplied by the fraction of its ``samples`` segments that no patch
     blocks: segment ``k`` joins stratified point ``k`` of ``i`` to point
     ``(k + i + j) mod samples`` of ``j`` (the shift decorrelates pairs;
@@ -690,35 +650,94 @@ def form_factor_matrix(
     short, so neither end patch blocks it. The visible fraction is symmetric,
     so reciprocity survives.
 
-    ``method="hemicube"`` (_hemicube.py): each row from a hemicube of
-    ``hemicube_resolution`` pixels per full face at the patch's centroid;
-    visibility is inherent (``visibility=False`` is an error), reciprocity is
-    not imposed.
+    Attributes:
+        samples: visibility segments per pair (default 4).
+        visibility: trace shadow segments (default True; False gives the unoccluded factors).
+        tol: absolute accuracy of the near pairs (``MATRIX_TOL``).
+        near, far: the rule thresholds, in larger-patch diameters (``NEAR_DISTANCE``, ``FAR_DISTANCE``).
+    """
+
+    name: ClassVar[str] = "contour"
+    samples: int = eqx.field(static=True, default=4, converter=lambda x: positive_int(x, "samples", where="Contour"))
+    visibility: bool = eqx.field(static=True, default=True)
+    tol: float = eqx.field(static=True, default=MATRIX_TOL, converter=lambda x: _positive_number(x, "tol", "Contour"))
+    near: float = eqx.field(static=True, default=NEAR_DISTANCE,
+                            converter=lambda x: _positive_number(x, "near", "Contour"))
+    far: float = eqx.field(static=True, default=FAR_DISTANCE, converter=lambda x: _positive_number(x, "far", "Contour"))
+
+    def __check_init__(self):
+        if not isinstance(self.visibility, (bool, np.bool_)):
+            raise ValueError(f"Contour: visibility must be True or False, got {self.visibility!r}")
+        if not self.far >= self.near:
+            raise ValueError(f"Contour: far ({self.far}) must be at least near ({self.near})")
+
+    def matrix(self, patches, backend, progress):
+        return _contour_matrix(patches, self.samples, bool(self.visibility), backend, self.tol, self.near, self.far,
+                               progress)
+
+
+class Hemicube(AbstractFormFactorMethod):
+    """Cohen and Greenberg's hemicube at each patch's centroid (_hemicube.py).
+
+    Each row from a hemicube of ``resolution`` pixels across a full face;
+    visibility is inherent (the hemicube sees only what is visible), and
+    reciprocity is not imposed.
+
+    Attributes:
+        resolution: pixels across a full hemicube face, even (default 64).
+    """
+
+    name: ClassVar[str] = "hemicube"
+    resolution: int = eqx.field(static=True, default=64,
+                                converter=lambda x: positive_int(x, "resolution", where="Hemicube", minimum=2))
+
+    def __check_init__(self):
+        if self.resolution % 2:
+            raise ValueError(f"Hemicube: resolution must be an even integer >= 2, got {self.resolution}")
+
+    def matrix(self, patches, backend, progress):
+        return hemicube_matrix(patches, resolution=self.resolution, backend=backend, progress=progress)
+
+
+_FORM_FACTOR_METHODS = {cls.name: cls for cls in (Contour, Hemicube)}
+
+
+def as_form_factor_method(method, **options) -> AbstractFormFactorMethod:
+    """A form-factor method object from an object or a name in ``METHODS`` with its options.
+
+    ``as_form_factor_method("contour", samples=16)`` is ``Contour(samples=16)``;
+    options that are None count as not given. Options given with an object,
+    or that the named method does not have (``samples`` for ``"hemicube"``),
+    are an error.
+    """
+    hints = {"visibility": "the hemicube sees only what is visible"} if method == "hemicube" else None
+    return from_shorthand(method, _FORM_FACTOR_METHODS, AbstractFormFactorMethod, "form factors", options, hints)
+
+
+def form_factor_matrix(patches: Patches, method="contour", *, backend: str = "auto", progress=None, **options):
+    """All form factors ``F[i, j]`` from patch ``i`` to patch ``j``, with visibility.
 
     Args:
         patches: from ``make_patches``.
-        samples: visibility segments per pair (contour).
-        visibility: trace shadow segments (contour).
-        method: ``"contour"`` or ``"hemicube"``.
-        hemicube_resolution: pixels across a full hemicube face (even).
-        backend: ray back-end, ``"auto"``, ``"jax"`` or ``"mitsuba"`` (visibility.py).
-        tol: absolute accuracy of the near pairs (contour).
-        near, far: the rule thresholds, in larger-patch diameters (contour).
+        method: ``Contour(...)`` (default ``"contour"``) or ``Hemicube(resolution)``
+            (``"hemicube"``); see their docstrings.
+        backend: ray back-end, ``"auto"``, ``"jax"`` or ``"mitsuba"`` (``diffshade.visibility``).
         progress: optional ``callable(done, total)``, called after each block of rows.
+        options: with a method name, its options (``samples=``, ``visibility=``,
+            ``tol=``, ``near=``, ``far=`` for ``"contour"``; ``resolution=`` for
+            ``"hemicube"``).
 
     Returns:
         ``(F (N, N) float64 numpy, FormFactorInfo)``.
     """
-    _check_args(patches, samples, method, hemicube_resolution, backend, tol, near, far, progress)
-    if method == "hemicube":
-        if not visibility:
-            raise ValueError(
-                "form_factor_matrix: the hemicube sees only what is visible; visibility=False needs method='contour'"
-            )
-        from ._hemicube import hemicube_matrix  # noqa: PLC0415
-
-        return hemicube_matrix(patches, resolution=int(hemicube_resolution), backend=backend, progress=progress)
-    return _contour_matrix(patches, int(samples), bool(visibility), backend, float(tol), float(near), float(far), progress)
+    if not isinstance(patches, Patches):
+        raise TypeError(f"form_factor_matrix: patches must be a Patches (from make_patches), got {type(patches).__name__}")
+    method = as_form_factor_method(method, **options)
+    if backend not in GEOMETRY_BACKENDS:
+        raise ValueError(f"form_factor_matrix: unknown back-end {backend!r}; choose one of {GEOMETRY_BACKENDS}")
+    if progress is not None and not callable(progress):
+        raise TypeError(f"form_factor_matrix: progress must be callable(done, total) or None, got {type(progress).__name__}")
+    return method.matrix(patches, backend, progress)
 
 
 def _contour_matrix(patches, samples, visibility, backend, tol, near, far, progress):

@@ -39,6 +39,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._validate import positive_int
+
 __all__ = [
     "Patches",
     "make_patches",
@@ -299,16 +301,14 @@ def _shape_list(scene):
     return out
 
 
-def _positive(value, name, integer):
+def _positive_size(value):
     if value is None:
         return None
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise TypeError(f"make_patches: {name} must be a positive {'integer' if integer else 'number'}, got {value!r}")
-    if integer and not float(value).is_integer():
-        raise ValueError(f"make_patches: count must be a positive integer, got {value!r}")
+        raise TypeError(f"make_patches: size must be a positive number, got {value!r}")
     if not (math.isfinite(float(value)) and float(value) > 0):
-        raise ValueError(f"make_patches: {name} must be positive and finite, got {value!r}")
-    return int(value) if integer else float(value)
+        raise ValueError(f"make_patches: size must be positive and finite, got {value!r}")
+    return float(value)
 
 
 def _levels(lengths, size):
@@ -332,6 +332,33 @@ def _size_for_count(lengths, n_faces, count):
         if hi / lo < 1.0 + 1e-12:
             break
     return lo if total(lo) - count <= count - total(hi) else hi
+
+
+def _usable_faces(shapes):
+    """Per shape: the mask of its non-degenerate faces, its patch length scale ``sqrt(2 mean area)``, their count.
+
+    Degenerate faces (area at most ``DEGENERATE_AREA_REL * longest edge^2``) are
+    dropped with a warning naming the shape. Returns ``(kept, lengths (S,), n_faces (S,))``.
+    """
+    kept, lengths, n_faces = [], [], []
+    for k, (name, mesh) in enumerate(shapes):
+        v = np.asarray(mesh.vertices, dtype=np.float64)
+        f = np.asarray(mesh.faces, dtype=np.int64).reshape(-1, 3)
+        tri = v[f]
+        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+        longest = np.max(np.linalg.norm(tri - np.roll(tri, -1, axis=1), axis=2), axis=1) if f.size else np.zeros(0)
+        good = area > DEGENERATE_AREA_REL * longest**2
+        if not good.all():
+            bad = np.flatnonzero(~good)
+            warnings.warn(
+                f"make_patches: shape {k} ({name!r}): dropped {bad.size} degenerate (zero-area) face(s) "
+                f"of {f.shape[0]}, e.g. faces {bad[:10].tolist()}",
+                stacklevel=3,
+            )
+        kept.append(good)
+        n_faces.append(int(good.sum()))
+        lengths.append(math.sqrt(2.0 * float(area[good].mean())) if good.any() else 0.0)
+    return kept, np.array(lengths), np.array(n_faces)
 
 
 def make_patches(scene, *, size=None, count=None) -> Patches:
@@ -358,32 +385,14 @@ def make_patches(scene, *, size=None, count=None) -> Patches:
     """
     if size is not None and count is not None:
         raise ValueError(f"make_patches: give size or count, not both (got size={size!r}, count={count!r})")
-    size = _positive(size, "size", integer=False)
-    count = _positive(count, "count", integer=True)
+    size = _positive_size(size)
+    count = None if count is None else positive_int(count, "count", where="make_patches")
     if size is None and count is None:
         count = DEFAULT_COUNT
     shapes = _shape_list(scene)
-
-    kept, lengths, n_faces = [], [], []
-    for k, (name, mesh) in enumerate(shapes):
-        v = np.asarray(mesh.vertices, dtype=np.float64)
-        f = np.asarray(mesh.faces, dtype=np.int64).reshape(-1, 3)
-        tri = v[f]
-        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-        longest = np.max(np.linalg.norm(tri - np.roll(tri, -1, axis=1), axis=2), axis=1) if f.size else np.zeros(0)
-        good = area > DEGENERATE_AREA_REL * longest**2
-        if not good.all():
-            bad = np.flatnonzero(~good)
-            warnings.warn(
-                f"make_patches: shape {k} ({name!r}): dropped {bad.size} degenerate (zero-area) face(s) "
-                f"of {f.shape[0]}, e.g. faces {bad[:10].tolist()}",
-                stacklevel=2,
-            )
-        kept.append(good)
-        n_faces.append(int(good.sum()))
-        lengths.append(math.sqrt(2.0 * float(area[good].mean())) if good.any() else 0.0)
-    lengths, n_faces = np.array(lengths), np.array(n_faces)
+    kept, lengths, n_faces = _usable_faces(shapes)
     if n_faces.sum() == 0:
+
         raise ValueError("make_patches: every face of every shape is degenerate; there is nothing to patch")
     live = n_faces > 0
     if count is not None:

@@ -17,13 +17,20 @@ takes the same ``ShadingParams`` as the local-illumination renderer:
   interpolated across the patches (``interpolate=True``, Gouraud-style). A
   visible emitter shows ``L_e`` plus what it reflects, as in Mitsuba.
 
+How the form factors are computed (``Contour(...)`` or ``Hemicube(resolution)``)
+and how the system is solved (``Direct()``, ``Jacobi(...)``, ...) are objects
+holding their own options; their names are shorthands. The seconds the
+geometry stage took are measurement data, so they are not part of the
+renderer (whose treedef a fit's compile cache keys on): ``prepare_with_timings``
+returns them beside it.
+
 Only diffuse transport is simulated: point, spot and directional lights have no
 patches and are an error; an ambient light or depth cue would be ignored, so it
 is an error too. Back faces show black (materials are one-sided).
 
 Neighbours: _patches.py, _form_factors.py, _solve.py (the three stages),
-render.py (``render(scene, method="radiosity")``), fit.py (fits reflectances
-through this renderer).
+``diffshade.render`` (``render(scene, method="radiosity")``), ``diffshade.fit``
+(fits reflectances through this renderer).
 """
 
 from __future__ import annotations
@@ -36,19 +43,25 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..scene import AreaLight
 from ..render import box_filter, cast_floats
-from ..scene import Scene
+from ..scene import AreaLight, Scene
 from ..visibility import GBuffer, gbuffer, scene_geometry
-from ._form_factors import form_factor_matrix
+from ._form_factors import AbstractFormFactorMethod, as_form_factor_method, form_factor_matrix
 from ._patches import locate, make_patches
-from ._solve import solve
+from ._solve import AbstractSolver, as_solver, solve
 
-__all__ = ["RadiosityRenderer", "RadiosityTimings", "prepare"]
+__all__ = ["RadiosityRenderer", "RadiosityTimings", "prepare", "prepare_with_timings"]
 
 
 class RadiosityTimings(NamedTuple):
-    """Seconds spent by radiosity's geometry stage."""
+    """Seconds spent by radiosity's geometry stage (``prepare_with_timings``).
+
+    Attributes:
+        patches: making the patches.
+        form_factors: the unoccluded form factors (``FormFactorInfo.seconds_unoccluded``).
+        visibility: their ray casting (``FormFactorInfo.seconds_visibility``).
+        gbuffer: the camera's G-buffer and the pixel-to-patch map.
+    """
 
     patches: float
     form_factors: float
@@ -72,6 +85,7 @@ class RadiosityRenderer(eqx.Module):
         pixel_bary: (Hs, Ws, 3) barycentrics inside that patch.
         vertex_index: (N, 3) patch corners (welded vertices), for interpolation.
         vertex_weight: (N, 3) ``A_p / sum of the areas at that vertex``.
+        solver: the radiosity solver (an ``AbstractSolver``, static).
     """
 
     gbuffer: GBuffer
@@ -85,11 +99,8 @@ class RadiosityRenderer(eqx.Module):
     vertex_weight: jnp.ndarray
     num_vertices: int = eqx.field(static=True)
     interpolate: bool = eqx.field(static=True)
-    solver: str = eqx.field(static=True)
-    tol: float | None = eqx.field(static=True)
-    max_iterations: int | None = eqx.field(static=True)
+    solver: AbstractSolver = eqx.field(static=True)
     supersample: int = eqx.field(static=True)
-    timings: RadiosityTimings = eqx.field(static=True)
 
     @property
     def dtype(self):
@@ -130,8 +141,6 @@ class RadiosityRenderer(eqx.Module):
             self.emission(params),
             areas=self.areas,
             method=self.solver,
-            tol=self.tol,
-            max_iterations=self.max_iterations,
             check_inputs=not traced,
             on_unconverged="ignore" if traced else "warn",
         )
@@ -181,15 +190,19 @@ def _check_scene(scene: Scene):
             )
 
 
-def prepare(
+def prepare(scene: Scene, **options) -> RadiosityRenderer:
+    """Radiosity's geometry stage for ``scene``: the renderer of ``prepare_with_timings`` (same options)."""
+    return prepare_with_timings(scene, **options)[0]
+
+
+def prepare_with_timings(
     scene: Scene,
     *,
     count: int | None = None,
     size: float | None = None,
-    samples: int = 4,
-    form_factors: str = "contour",
-    hemicube_resolution: int = 64,
-    solver: str = "direct",
+    form_factors: str | AbstractFormFactorMethod = "contour",
+    samples: int | None = None,
+    solver: str | AbstractSolver = "direct",
     tol: float | None = None,
     max_iterations: int | None = None,
     interpolate: bool = True,
@@ -197,37 +210,38 @@ def prepare(
     dtype=None,
     backend: str = "auto",
     progress=None,
-) -> RadiosityRenderer:
-    """Radiosity's geometry stage for ``scene``: patches, form factors, the pixel-to-patch map.
+) -> tuple[RadiosityRenderer, RadiosityTimings]:
+    """Radiosity's geometry stage for ``scene`` (patches, form factors, the pixel-to-patch map), and its seconds.
 
     Args:
         scene: Lambertian shapes (``ks = 0``) and area lights attached to shapes.
         count, size: patch count or patch edge length (``make_patches``; default
             ``DEFAULT_COUNT`` patches): the main accuracy knob.
-        samples: visibility segments per patch pair (``form_factor_matrix``).
-        form_factors: ``"contour"`` (quadrature of Lambert's formula) or ``"hemicube"``.
-        hemicube_resolution: pixels across a full hemicube face.
-        solver: ``"direct"``, ``"jacobi"``, ``"gauss_seidel"``, ``"progressive"`` or ``"cg"``.
-        tol, max_iterations: iterative solvers' knobs (``_solve.solve``).
+        form_factors: ``Contour(...)`` (default, ``"contour"``: quadrature of
+            Lambert's formula, sampled visibility) or ``Hemicube(resolution)``
+            (``"hemicube"``).
+        samples: with ``form_factors="contour"``, its visibility segments per
+            patch pair (``Contour.samples``, default 4).
+        solver: ``Direct()`` (default, ``"direct"``), ``Jacobi(...)``,
+            ``GaussSeidel(...)``, ``Progressive(...)`` or ``CG(...)``, or a name.
+        tol, max_iterations: with a solver name, its options (``_solve.as_solver``).
         interpolate: Gouraud-style vertex interpolation (True) or one value per patch.
         supersample: ``s x s`` box-filtered samples per pixel.
         dtype: the solve's float dtype (default JAX's default float).
         backend: ray back-end for visibility and the G-buffer (``"auto"``, ``"jax"``, ``"mitsuba"``).
         progress: optional ``callable(done, total)`` for the form factors.
+
+    Returns:
+        ``(RadiosityRenderer, RadiosityTimings)``.
     """
     _check_scene(scene)
+    method = as_form_factor_method(form_factors, samples=samples)
+    solver = as_solver(solver, tol=tol, max_iterations=max_iterations)
     dtype = jnp.dtype(dtype) if dtype is not None else jnp.result_type(float)
     t0 = time.perf_counter()
     patches = make_patches(scene, size=size, count=count)
     t1 = time.perf_counter()
-    F, info = form_factor_matrix(
-        patches,
-        samples=samples,
-        method=form_factors,
-        hemicube_resolution=hemicube_resolution,
-        backend=backend,
-        progress=progress,
-    )
+    F, info = form_factor_matrix(patches, method, backend=backend, progress=progress)
     t2 = time.perf_counter()
     geometry = scene_geometry(scene.shapes)
     gbuf = gbuffer(scene.camera, geometry, supersample=supersample, backend=backend, dtype=dtype)
@@ -245,7 +259,7 @@ def prepare(
     w_sum = np.bincount(patches.vertex_index.reshape(-1), weights=w, minlength=V)
     vertex_weight = (w / w_sum[patches.vertex_index.reshape(-1)]).reshape(-1, 3)
     f = lambda a: jnp.asarray(a, dtype=dtype)  # noqa: E731
-    return RadiosityRenderer(
+    renderer = RadiosityRenderer(
         gbuffer=gbuf,
         F=f(F),
         areas=f(patches.areas),
@@ -258,8 +272,7 @@ def prepare(
         num_vertices=int(V),
         interpolate=bool(interpolate),
         solver=solver,
-        tol=tol,
-        max_iterations=max_iterations,
         supersample=int(supersample),
-        timings=RadiosityTimings(t1 - t0, float(getattr(info, "seconds_unoccluded", t2 - t1)), float(getattr(info, "seconds_visibility", 0.0)), t3 - t2),
     )
+    timings = RadiosityTimings(t1 - t0, float(info.seconds_unoccluded), float(info.seconds_visibility), t3 - t2)
+    return renderer, timings

@@ -69,6 +69,7 @@ from jax import lax
 from .._numerics import safe_div
 from .._validate import positive_int
 from .._xla import argmax_nonnegative, callback_unless, map_unbatched
+from ._shorthand import from_shorthand
 
 __all__ = [
     "solve",
@@ -412,20 +413,7 @@ def as_solver(method, **options) -> AbstractSolver:
     given with it are an error (they belong on the object), as is an option
     the named solver does not have (``max_iterations`` for ``"direct"``).
     """
-    given = {k: v for k, v in options.items() if v is not None}
-    if isinstance(method, AbstractSolver):
-        if given:
-            raise ValueError(f"radiosity solver {type(method).__name__} given with options {sorted(given)}: set "
-                             f"them on the solver object ({type(method).__name__}(...)) instead")
-        return method
-    if not (isinstance(method, str) and method in _SOLVERS):
-        raise ValueError(f"unknown radiosity solver method {method!r}; choose one of {METHODS} or a solver object "
-                         "(Direct(), Jacobi(), GaussSeidel(), Progressive(), CG())")
-    cls = _SOLVERS[method]
-    unknown = sorted(set(given) - {f.name for f in dataclasses.fields(cls)})
-    if unknown:
-        raise ValueError(f"radiosity solver {method!r} ({cls.__name__}) has no option {', '.join(unknown)}")
-    return cls(**given)
+    return from_shorthand(method, _SOLVERS, AbstractSolver, "radiosity solver", options)
 
 
 def _compiled_solver(solver):
