@@ -86,14 +86,18 @@ def _leaves(y, state) -> tuple:
 
 
 def _loss(state, y, data: Data, spec: Spec):
-    """The loss (sum of squared residuals) at the accepted iterate ``y``, from the state where it holds it."""
+    """The loss (sum of squared residuals) at the accepted iterate ``y``.
+
+    Read from the state's ``optx.FunctionInfo`` where the solver keeps one (the
+    Gauss-Newton family keeps the residuals, the minimisers ``f``), so the step
+    evaluates nothing twice; otherwise evaluated here.
+    """
     f_info = getattr(state, "f_info", None)
-    residual = getattr(f_info, "residual", None)
-    if residual is not None:
-        return jnp.sum(residual * residual)
-    f = getattr(f_info, "f", None)
-    if f is not None and spec.minimiser:
-        return 2.0 * f
+    if isinstance(f_info, (optx.FunctionInfo.Residual, optx.FunctionInfo.ResidualJac)):
+        return jnp.sum(f_info.residual * f_info.residual)
+    if spec.minimiser and isinstance(f_info, (optx.FunctionInfo.Eval, optx.FunctionInfo.EvalGrad,
+                                               optx.FunctionInfo.EvalGradHessian, optx.FunctionInfo.EvalGradHessianInv)):
+        return 2.0 * f_info.f
     out, _ = objective(y, data, spec)
     return 2.0 * out if spec.minimiser else jnp.sum(out * out)
 
