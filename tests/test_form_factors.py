@@ -341,8 +341,9 @@ def inner_cube():
 def test_closure_of_a_closed_cube_contour(inner_cube):
     F, info = form_factor_matrix(inner_cube, visibility=False)
     # the rows of a closed enclosure sum to 1; measured max deviation ~1e-5 (the near
-    # pairs' 1e-5 tolerance plus the 7- and 3-point rules' ~1e-6): asserted 1e-4,
-    # ten times inside the 1e-3
+    # pairs' 1e-5 tolerance plus the 7- and 3-point rules' ~1e-6): asserted 1e-4, so
+    # that a furnace image, which amplifies it by 1 / (1 - rho) <= 10, stays within its
+    # 1e-3 (test_radiosity_render.test_furnace_image)
     assert np.max(np.abs(F.sum(axis=1) - 1.0)) < 1e-4
     assert np.all(np.diag(F) == 0.0)
     assert info.method == "contour" and info.near_pairs > 0 and info.rays_cast == 0

@@ -14,10 +14,14 @@ import warnings
 
 import jax
 import jax.numpy as jnp
+import mitsuba as mi
 import numpy as np
 import pytest
 
+import diffshade
 from diffshade._numerics import safe_normalize, safe_unit3
+from diffshade.scene import Shape
+from diffshade.scene.materials import lambertian
 from diffshade.scene.mesh import Mesh, box, icosphere, rectangle, scale, translate
 from diffshade.radiosity._patches import locate, make_patches, vertex_average
 
@@ -29,12 +33,8 @@ def _area(mesh):
 
 @pytest.fixture(scope="module")
 def cornell():
-    import mitsuba as mi
-
     previous = mi.variant()
     mi.set_variant("scalar_rgb")
-    import diffshade
-
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the Cornell box's Gaussian film filter
         scene = diffshade.load(mi.cornell_box())
@@ -135,9 +135,6 @@ def test_default_count(cornell):
 def test_degenerate_faces_dropped_with_a_warning():
     v = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [2.0, 0.0, 0.0]])
     mesh = Mesh(v, np.array([[0, 1, 2], [0, 1, 3]]))  # the second face is a line: zero area
-    from diffshade.scene.materials import lambertian
-    from diffshade.scene import Shape
-
     with pytest.warns(UserWarning, match=r"shape 0 \('flat'\): dropped 1 degenerate"):
         p = make_patches([Shape(mesh, lambertian(0.5), name="flat")], size=0.5)
     assert np.all(p.face == 0)

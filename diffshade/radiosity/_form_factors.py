@@ -230,7 +230,7 @@ _CHILD_POINTS = np.einsum("rk,ckl->crl", _RULE_POINTS, _CHILDREN).reshape(-1, 3)
 
 #: Points per kernel call of the adaptive rule, for a one-triangle target (fewer for
 #: larger fans, so the call's temporaries stay ~100 MiB). Every call is padded to
-#: this size, so each fan size compiles once (~1 s on 2 cores); a padded small call
+#: this size, so each fan size compiles once (~1 s); a padded small call
 #: costs a few ms.
 _POINT_CHUNK = 1 << 15
 

@@ -1,7 +1,7 @@
 """Radiosity patches: every scene triangle split uniformly into ``m x m`` sub-triangles.
 
 Radiosity solves for one radiosity per patch, so the patches are its accuracy
-knob (issue 5): ``make_patches(scene, size=...)`` or ``count=...`` picks, per
+knob (DESIGN.md: every approximation has one): ``make_patches(scene, size=...)`` or ``count=...`` picks, per
 shape, a subdivision level ``m`` and splits each of the shape's triangles on
 the barycentric grid ``{(a, b) / m : a, b >= 0, a + b <= m}`` into ``m^2``
 similar sub-triangles (``m (m + 1) / 2`` "upward" ones, with the parent's
@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._validate import positive_int
+from ..scene import Mesh, Scene, Shape
 
 __all__ = [
     "Patches",
@@ -181,6 +182,8 @@ def _smoothing_groups(fw, corners):
     Args:
         fw: (F, 3) welded corner ids; corners: (F, 3, 3) positions.
     """
+    # scipy.sparse on first use: only the welding needs its graph routines, and importing
+    # it would add to every ``import diffshade`` (the cold start)
     from scipy.sparse import coo_matrix  # noqa: PLC0415
     from scipy.sparse.csgraph import connected_components  # noqa: PLC0415
 
@@ -276,9 +279,6 @@ def _shape_patches(vertices, faces, m):
 
 def _shape_list(scene):
     """``[(name, mesh)]`` from a ``Scene``, or a sequence of ``Shape``s or ``Mesh``es."""
-    from ..scene import Mesh  # noqa: PLC0415
-    from ..scene import Scene, Shape  # noqa: PLC0415
-
     if isinstance(scene, Scene):
         items = scene.shapes
     elif isinstance(scene, (list, tuple)):
