@@ -305,8 +305,17 @@ def test_linear_formats_keep_values_outside_0_1(tmp_path):
 def test_console_script_help():
     script = Path(sys.executable).with_name("diffshade")
     assert script.exists(), f"console script not installed next to {sys.executable}; run `make setup`"
-    for cmd in ([str(script), "--help"], [sys.executable, "-m", "diffshade.cli", "render", "--help"]):
-        done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-        assert done.returncode == 0, done.stderr
-        assert "usage: diffshade" in done.stdout
-    assert "render" in done.stdout and "--shading" in done.stdout
+    commands = ([str(script), "--help"], [sys.executable, "-m", "diffshade.cli", "render", "--help"])
+    # Independent processes, started together: one interpreter start's wall time, not two.
+    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for cmd in commands]
+    try:
+        outputs = [proc.communicate(timeout=120) for proc in procs]
+    finally:
+        for proc in procs:
+            if proc.poll() is None:  # only after a timeout: none is left running
+                proc.kill()
+                proc.wait()
+    for proc, (stdout, stderr) in zip(procs, outputs):
+        assert proc.returncode == 0, stderr
+        assert "usage: diffshade" in stdout
+    assert "render" in stdout and "--shading" in stdout

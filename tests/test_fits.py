@@ -78,14 +78,39 @@ def _binomial_cdf(k: int, n: int, p: float) -> float:
     return sum(math.comb(n, j) * p**j * (1.0 - p) ** (n - j) for j in range(k + 1))
 
 
+@pytest.fixture(scope="module")
+def help_outputs():
+    """``fits/<name>.py --help`` of every script, as (return code, stdout, stderr).
+
+    The processes are independent, so they run side by side: the wall time of one
+    interpreter start instead of four.
+    """
+    procs = {
+        name: subprocess.Popen(
+            [sys.executable, str(FITS / f"{name}.py"), "--help"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+        )
+        for name in SCRIPTS
+    }
+    out = {}
+    try:
+        for name, proc in procs.items():
+            stdout, stderr = proc.communicate(timeout=120)
+            out[name] = (proc.returncode, stdout, stderr)
+    finally:
+        for proc in procs.values():
+            if proc.poll() is None:  # only after a timeout: none is left running
+                proc.kill()
+                proc.wait()
+    return out
+
+
 @pytest.mark.parametrize("name", SCRIPTS)
-def test_help_exits_zero(name):
-    done = subprocess.run(
-        [sys.executable, str(FITS / f"{name}.py"), "--help"], capture_output=True, text=True, timeout=60, cwd=ROOT
-    )
-    assert done.returncode == 0, done.stderr
+def test_help_exits_zero(name, help_outputs):
+    returncode, stdout, stderr = help_outputs[name]
+    assert returncode == 0, stderr
     for option in ("--out", "--quick"):
-        assert option in done.stdout
+        assert option in stdout
 
 
 def test_phong_sphere_mitsuba(tmp_path):

@@ -335,15 +335,29 @@ def test_a_small_bias_fails():
 
 
 FILM_ALLOWANCE = Allowance(bias=5e-4, rmse=5e-3)
+FILMS = [(72, 48), (40, 64)]
+#: On these films "smaller" / "larger" name the same axis as "y" / "x" (or "x" / "y"):
+#: the loaded camera must cast the same rays, which is asserted; only distinct cameras
+#: are rendered against Mitsuba.
+SAME_AXIS = {(72, 48): {"smaller": "y", "larger": "x"}, (40, 64): {"smaller": "x", "larger": "y"}}
 
 
-@pytest.mark.parametrize("fov_axis", ("x", "y", "smaller", "larger", "diagonal"))
-@pytest.mark.parametrize("width, height", [(72, 48), (40, 64)])
-def test_non_square_films(fov_axis, width, height):
+def _film_scene(width, height, fov_axis):
     sensor = _sensor(width=width, height=height, fov=35.0, fov_axis=fov_axis, origin=(0.5, 0.8, 4.5))
-    d = _sphere_scene("point", "classic", sensor=sensor)
+    return _sphere_scene("point", "classic", sensor=sensor)
+
+
+@pytest.mark.parametrize("fov_axis", ("x", "y", "diagonal"))
+@pytest.mark.parametrize("width, height", FILMS)
+def test_non_square_films(fov_axis, width, height):
+    d = _film_scene(width, height, fov_axis)
     scene = ds.load(d)
     assert scene.camera.width == width and scene.camera.height == height
+    for alias, axis in SAME_AXIS[width, height].items():
+        if axis == fov_axis:
+            rays = ds.load(_film_scene(width, height, alias)).camera.rays(np.float64)
+            for got, want in zip(rays, scene.camera.rays(np.float64)):
+                np.testing.assert_allclose(got, want, rtol=1e-14, atol=1e-15, err_msg=alias)
     ref_a, ref_b = (mitsuba_render(d, seed=s) for s in (0, 7))
     # The point x classic case of the matrix through other films: the same sources of error
     # (measured: bias -2.1e-4 .. -8e-5, RMSE up to 2.8e-3), on 516 to 2384 interior pixels.

@@ -115,13 +115,25 @@ def p_specular(kd, ks):
     return 0.0 if md + ms == 0 else ms / (md + ms)
 
 
+_MASS_BELOW: dict = {}
+
+
 def lobe_mass_below(form, n, wi, n_t, n_phi):
     """Probability that the specular lobe, as the task defines it, draws a direction below the surface.
+
+    Memoised: the pdf and the sampling tests need the same fine quadrature of the same lobe.
 
     classic / modified: density (n+1)/(2 pi) max(0, R_i . w)^n about R_i = mirror(wi),
     integrated over w.z < 0. blinn: H with density (n+1)/(2 pi) (H.z)^n, and the
     probability that wo = 2 (wi.H) H - wi has wo.z <= 0.
     """
+    key = (form, float(n), np.asarray(wi, dtype=np.float64).tobytes(), n_t, n_phi)
+    if key not in _MASS_BELOW:
+        _MASS_BELOW[key] = _lobe_mass_below(form, n, wi, n_t, n_phi)
+    return _MASS_BELOW[key]
+
+
+def _lobe_mass_below(form, n, wi, n_t, n_phi):
     if form == "blinn":
         h, wts = sphere_frame([0.0, 0.0, 1.0], n_t, n_phi)
         dens = (n + 1) / (2 * np.pi) * np.maximum(h[:, 2], 0.0) ** n

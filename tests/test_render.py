@@ -313,7 +313,10 @@ def test_image_gradients_match_central_differences(config):
     """jax.grad of an image loss w.r.t. every parameter equals a float64 central difference."""
     scene = gradient_scene(config)
     renderer = ds.prepare(scene)
-    params = scene.params
+    # Strongly typed leaves: the differences below replace a leaf by a float64 array, and a
+    # weakly typed scalar leaf (n, c, l, q, ...) replaced by a strong one is a new
+    # signature for the compiled renderer (one compilation per such parameter otherwise).
+    params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=jnp.result_type(x)), scene.params)
     target = np.asarray(renderer(params)) * 0.7 + 0.01
     loss = _loss_fn(renderer, scene, target)
     grads = jax.grad(loss)(params)
