@@ -53,7 +53,7 @@ def pytest_sessionfinish(session, exitstatus):
 
 
 def pytest_terminal_summary(terminalreporter, config):
-    if config.getoption("--file-times") or config.getoption("durations", None):
+    if _file_seconds and (config.getoption("--file-times") or config.getoption("durations", None)):
         _report_files(terminalreporter)
     if _skipped:
         terminalreporter.write_line(f"FAILED: {len(_skipped)} test(s) skipped; skips are not allowed here:", red=True)

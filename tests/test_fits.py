@@ -113,6 +113,7 @@ def test_help_exits_zero(name, help_outputs):
         assert option in stdout
 
 
+@pytest.mark.slow
 def test_phong_sphere_mitsuba(tmp_path):
     out = _script("fit_phong_sphere").main(["--quick", "--out", str(tmp_path)])
     assert out["converged"]
@@ -137,6 +138,7 @@ def test_phong_sphere_synthetic(tmp_path):
         assert _max_rel(out["fitted"][name], out["truth"][name]) <= SYNTHETIC_TOLERANCE, name
 
 
+@pytest.mark.slow
 def test_attenuation_floor_mitsuba(tmp_path):
     out = _script("fit_attenuation_floor").main(["--quick", "--out", str(tmp_path)])
     assert out["converged"]["alone"] and out["converged"]["with_kd"]
@@ -163,6 +165,7 @@ def test_attenuation_floor_synthetic(tmp_path):
     assert data["with_kd"]["conventions"] and data["truth"]["attenuation"] == [0.2, 0.5, 0.3]
 
 
+@pytest.mark.slow
 def test_two_lights(tmp_path):
     out = _script("fit_two_lights").main(["--quick", "--out", str(tmp_path)])
     assert all(out["converged"].values())
@@ -185,6 +188,7 @@ def test_two_lights_synthetic(tmp_path):
     assert np.max(out["errors"]["relative"]) <= SYNTHETIC_TOLERANCE
 
 
+@pytest.mark.slow
 def test_noisy_calibration(tmp_path):
     out = _script("fit_noisy").main(["--quick", "--out", str(tmp_path)])
     draws, labels = out["draws"], out["labels"]

@@ -267,7 +267,12 @@ def _matrix_allowance(light, material):
 MATRIX = [(light, material) for light in LIGHTS for material in MATERIALS if light != "constant" or material == "diffuse"]
 
 
-@pytest.mark.parametrize("light, material", MATRIX, ids=[f"{l}-{m}" for l, m in MATRIX])
+def _matrix_param(light, material):
+    # The area-light cases render Mitsuba at AREA_SPP: the long ones, marked slow.
+    return pytest.param(light, material, id=f"{light}-{material}", marks=[pytest.mark.slow] if light == "area" else [])
+
+
+@pytest.mark.parametrize("light, material", [_matrix_param(l, m) for l, m in MATRIX])
 def test_light_material_matrix(light, material):
     d = _sphere_scene(light, material)
     scene = ds.load(d) if light != "area" else load(d, area_samples=AREA_SAMPLES)
@@ -400,6 +405,7 @@ def test_hard_shadows(light):
     _check(scene, ref_a, ref_b, HARD_SHADOW_ALLOWANCE, supersample=4, label=f"hard shadow, {light}")
 
 
+@pytest.mark.slow
 def test_soft_shadows_under_an_area_light():
     d = _shadow_scene("area")
     d["light"]["to_world"] = _T(ds.geometry.look_at_matrix((1.0, 3.0, 1.0), (0, -1, 0), (0, 1, 0)) @ ds.geometry.scale(0.6))
