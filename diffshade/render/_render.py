@@ -77,6 +77,9 @@ class Renderer(eqx.Module):
     depth cue's fog and the emission of visible area lights, ``emission``).
 
     Attributes:
+        eye: the camera's origin, in the shading dtype (which ``dtype`` reports).
+            The shading stage does not read it: V comes from the G-buffer
+            (``GBuffer.view_dir``, ``GBuffer.eye``).
         visibility: None without ``"shadows"``; else one array per light at the
             points of this shading algorithm (``shading.shading_points``):
             (N,) for a delta light, (N, S) for an area light; 1 = lit.
