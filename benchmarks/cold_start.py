@@ -159,7 +159,7 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3, help="fresh caches (each: first, second and uncached process)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     args = ap.parse_args(argv)
-    t_start = time.perf_counter()
+    t_start, machine = time.perf_counter(), machine_info()  # the load average before the runs
     runs = {"first": [], "second": [], "uncached": []}
     with tempfile.TemporaryDirectory(prefix="diffshade-cold-") as tmp:
         folder = Path(tmp)
@@ -172,7 +172,7 @@ def main(argv=None):
             runs["uncached"].append(run_fit(folder, home, cache=False))
             print(" | ".join(f"{n} fit {r[-1]['fit_s']:.2f} s, process {r[-1]['process_s']:.2f} s" for n, r in runs.items()), flush=True)
     results = {
-        "machine": machine_info(),
+        "machine": machine,
         "problem": problem,
         "repeats": args.repeats,
         "median": {name: _medians(r) for name, r in runs.items()},

@@ -53,6 +53,7 @@ import equinox as eqx  # noqa: E402
 import mitsuba as mi  # noqa: E402
 
 import diffshade as ds  # noqa: E402
+from diffshade.fit import fit  # noqa: E402
 from diffshade.io.metrics import scene_interior_mask  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -74,8 +75,6 @@ def log(msg):
 
 def one_fit(problem, target, size, dtype, mask):
     """``diffshade.fit`` of ``problem`` from its start at this film and dtype: a result row."""
-    from diffshade.fit import fit  # noqa: PLC0415
-
     scene = ds.load(problem.dict(problem.start, size, {"type": "direct"}))
     t0 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:

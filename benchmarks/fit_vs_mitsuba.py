@@ -126,6 +126,7 @@ import mitsuba as mi  # noqa: E402
 
 import diffshade as ds  # noqa: E402
 import diffshade.mitsuba  # noqa: E402,F401  (registers the phong plugin)
+from diffshade.fit import fit  # noqa: E402
 from diffshade.io.metrics import scene_interior_mask  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -451,8 +452,6 @@ def diffshade_fit(problem, target, size, supersample, dtype="float64"):
     timed apart; the interior mask (a primary-visibility pass) is counted in
     ``total_s`` with the fit call.
     """
-    from diffshade.fit import fit  # noqa: PLC0415
-
     # diffshade.load parses the dict in scalar_rgb, where prb is not registered: give it "direct"
     d = problem.dict(problem.start, size, {"type": "direct"})
     t0 = time.perf_counter()

@@ -11,6 +11,13 @@ those are restarted from where they started, the others from the optimum, and
 the restart is kept if it fits better (``MAX_RESTARTS``). A step that produces
 non-finite values ends the fit at the last finite iterate, not converged.
 
+At the optimum, rounding can make every trial step look no better than the
+iterate: a trust-region solver then rejects step after step, shrinking its
+region, and tests its tolerance only on an accepted step (a float32-rounded
+target took 10 such steps after the optimum). So ``STALL`` rejected steps in a
+row after an accepted step that gained less than the solver's ``rtol`` end the
+fit as converged: the iterate cannot change at working precision.
+
 Neighbours: _problem.py (the objective), _maps.py (``saturated``), _fit.py.
 """
 
@@ -141,7 +148,24 @@ def _first(y0, data: Data, *, spec: Spec, solver) -> tuple:
     return _leaves(y0, state), done, result
 
 
-def _iterate(first: tuple, step_fn, start_loss: float, data: Data, max_steps: int, on_step) -> _Run:
+#: Steps in a row that leave the iterate unchanged (rejected trial steps) before a fit whose last
+#: accepted step changed the loss by less than the solver's rtol is called converged (module docstring).
+STALL = 3
+
+
+def _stalled(ys: list, losses: list, rtol) -> bool:
+    """The last ``STALL`` steps were rejected, and the accepted one before them gained less than ``rtol``."""
+    if rtol is None or len(ys) < STALL + 2:
+        return False
+    if not all(np.array_equal(ys[-1], y) for y in ys[-STALL - 1 : -1]):
+        return False
+    k = len(ys) - STALL - 1  # the last accepted iterate, and the one before it
+    while k > 0 and np.array_equal(ys[k], ys[k - 1]):
+        k -= 1
+    return k > 0 and losses[k - 1] - losses[k] <= rtol * abs(losses[k])
+
+
+def _iterate(first: tuple, step_fn, start_loss: float, data: Data, max_steps: int, on_step, rtol=None) -> _Run:
     leaves, done, result = first
     ys, losses, k = [np.asarray(leaves[0])], [start_loss], 0
     while not bool(done) and k < max_steps:
@@ -151,6 +175,8 @@ def _iterate(first: tuple, step_fn, start_loss: float, data: Data, max_steps: in
         losses.append(float(loss))
         if on_step is not None:
             on_step(k, losses[-1], ys[-1])
+        if _stalled(ys, losses, rtol):
+            done = True
     return _Run(np.asarray(leaves[0]), k, bool(done), result, np.array(losses), np.stack(ys))
 
 
@@ -198,7 +224,8 @@ def solve(spec: Spec, solver: Solver, data: Data, y0, start_loss: float, u0: np.
     offset = [0]  # steps already reported, so a restart's progress lines continue the count
     report = None if on_step is None else (lambda k, loss, y: on_step(k + offset[0], loss, y))
     t0 = time.perf_counter()
-    run = _iterate(first, step_fn, start_loss, data, max_steps, report)
+    rtol = getattr(solver.solver, "rtol", None)  # optimistix's solvers have one; a user's may not
+    run = _iterate(first, step_fn, start_loss, data, max_steps, report, rtol)
     for _ in range(MAX_RESTARTS):
         u_now = np.asarray(run.y, np.float64) / scale
         stuck = _saturated(spec, u_now)
@@ -207,7 +234,7 @@ def solve(spec: Spec, solver: Solver, data: Data, y0, start_loss: float, u0: np.
         offset[0] = run.steps
         y_try = jnp.asarray(np.where(stuck, u0, u_now) * scale, y0.dtype)
         # the restart's own start loss is never reported: its history continues the first run's
-        again = _iterate(first_fn(y_try, data), step_fn, np.nan, data, max_steps, report)
+        again = _iterate(first_fn(y_try, data), step_fn, np.nan, data, max_steps, report, rtol)
         if not (again.steps and again.losses[-1] < run.losses[-1] * (1.0 - 1e-9)):
             break
         run = again._replace(
