@@ -33,8 +33,9 @@ one jit-compiled kernel, the triangles are scanned in chunks of
 TRIANGLE_CHUNK`` (2^19 pairs: 4 MiB per float64 array, a few tens of MiB in
 all). Padded rays have ``tmax = 0`` and padded triangles never pass the
 parallel test, so neither can report a hit. The kernel compiles once per
-padded triangle count (a power of two of chunks) and switch. Measured on 2
-CPU cores: ~1.5e8 ray-triangle tests per second (float64, any-hit).
+padded triangle count (a power of two of chunks) and switch. Throughput:
+~1.5e8 ray-triangle tests per second (float64, any-hit;
+benchmarks/backend_speed.py, docs/benchmarks.md).
 
 Computed in float64 whatever JAX's x64 setting (the geometry stage is float64
 numpy and is never differentiated).
