@@ -8,21 +8,43 @@
   suite the compiled programs are what holds the memory (several GB kept alive
   otherwise). A file that wants to share a renderer between its tests does so
   with a module-scoped fixture.
+- JAX's persistent compilation cache (on by default in diffshade, under the
+  user's cache folder) goes to a fresh folder of this session, removed at its
+  end: the suite neither reads programs compiled by an earlier run (its times
+  are a clean clone's) nor writes into the user's cache, while the processes it
+  starts (notebook kernels, command-line runs) and the files after a release
+  read what the session compiled already. ``DIFFSHADE_JAX_CACHE`` set by the
+  caller is kept.
 - The terminal summary lists each file's wall time and the resident memory of
   this process after it (``--file-times`` to show it in a plain run; shown
   whenever ``--durations`` is given), so a slow or heavy file stands out.
 """
 
 import gc
+import os
 import resource
+import shutil
 import sys
+import tempfile
 import time
 from collections import defaultdict
 
 import jax
 import pytest
 
+from diffshade._xla import CACHE_ENV
+
 jax.config.update("jax_enable_x64", True)
+
+_session_cache = None
+if CACHE_ENV not in os.environ:
+    _session_cache = tempfile.mkdtemp(prefix="diffshade-tests-jax-")
+    os.environ[CACHE_ENV] = _session_cache
+
+
+def pytest_unconfigure(config):
+    if _session_cache is not None:
+        shutil.rmtree(_session_cache, ignore_errors=True)
 
 
 @pytest.fixture
