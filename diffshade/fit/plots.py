@@ -1,6 +1,6 @@
 """Figures of a material fit: convergence, residual maps and the demo figure.
 
-A ``FitResult`` (fit.py) carries its history: the loss and every reported value
+A ``FitResult`` (_result.py) carries its history: the loss and every reported value
 after each solver step. These figures show it:
 
 - ``convergence_figure``: the loss against the step (log scale, with its
@@ -19,12 +19,12 @@ after each solver step. These figures show it:
   fixed x10 would show as a blank panel.
 
 Images are linear radiance; the image panels show them clipped to [0, 1] and
-sRGB-encoded (``imageio.to_srgb8``), the residual panels show linear values.
+sRGB-encoded (``io.to_srgb8``), the residual panels show linear values.
 Everything is drawn on a bare ``matplotlib.figure.Figure`` (no pyplot, so no
-global backend state) and written atomically by ``imageio.write_figure``.
+global backend state) and written atomically by ``io.write_figure``.
 
-Neighbours: fit.py (``FitResult`` and its history), cli.py (``diffshade fit
---plot`` and ``diffshade demo``), imageio.py (writing, sRGB).
+Neighbours: _result.py (``FitResult`` and its history), cli/ (``diffshade fit
+--plot`` and ``diffshade demo``), io/ (writing, sRGB).
 """
 
 from __future__ import annotations
@@ -32,6 +32,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+from ..io import to_srgb8, write_figure
+
+# _MATPLOTLIB: matplotlib is imported where a figure is drawn, not with diffshade: importing it
+# takes a second or more of a fresh process, which a fit that draws nothing should not pay
+# (benchmarks/cold_start.py times whole ``diffshade fit`` processes).
 
 __all__ = [
     "coordinates",
@@ -144,9 +150,7 @@ def convergence_figure(result, path, *, reference: dict | None = None, title: st
             default the fit's final values.
         title: the figure's title (default: solver, steps, convergence).
     """
-    from matplotlib.figure import Figure
-
-    from ..io import write_figure
+    from matplotlib.figure import Figure  # noqa: PLC0415  (_MATPLOTLIB)
 
     fig = Figure(figsize=(11.0, 4.2), dpi=100, layout="constrained")
     ax_loss, ax_change = fig.subplots(1, 2)
@@ -175,7 +179,7 @@ def _signed(residual, mask):
 
 
 def _residual_panel(fig, ax, residual, mask, limit=None, label="fitted - target"):
-    import matplotlib
+    import matplotlib  # noqa: PLC0415  (_MATPLOTLIB)
 
     r, auto = _signed(residual, mask)
     limit = auto if limit is None else float(limit)
@@ -199,9 +203,7 @@ def residual_figure(targets, renders, path, *, masks=None, titles=None, title: s
         titles: a label per row (default ``target k``).
         title: the figure's title.
     """
-    from matplotlib.figure import Figure
-
-    from ..io import to_srgb8, write_figure
+    from matplotlib.figure import Figure  # noqa: PLC0415  (_MATPLOTLIB)
 
     targets = list(targets) if isinstance(targets, (list, tuple)) else [targets]
     renders = list(renders) if isinstance(renders, (list, tuple)) else [renders]
@@ -264,9 +266,7 @@ def demo_figure(target, fitted, result, path, *, mask=None, truth=None, gain=Non
         gain: the residual's magnification (default: ``residual_gain``).
         title: the figure's title.
     """
-    from matplotlib.figure import Figure
-
-    from ..io import to_srgb8, write_figure
+    from matplotlib.figure import Figure  # noqa: PLC0415  (_MATPLOTLIB)
 
     target, fitted = np.asarray(target, np.float64), np.asarray(fitted, np.float64)
     H, W = target.shape[:2]
