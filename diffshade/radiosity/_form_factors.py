@@ -65,7 +65,6 @@ for area lights too: pi times ``point_to_polygon``), _shorthand.py (the
 from __future__ import annotations
 
 import abc
-import functools
 import math
 import time
 import warnings
