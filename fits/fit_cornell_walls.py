@@ -35,7 +35,6 @@ idea for local illumination).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -43,11 +42,14 @@ import warnings
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # fits/_common.py, however this is run
-from _common import positive_int as _positive_int  # noqa: E402
+import diffshade as ds
+from diffshade.cli import positive_int_arg as _positive_int
+from diffshade.fit import plots as fitplots
 
 NAME = "fit_cornell_walls"
 WALLS = ("floor", "ceiling", "back", "green-wall", "red-wall")
+#: The fit's relative loss tolerance (see ``main``).
+RTOL = 1e-6
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -67,9 +69,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def cornell(size: int):
     """Mitsuba's Cornell box dict at ``size`` x ``size`` with a box filter, and its diffshade scene."""
-    import mitsuba as mi
-
-    import diffshade as ds
+    import mitsuba as mi  # optional dependency: only this script's target needs it
 
     mi.set_variant("llvm_ad_rgb")
     d = mi.cornell_box()
@@ -81,7 +81,7 @@ def cornell(size: int):
 
 def path_traced(d, spp: int, seed: int) -> np.ndarray:
     """Mitsuba's path-traced image of scene dict ``d``."""
-    import mitsuba as mi
+    import mitsuba as mi  # optional dependency, as in cornell()
 
     mi.set_variant("llvm_ad_rgb")
     return np.asarray(mi.render(mi.load_dict(d), spp=int(spp), seed=int(seed)), dtype=np.float64)
@@ -92,8 +92,6 @@ def main(argv=None) -> dict:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import diffshade as ds
-    from diffshade.fit import plots as fitplots
 
     size = args.size or (32 if args.quick else 64)
     spp = args.spp or (512 if args.quick else 1024)
@@ -121,6 +119,9 @@ def main(argv=None) -> dict:
             method_options={"count": count},
             shading=args.shading,
             mask=mask,
+            # Mitsuba's noise sets the target's precision: a loss still moving by 1e-6 of itself
+            # moves the reflectances far less than their standard errors, so the fit stops there
+            rtol=RTOL,
             progress=lambda k, loss, p: print(f"  step {k:3d}  loss {loss:.4e}", file=sys.stderr),
         )
     for w in caught:
@@ -144,9 +145,7 @@ def main(argv=None) -> dict:
         "fit": result.as_dict(),
     }
     path = os.path.join(args.out, "fit.json")
-    with open(path + ".tmp", "w") as f:
-        json.dump(out, f, indent=1)
-    os.replace(path + ".tmp", path)
+    ds.io.write_json(path, out)
     print(f"wrote {path} and residuals.png in {args.out}")
     return {
         "truth": truth,
