@@ -313,14 +313,18 @@ def test_degenerate_faces_and_isolated_vertices_give_zero_normals_and_finite_gra
     np.testing.assert_allclose(np.asarray(n), expected, atol=1e-6 if dtype == np.float32 else 1e-15)
 
     w = jnp.asarray(np.random.default_rng(0).normal(size=(13, 3)), dtype=dtype)
-    grad = jax.grad(lambda x: jnp.sum(w * vertex_normals(x, DEGENERATE_FACES, weighting)))(jnp.asarray(v))
+    # Gradients jitted: one compiled program each instead of every primitive compiled eagerly
+    # (the eager values are checked above).
+    grad = jax.jit(jax.grad(lambda x: jnp.sum(w * vertex_normals(x, DEGENERATE_FACES, weighting))))(jnp.asarray(v))
     assert all_finite(grad)
     np.testing.assert_array_equal(np.asarray(grad)[4], 0.0)  # the isolated vertex does not matter
 
     fn, area = face_normals(v, DEGENERATE_FACES)
     np.testing.assert_array_equal(np.asarray(area)[[1, 2, 3, 6]], 0.0)
     np.testing.assert_array_equal(np.asarray(fn)[[1, 2, 3, 6]], 0.0)
-    g_faces = jax.grad(lambda x: jnp.sum(w[:7] * face_normals(x, DEGENERATE_FACES)[0]) + jnp.sum(face_normals(x, DEGENERATE_FACES)[1]))(jnp.asarray(v))
+    g_faces = jax.jit(jax.grad(lambda x: jnp.sum(w[:7] * face_normals(x, DEGENERATE_FACES)[0]) + jnp.sum(face_normals(x, DEGENERATE_FACES)[1])))(
+        jnp.asarray(v)
+    )
     assert all_finite(g_faces)
 
 
