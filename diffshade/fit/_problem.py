@@ -45,11 +45,7 @@ class Value(NamedTuple):
     grey: bool
     map: AbstractMap
     components: int  # physical components: 3 (RGB, c l q) or 1 (n, a grey value)
-
-    @property
-    def size(self) -> int:
-        """Number of solver coordinates (xi) of this value."""
-        return self.map.free(self.components)
+    size: int  # solver coordinates (xi): ``map.free(components)``, stored as the loop reads it every step
 
     def labels(self) -> list:
         if self.size == 1:
@@ -172,7 +168,7 @@ def fitted_values(scenes, params, grey, bounds) -> tuple:
             )
             start = start[:2]
         components = 1 if fld == "n" or name in grey else 3
-        value = Value(name, fld, locs[name], name in grey, fmap, components)
+        value = Value(name, fld, locs[name], name in grey, fmap, components, fmap.free(components))
         inside = fmap.interior(start)
         if not np.array_equal(inside, start):
             warnings.warn(
