@@ -38,6 +38,7 @@ shadow edges resolved to a quarter pixel (4 x 4 supersampling).
 
 from __future__ import annotations
 
+import functools
 from types import SimpleNamespace
 from typing import NamedTuple
 
@@ -81,6 +82,7 @@ def _variant():
     previous = mi.variant()
     mi.set_variant(VARIANT)
     yield
+    _matrix_case.cache_clear()
     if previous is not None:
         mi.set_variant(previous)
 
@@ -274,11 +276,17 @@ def _matrix_param(light, material):
 
 @pytest.mark.parametrize("light, material", [_matrix_param(l, m) for l, m in MATRIX])
 def test_light_material_matrix(light, material):
+    scene, ref_a, ref_b = _matrix_case(light, material)
+    _check(scene, ref_a, ref_b, _matrix_allowance(light, material), label=f"{light} x {material}")
+
+
+@functools.cache
+def _matrix_case(light, material):
+    """A matrix case's loaded scene and its two Mitsuba renders (kept: test_a_small_bias_fails reuses one)."""
     d = _sphere_scene(light, material)
     scene = ds.load(d) if light != "area" else load(d, area_samples=AREA_SAMPLES)
     spp = AREA_SPP if light == "area" else SPP
-    ref_a, ref_b = (mitsuba_render(d, spp=spp, seed=s) for s in (0, 7))
-    _check(scene, ref_a, ref_b, _matrix_allowance(light, material), label=f"{light} x {material}")
+    return (scene, *(mitsuba_render(d, spp=spp, seed=s) for s in (0, 7)))
 
 
 #: The ambient term k_a I_a is exact in both renderers and constant over the sphere, so
@@ -325,9 +333,7 @@ def test_reference_matches_the_scene_dict():
 
 def test_a_small_bias_fails():
     """The bounds have teeth: diffshade's diffuse render made 0.4 % too bright fails the bias bound."""
-    d = _sphere_scene("point", "diffuse")
-    scene = ds.load(d)
-    ref_a, ref_b = (mitsuba_render(d, seed=s) for s in (0, 7))
+    scene, ref_a, ref_b = _matrix_case("point", "diffuse")
     image = np.asarray(ds.render(scene, supersample=SUPERSAMPLE), dtype=np.float64)
     mask = scene_interior_mask(scene)
     allowance = _matrix_allowance("point", "diffuse")
