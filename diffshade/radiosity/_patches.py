@@ -23,8 +23,8 @@ radiosities can be interpolated across patches, Gouraud-style: ``vertex_average`
 the adjacent patches' values), and a pixel's value is then
 ``sum_k sub_bary_k * vertex_values[vertex_index[patch, k]]``.
 
-Neighbours: geometry.py (``Mesh``: vertices, counter-clockwise faces),
-scene.py (``Scene.shapes``), _form_factors.py and _hemicube.py (what is
+Neighbours: scene/mesh.py (``Mesh``: vertices, counter-clockwise faces),
+scene/_scene.py (``Scene.shapes``), _form_factors.py and _hemicube.py (what is
 computed between patches), _solve.py (the radiosity system over them).
 """
 

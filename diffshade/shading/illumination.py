@@ -25,7 +25,7 @@ the polygon clipped to the receiver's side of its tangent plane and zero
 behind the (one-sided) emitter: ``lambert_polygon``. With shadows the
 diffuse term is the sampled sum weighted by each sample's visibility.
 
-``visibility`` (from the geometry stage, visibility.py): one entry per light,
+``visibility`` (from the geometry stage, ``diffshade.visibility.shadow_visibility``): one entry per light,
 a scalar for a delta light and ``(S,)`` for an area light, in {0, 1},
 multiplying the intensity that arrives from that light or sample.
 
