@@ -29,25 +29,34 @@ FORMS = ("classic", "modified", "blinn")
 PLUGIN_ERRORS = (RuntimeError, ValueError)
 
 
-@pytest.fixture(params=PLUGIN_VARIANTS)
-def variant(request):
-    """Each of diffshade's Mitsuba variants, with the plugins registered; restores the variant after."""
+@pytest.fixture(scope="module", autouse=True)
+def _restore_variant():
+    """The caller's Mitsuba variant, restored once after this file.
+
+    The fixtures below set the variant a test needs and leave it set: each switch
+    into a JIT variant makes Mitsuba re-import its AD integrators (7 ``drjit.syntax``
+    transformations and ~0.1 s), so switching back after every test would double
+    the switches for nothing.
+    """
     previous = mi.variant()
-    register(request.param)
-    mi.set_variant(request.param)
-    yield request.param
+    yield
     if previous is not None:
         mi.set_variant(previous)
+
+
+@pytest.fixture(params=PLUGIN_VARIANTS)
+def variant(request):
+    """Each of diffshade's Mitsuba variants, set, with the plugins registered."""
+    register(request.param)
+    mi.set_variant(request.param)
+    return request.param
 
 
 @pytest.fixture
 def llvm():
-    previous = mi.variant()
     register("llvm_ad_rgb")
     mi.set_variant("llvm_ad_rgb")
-    yield mi
-    if previous is not None:
-        mi.set_variant(previous)
+    return mi
 
 
 # --- numpy references ---------------------------------------------------------
