@@ -116,7 +116,9 @@ def enable_compilation_cache() -> str | None:
     second process reads the compiled programs instead of compiling them. JAX
     caches only programs that took at least a second to compile by default; the
     geometry stage's and the fit's pieces take less each, so the threshold is
-    set to 0 here.
+    set to 0 here. JAX still traces and lowers a program before it can look it
+    up; the fit's pieces skip that too, as ``jax.export`` programs kept in the
+    folder's ``exported/`` (``diffshade/fit/_compile.py``).
 
     Called lazily, never at import (no ``jax.config.update`` at import time). A
     cache folder the user configured (``jax_compilation_cache_dir``, or the

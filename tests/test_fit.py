@@ -9,6 +9,7 @@ spread. Mitsuba-rendered targets are fitted in tests/test_fits.py
 
 from __future__ import annotations
 
+import importlib
 import warnings
 
 import jax
@@ -535,3 +536,51 @@ def test_compilation_cache_switch(tmp_path, monkeypatch):
     finally:
         for k, v in saved.items():
             jax.config.update(k, v)
+
+
+def test_exported_pieces_are_read_back_and_agree(tmp_path, monkeypatch):
+    """The fit's pieces kept as ``jax.export`` programs: a later fit reads them (no export, no trace) and agrees.
+
+    Reference: the same fit with the disk copies off (every piece traced and
+    jitted). Exported and jitted programs are the same StableHLO, so the values
+    agree to rounding (1e-9 relative; the fit itself is 1e-6 from the truth).
+    A damaged file is exported again; a solver known only by a function's name
+    gets no key (two different functions would share it).
+    """
+    pieces = importlib.import_module("diffshade.fit._compile")  # by name: the function ds.fit shadows the package
+    folder = tmp_path / "jax"
+    monkeypatch.setattr(pieces, "enable_compilation_cache", lambda: str(folder))
+    exports = []
+    real_export = jax.export.export
+    monkeypatch.setattr(jax.export, "export", lambda *a, **k: exports.append(1) or real_export(*a, **k))
+    scene = _sphere(32)
+    target = _render(scene)
+    start = _with_material(scene, ka=0.5, kd=0.5, ks=0.1, n=5.0)
+
+    def run():
+        monkeypatch.setattr(pieces, "_CACHE", {})  # a fresh process's in-memory cache
+        return fit(start, target, ["ka", "kd", "ks", "n"])
+
+    monkeypatch.setitem(pieces._state, "flatbuffers", False)
+    plain = run()
+    assert not exports and not folder.exists()
+    monkeypatch.setitem(pieces._state, "flatbuffers", None)
+    written = run()
+    files = sorted(p.name.split("-")[0] for p in (folder / "exported").iterdir())
+    assert files == ["first", "jac", "scan", "step"] and len(exports) == 4
+    read = run()
+    assert len(exports) == 4  # all four read back
+    step_file = next((folder / "exported").glob("step-*.bin"))
+    step_file.write_bytes(b"not a program")
+    again = run()
+    assert len(exports) == 5 and step_file.stat().st_size > 100
+    for r in (written, read, again):
+        assert r.converged and r.iterations == plain.iterations
+        for k, v in plain.params.items():
+            assert _rel(r.params[k], v) < 1e-9, k
+    for k, v in TRUTH.items():
+        assert _rel(read.params[k], v) < EXACT, k
+    leaves, treedef = jax.tree_util.tree_flatten((np.zeros(2),))
+    lm = optx.LevenbergMarquardt(rtol=1e-8, atol=1e-8)
+    assert pieces._disk_key("step", lm, treedef, leaves) is not None
+    assert pieces._disk_key("step", optx.LevenbergMarquardt(rtol=1e-8, atol=1e-8, norm=lambda x: 0.0), treedef, leaves) is None

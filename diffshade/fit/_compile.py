@@ -3,19 +3,43 @@
 A piece is ``jax.jit(fn)`` lowered and compiled for its example arguments'
 shapes; the key is the piece's kind, the static problem (``_problem.Spec``, the
 solver) and those shapes, so that refitting the same problem with another
-target or start compiles nothing. Across processes, the persistent JAX cache
-(``diffshade._xla.enable_compilation_cache``) makes the compile itself a read.
+target or start compiles nothing.
+
+Across processes, the persistent JAX cache
+(``diffshade._xla.enable_compilation_cache``) makes the XLA compile a read, but
+JAX must first trace and lower the piece to find it there, and for the fit's
+pieces that was most of a warm process's compile time (``benchmarks/cold_start.py``).
+So each piece is also kept as a serialised ``jax.export`` program next to that
+cache (``exported/``), keyed by everything its program depends on
+(``_disk_key``: the kind, the static problem's and the arguments' structure,
+their shapes and dtypes, the x64 flag, the platform, the versions of jax,
+jaxlib, equinox, lineax and optimistix, and a hash of diffshade's own source).
+A later process deserialises it and compiles that (a read of the persistent
+cache) without tracing. Serialising needs the ``flatbuffers`` package; without
+it the pieces are traced in every process, as before. Anything that makes the key unsafe (an object whose
+``repr`` hides its value: a function, an array) or any error on the way
+(a program ``jax.export`` cannot serialise, a damaged file) falls back to
+tracing, as without the cache. The pieces return plain arrays and tuples for
+that (``_loop``: the solver's result as a code).
 
 Neighbours: _start.py (the scan), _loop.py (the step), _fit.py (the Jacobian).
 """
 
 from __future__ import annotations
 
+import hashlib
+import importlib.metadata
+import importlib.util
+import os
+import re
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from .._xla import enable_compilation_cache
 
 __all__ = ["compiled"]
 
@@ -38,10 +62,121 @@ def compiled(kind: str, fn, static, *example):
     if hit is not None:
         return hit, 0.0
     t0 = time.perf_counter()
-    out = jax.jit(fn).lower(*example).compile()
+    out = _exported(kind, fn, static, example) if key is not None else None
+    if out is None:
+        out = jax.jit(fn).lower(*example).compile()
     seconds = time.perf_counter() - t0
     if key is not None:
         if len(_CACHE) >= _CACHE_LIMIT:
             _CACHE.pop(next(iter(_CACHE)))
         _CACHE[key] = out
     return out, seconds
+
+
+# --------------------------------------------------------------------------- the exported programs on disk
+
+#: The libraries whose versions change what a piece traces to (part of every key).
+_LIBRARIES = ("jax", "jaxlib", "equinox", "lineax", "optimistix")
+
+#: Angle-bracket reprs (functions) that name one fixed function of optimistix: safe in a key.
+_SAFE_REPRS = frozenset({"<function max_norm>", "<function rms_norm>", "<function two_norm>", "<function _default_no_verbose>"})
+
+_state: dict = {"source": None}
+
+
+def _source_hash() -> str:
+    """A hash of every Python file of diffshade (what the pieces trace through), once per process."""
+    if _state["source"] is None:
+        root = Path(__file__).resolve().parent.parent
+        h = hashlib.sha256()
+        for path in sorted(root.rglob("*.py")):
+            h.update(str(path.relative_to(root)).encode())
+            h.update(path.read_bytes())
+        _state["source"] = h.hexdigest()
+    return _state["source"]
+
+
+def _versions() -> str:
+    out = []
+    for name in _LIBRARIES:
+        try:
+            out.append(f"{name}={importlib.metadata.version(name)}")
+        except importlib.metadata.PackageNotFoundError:
+            out.append(f"{name}=?")
+    return ",".join(out)
+
+
+def _sorted_sets(text: str) -> str:
+    """``frozenset({...})`` reprs with their items sorted: their order follows string hashing, which differs per process."""
+    return re.sub(r"frozenset\(\{([^{}]*)\}\)", lambda m: "frozenset({" + ", ".join(sorted(m.group(1).split(", "))) + "})", text)
+
+
+def _disk_key(kind: str, static, treedef, leaves) -> str | None:
+    """The file name of a piece's exported program, or None where the problem's ``repr`` is no safe key."""
+    described = _sorted_sets(repr((kind, static, str(treedef))))
+    if any(r not in _SAFE_REPRS for r in re.findall(r"<[^<>]*>", described)):
+        return None  # a function (or other object) known only by name: two different ones would collide
+    if re.search(r"\b[fiuc]\d+\[|\bbool\[", described):
+        return None  # an array in the static problem, shown by shape only: its values would not be in the key
+    avals = [(tuple(np.shape(x)), str(jnp.result_type(x)), isinstance(x, (int, float, complex))) for x in leaves]
+    device = jax.devices()[0]
+    text = repr((described, avals, bool(jax.config.jax_enable_x64), device.platform, device.device_kind, _versions(), _source_hash()))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _serialisable() -> bool:
+    """Whether ``jax.export`` can serialise here: it needs the optional ``flatbuffers`` package."""
+    if _state.get("flatbuffers") is None:
+        _state["flatbuffers"] = importlib.util.find_spec("flatbuffers") is not None
+    return _state["flatbuffers"]
+
+
+def _exported(kind: str, fn, static, example):
+    """``fn`` compiled from its exported program on disk (written first if missing), or None to trace as usual."""
+    folder = enable_compilation_cache()
+    if folder is None or not _serialisable():
+        return None
+    leaves, treedef = jax.tree_util.tree_flatten(example)
+    try:
+        key = _disk_key(kind, static, treedef, leaves)
+    except Exception:  # noqa: BLE001 (a repr that fails: no key, trace as usual)
+        return None
+    if key is None:
+        return None
+    path = Path(folder) / "exported" / f"{kind}-{key}.bin"
+    try:
+        program = _read(path, leaves)
+        if program is None:
+            program = jax.export.export(jax.jit(lambda *xs: fn(*jax.tree_util.tree_unflatten(treedef, xs))))(*leaves)
+            _write(path, program.serialize())
+        run = jax.jit(program.call).lower(*leaves).compile()
+    except Exception:  # noqa: BLE001 (anything export cannot carry, e.g. host callbacks: trace as usual)
+        return None
+    return lambda *args: run(*jax.tree_util.tree_leaves(args))
+
+
+def _read(path: Path, leaves):
+    """The exported program at ``path`` if it is there, reads, and takes these arguments; else None."""
+    try:
+        blob = path.read_bytes()
+    except OSError:
+        return None
+    try:
+        program = jax.export.deserialize(bytearray(blob))
+    except Exception:  # noqa: BLE001 (a damaged or foreign file: export again)
+        return None
+    want = [(tuple(np.shape(x)), jnp.result_type(x)) for x in leaves]
+    if [(tuple(a.shape), a.dtype) for a in program.in_avals] != want:
+        return None
+    return program
+
+
+def _write(path: Path, blob) -> None:
+    """Write ``blob`` atomically (another process may read the same file); a failure only loses the cache."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        tmp.write_bytes(bytes(blob))
+        os.replace(tmp, path)
+    except OSError:
+        pass

@@ -62,7 +62,9 @@ uncertainty) and the solver's step, which reuses one forward Jacobian for its
 normal equations (``_problem.residuals_y``). The first ``fit`` or ``prepare``
 of a process switches on JAX's persistent compilation cache
 (``diffshade._xla.enable_compilation_cache``; opt out with
-``DIFFSHADE_JAX_CACHE=0``), so that a second process reads them from disk.
+``DIFFSHADE_JAX_CACHE=0``), so that a second process reads them from disk,
+and keeps the pieces there as exported programs, so that it does not trace
+them either (``_compile``).
 
 Hard cases
 ----------

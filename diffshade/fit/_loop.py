@@ -92,6 +92,31 @@ def _leaves(y, state) -> tuple:
     return tuple(jax.tree_util.tree_leaves(eqx.filter((y, state), eqx.is_array)))
 
 
+#: The members of ``optx.RESULTS`` (optimistix's and lineax's), in the order of their codes: the
+#: compiled pieces return a result as its index here (0: successful), a plain integer array, so
+#: that their outputs are plain arrays and tuples (what ``jax.export`` serialises, ``_compile``).
+_RESULT_NAMES = tuple(
+    n for n in ("successful", "max_steps_reached", "singular", "breakdown", "stagnation", "conlim", "nonfinite_input",
+                "nonlinear_max_steps_reached", "nonlinear_divergence", "nonfinite") if hasattr(optx.RESULTS, n)
+)
+
+
+def _result_code(result):
+    """The index of ``result`` in ``_RESULT_NAMES`` (``len(_RESULT_NAMES)`` for a member not listed there)."""
+    hits = jnp.stack([result == getattr(optx.RESULTS, n) for n in _RESULT_NAMES] + [jnp.array(True)])
+    return jnp.argmax(hits).astype(jnp.int32)
+
+
+def _result_message(code: int) -> str:
+    """What a result code of the compiled pieces means: the member's name and optimistix's message."""
+    code = int(code)
+    if code >= len(_RESULT_NAMES):
+        return "an optimistix result this version of diffshade does not know"
+    name = _RESULT_NAMES[code]
+    message = optx.RESULTS[getattr(optx.RESULTS, name)]
+    return f"{name}: {message}" if message else name
+
+
 def _loss(state, y, data: Data, spec: Spec):
     """The loss (sum of squared residuals) at the accepted iterate ``y``.
 
@@ -110,7 +135,7 @@ def _loss(state, y, data: Data, spec: Spec):
 
 
 def _step(leaves, data: Data, *, spec: Spec, solver):
-    """One solver step on the state's array leaves: ``(leaves, done, result, loss)``.
+    """One solver step on the state's array leaves: ``(leaves, done, result code, loss)``.
 
     The state also holds static parts (the Jacobian operator's jaxpr), which cannot
     cross a jit boundary: they are rebuilt here by ``solver.init`` on the traced y
@@ -122,7 +147,7 @@ def _step(leaves, data: Data, *, spec: Spec, solver):
     y, state = eqx.combine(jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(dynamic0), leaves), static)
     y, state, _ = solver.step(fn, y, data, {}, state, frozenset())
     done, result = solver.terminate(fn, y, data, {}, state, frozenset())
-    return _leaves(y, state), done, result, _loss(state, y, data, spec)
+    return _leaves(y, state), done, _result_code(result), _loss(state, y, data, spec)
 
 
 class _Run(NamedTuple):
@@ -131,13 +156,13 @@ class _Run(NamedTuple):
     y: np.ndarray
     steps: int
     done: bool
-    result: optx.RESULTS
+    result: int  # the solver's result code (``_result_message``); 0: successful
     losses: np.ndarray  # (steps + 1,) sums of squared residuals
     iterates: np.ndarray  # (steps + 1, p) solver coordinates y
 
 
 def _first(y0, data: Data, *, spec: Spec, solver) -> tuple:
-    """``(leaves, done, result)`` of the solver's first state at ``y0``.
+    """``(leaves, done, result code)`` of the solver's first state at ``y0``.
 
     ``solver.init`` only traces shapes and fills zeros, but that trace goes
     through the shading stage; compiled once per problem structure, a refit
@@ -145,7 +170,7 @@ def _first(y0, data: Data, *, spec: Spec, solver) -> tuple:
     """
     fn, state = _state(y0, data, spec, solver)
     done, result = solver.terminate(fn, y0, data, {}, state, frozenset())
-    return _leaves(y0, state), done, result
+    return _leaves(y0, state), done, _result_code(result)
 
 
 #: Steps in a row that leave the iterate unchanged (rejected trial steps) before a fit whose last
@@ -177,7 +202,7 @@ def _iterate(first: tuple, step_fn, start_loss: float, data: Data, max_steps: in
             on_step(k, losses[-1], ys[-1])
         if _stalled(ys, losses, rtol):
             done = True
-    return _Run(np.asarray(leaves[0]), k, bool(done), result, np.array(losses), np.stack(ys))
+    return _Run(np.asarray(leaves[0]), k, bool(done), int(result), np.array(losses), np.stack(ys))
 
 
 class Solve(NamedTuple):
@@ -201,7 +226,7 @@ def _finite_prefix(run: _Run, solver_name: str) -> tuple:
     """``(run, converged)`` cut back to the last finite iterate, with a warning, if a step went non-finite."""
     finite = np.all(np.isfinite(run.iterates), axis=1) & np.isfinite(run.losses)
     if finite.all():
-        return run, bool(run.done and run.result == optx.RESULTS.successful)
+        return run, bool(run.done and run.result == 0)
     last = int(np.flatnonzero(finite)[-1]) if finite.any() else 0
     if not np.isfinite(run.losses[last]):  # not even the start is finite: nothing to return
         raise FloatingPointError("fit: the loss is not finite at the start; check the scene and the target")
@@ -244,5 +269,5 @@ def solve(spec: Spec, solver: Solver, data: Data, y0, start_loss: float, u0: np.
         )
     seconds = time.perf_counter() - t0
     run, converged = _finite_prefix(run, solver.name)
-    why = "the step limit" if run.steps >= max_steps else f"solver result {optx.RESULTS[run.result]!r}"
+    why = "the step limit" if run.steps >= max_steps else f"solver result {_result_message(run.result)!r}"
     return Solve(np.asarray(run.y, np.float64), run.steps, bool(converged), why, run.losses, run.iterates, compile_s, seconds)
