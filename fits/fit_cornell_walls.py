@@ -7,7 +7,7 @@ depth, box filter); that image is the target. diffshade then fits the five
 walls' reflectances (``floor.kd``, ``ceiling.kd``, ``back.kd``,
 ``green-wall.kd``, ``red-wall.kd``: 15 values) from a grey 0.5 start with
 ``diffshade.fit(..., method="radiosity")``: the form factors (with visibility)
-are computed once, and each Levenberg-Marquardt step solves the radiosity
+are computed once, and each Gauss-Newton step solves the radiosity
 system and its forward-mode derivatives (implicit differentiation through the
 LU solve). The boxes and the light keep their true values. The fit uses the
 interior pixels (``metrics.scene_interior_mask``): edges, where the two
@@ -48,8 +48,17 @@ from diffshade.fit import plots as fitplots
 
 NAME = "fit_cornell_walls"
 WALLS = ("floor", "ceiling", "back", "green-wall", "red-wall")
-#: The fit's relative loss tolerance (see ``main``).
-RTOL = 1e-6
+#: The fit's relative tolerance: Mitsuba's noise sets the target's precision, and a
+#: step below 1e-4 of a reflectance is far below its standard error (>= 1e-3 of it here).
+RTOL = 1e-4
+#: The absolute tolerance beside it: the solver's coordinates of a reflectance near 0.5 are
+#: near 0, where a relative test alone can never pass.
+ATOL = 1e-6
+#: Gauss-Newton: the reflectances enter the image almost linearly, so undamped steps reach
+#: the optimum's loss in 5 steps (7 with the stopping test), where Levenberg-Marquardt's
+#: damping took 27 to the same loss and values (each step is one radiosity solve and its
+#: forward-mode derivatives at 4000 patches).
+SOLVER = "gauss_newton"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -119,9 +128,9 @@ def main(argv=None) -> dict:
             method_options={"count": count},
             shading=args.shading,
             mask=mask,
-            # Mitsuba's noise sets the target's precision: a loss still moving by 1e-6 of itself
-            # moves the reflectances far less than their standard errors, so the fit stops there
             rtol=RTOL,
+            atol=ATOL,
+            solver=SOLVER,
             progress=lambda k, loss, p: print(f"  step {k:3d}  loss {loss:.4e}", file=sys.stderr),
         )
     for w in caught:
