@@ -57,6 +57,7 @@ from __future__ import annotations
 
 import importlib
 import math
+import types
 
 import drjit as dr
 import mitsuba as mi
@@ -219,14 +220,16 @@ def _make_classes(m):
 
     ``m`` (e.g. ``mitsuba.llvm_ad_rgb``) holds the variant's types; the
     variant-independent enums (BSDFFlags, ParamFlags, EmitterFlags, property
-    types) are on ``mitsuba`` itself.
+    types) are on ``mitsuba`` itself. The classes are defined inside functions
+    because their bodies close over the variant's types.
     """
-    Float, Color3f, Vector3f, Frame3f = m.Float, m.Color3f, m.Vector3f, m.Frame3f
-    # The scalar variant has no EmitterPtr (a direction sample holds the emitter
-    # itself) and calls its bounding box BoundingBox3f.
-    EmitterPtr = getattr(m, "EmitterPtr", lambda e: e)
-    ScalarBoundingBox3f = getattr(m, "ScalarBoundingBox3f", None) or m.BoundingBox3f
-    UInt32 = m.UInt32
+    h = _drjit_math(m)
+    return _phong_class(m, h), _emitter_class(m, h)
+
+
+def _drjit_math(m):
+    """The Dr.Jit counterparts of ``_numerics`` for variant module ``m``, as a namespace."""
+    Vector3f = m.Vector3f
 
     # Dr.Jit counterparts of _numerics (same pattern: the unsafe branch gets a
     # harmless placeholder where it would be singular).
@@ -262,6 +265,21 @@ def _make_classes(m):
         s, c = dr.sincos(dr.two_pi * u.y)
         return Vector3f(sin_a * c, sin_a * s, cos_a)
 
+    return types.SimpleNamespace(
+        safe_pow=safe_pow,
+        safe_normalize=safe_normalize,
+        safe_div=safe_div,
+        safe_sqrt=safe_sqrt,
+        mirror_local=mirror_local,
+        lobe_sample=lobe_sample,
+    )
+
+
+def _phong_class(m, h):
+    """The ``phong`` BSDF class of variant module ``m`` (``h``: ``_drjit_math(m)``)."""
+    Float, Color3f, Frame3f, UInt32 = m.Float, m.Color3f, m.Frame3f, m.UInt32
+    safe_pow, safe_normalize, safe_div = h.safe_pow, h.safe_normalize, h.safe_div
+    mirror_local, lobe_sample = h.mirror_local, h.lobe_sample
     diffuse_flags = mi.BSDFFlags.DiffuseReflection | mi.BSDFFlags.FrontSide
     glossy_flags = mi.BSDFFlags.GlossyReflection | mi.BSDFFlags.FrontSide
 
@@ -432,6 +450,18 @@ def _make_classes(m):
                 f"ambient_reflectance={_floats(self.ambient_reflectance)}]"
             )
 
+    return PhongBSDF
+
+
+def _emitter_class(m, h):
+    """The ``attenuated_point`` emitter class of variant module ``m`` (``h``: ``_drjit_math(m)``)."""
+    Float, Color3f = m.Float, m.Color3f
+    # The scalar variant has no EmitterPtr (a direction sample holds the emitter
+    # itself) and calls its bounding box BoundingBox3f.
+    EmitterPtr = getattr(m, "EmitterPtr", lambda e: e)
+    ScalarBoundingBox3f = getattr(m, "ScalarBoundingBox3f", None) or m.BoundingBox3f
+    safe_div = h.safe_div
+
     class AttenuatedPointEmitter(m.Emitter):
         """A point light with attenuation ``1 / (c + l d + q d^2)`` (module docstring: properties)."""
 
@@ -542,4 +572,4 @@ def _make_classes(m):
                 f"c={_floats(self.c)[0]}, l={_floats(self.l)[0]}, q={_floats(self.q)[0]}]"
             )
 
-    return PhongBSDF, AttenuatedPointEmitter
+    return AttenuatedPointEmitter
