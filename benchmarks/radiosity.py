@@ -550,7 +550,6 @@ def tables(results: dict) -> dict[str, str]:
 
 def run(cfg):
     M = _modules()
-    np = M.np
     results = {"config": {k: list(v) if isinstance(v, tuple) else v for k, v in cfg.items()},
                "machine": M.machine_info(), "mitsuba": M.mi.__version__}
     t_start = time.perf_counter()

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from diffshade.scene.mesh import Mesh, box, rectangle, rotate, translate
+from diffshade.scene.mesh import Mesh, box, rectangle, translate
 from diffshade.radiosity._form_factors import (
     DEFAULT_TOL,
     Contour,

@@ -276,7 +276,11 @@ def _drjit_math(m):
 
 
 def _phong_class(m, h):
-    """The ``phong`` BSDF class of variant module ``m`` (``h``: ``_drjit_math(m)``)."""
+    """The ``phong`` BSDF class of variant module ``m`` (``h``: ``_drjit_math(m)``).
+
+    Long only because it holds the class body (each method is short): the class
+    closes over the variant's types, so it is defined in here.
+    """
     Float, Color3f, Frame3f, UInt32 = m.Float, m.Color3f, m.Frame3f, m.UInt32
     safe_pow, safe_normalize, safe_div = h.safe_pow, h.safe_normalize, h.safe_div
     mirror_local, lobe_sample = h.mirror_local, h.lobe_sample
@@ -454,7 +458,10 @@ def _phong_class(m, h):
 
 
 def _emitter_class(m, h):
-    """The ``attenuated_point`` emitter class of variant module ``m`` (``h``: ``_drjit_math(m)``)."""
+    """The ``attenuated_point`` emitter class of variant module ``m`` (``h``: ``_drjit_math(m)``).
+
+    Long only because it holds the class body, as ``_phong_class``.
+    """
     Float, Color3f = m.Float, m.Color3f
     # The scalar variant has no EmitterPtr (a direction sample holds the emitter
     # itself) and calls its bounding box BoundingBox3f.
