@@ -183,7 +183,7 @@ that touch). Howell's catalogue has closed forms to check it against:
 - **C-14**, two rectangles at a right angle sharing an edge of length $l$ (the
   integrand is singular along the shared edge: the hard case for quadrature).
 
-The issue asks for $10^{-4}$ absolute; `form_factor`'s own tolerance is $10^{-5}$.
+The goal is $10^{-4}$ absolute; `form_factor`'s own tolerance is $10^{-5}$.
 """)
 
 code(r"""
@@ -232,7 +232,7 @@ for w, h, l in ((1, 1, 1), (0.2, 1, 1), (1, 3, 0.5), (2, 0.1, 1)):
 print(f"{'configuration':<26} {'form_factor':>12} {'Howell':>10} {'|error|':>9} {'seconds':>8}")
 for name, got, ref, sec in rows:
     print(f"{name:<26} {got:>12.6f} {ref:>10.6f} {abs(got - ref):>9.1e} {sec:>8.3f}")
-print(f"largest |error| {max(abs(g - r) for _, g, r, _ in rows):.1e} (issue 5: 1e-4)")
+print(f"largest |error| {max(abs(g - r) for _, g, r, _ in rows):.1e} (goal: 1e-4)")
 """)
 
 # ------------------------------------------------------------------------------------
@@ -314,7 +314,7 @@ print(f"\n{'shape':<11} {'flat (R, G, B)':>24} {'gouraud (R, G, B)':>24} {'ref. 
 for n in SHAPES:
     fmt = lambda e: " ".join(f"{100 * x:+6.2f}%" for x in e)  # noqa: E731
     print(f"{n:<11} {fmt(errs_f[n]):>24} {fmt(errs_g[n]):>24} {100 * noise[n].max():>9.2f}%")
-print(f"\nlargest wall error: flat {wall_max(image_flat):.2%}, gouraud {wall_max(image_gouraud):.2%} (issue 5: 3%)")
+print(f"\nlargest wall error: flat {wall_max(image_flat):.2%}, gouraud {wall_max(image_gouraud):.2%} (goal: 3%)")
 """)
 
 code(r"""
@@ -526,8 +526,11 @@ def fit_walls(count, shading):
     # (FitResult or None, warnings); a failure is printed, not hidden
     t0 = time.perf_counter()
     try:
+        # Gauss-Newton, stopping at 1e-4 of a value (far below the standard errors): the
+        # reflectances enter the image almost linearly, so undamped steps converge in a few
         return caught_warnings(ds.fit, start, reference, list(truth), method="radiosity", shading=shading,
-                               method_options={"count": count, "solver": "cg"}, mask=mask)
+                               method_options={"count": count, "solver": "cg"}, mask=mask,
+                               solver="gauss_newton", rtol=1e-4, atol=1e-6)
     except Exception as err:
         print(f"ds.fit(method='radiosity', count={count}) failed after {time.perf_counter() - t0:.1f} s: "
               f"{type(err).__name__}: {str(err).splitlines()[0][:300]}")
@@ -562,9 +565,9 @@ for key in ((1000, "gouraud"), (4000, "flat")):
 """)
 
 md(r"""
-The fit converges in a few dozen steps; what limits its accuracy is the patch
-count and the display, as for the forward render (section 4), not the
-optimisation. Compare the two largest errors above with the issue's 2%: the flat
+The fit converges in a handful of Gauss-Newton steps; what limits its accuracy is
+the patch count and the display, as for the forward render (section 4), not the
+optimisation. Compare the two largest errors above with the 2% goal: the flat
 display at the larger count is the configuration to use for recovering
 reflectances, and its cost is mostly the geometry stage, paid once.
 """)
