@@ -204,12 +204,12 @@ class _Start(NamedTuple):
 def _start(spec: Spec, xi0, data: Data, jac_fn, use_scan: bool, dtype, m_res: int) -> tuple:
     """``(start, data with the solver's scale)``: the scan (if asked), then the column scale at its result."""
     t0 = time.perf_counter()
-    r, J = jac_fn(jnp.asarray(xi0, dtype), data)
-    start_loss = float(np.sum(np.asarray(r, np.float64) ** 2))
-    xi, compile_s = xi0, 0.0
-    if use_scan:
-        xi, compile_s = scan_start(spec, xi0, data, dtype)
-        r, J = jac_fn(jnp.asarray(xi, dtype), data)
+    xi, compile_s, start_loss = xi0, 0.0, None
+    if use_scan:  # the scan reports the loss at xi0 too: the Jacobian is needed only where it ends
+        xi, compile_s, start_loss = scan_start(spec, xi0, data, dtype)
+    r, J = jac_fn(jnp.asarray(xi, dtype), data)
+    if start_loss is None:  # no scan, or nothing to scan: xi is xi0
+        start_loss = float(np.sum(np.asarray(r, np.float64) ** 2))
     u0 = spec.u_from_xi(xi)
     scale = column_scale(spec, u0, np.asarray(J, np.float64))
     # The solver's own vector is in JAX's default float even for a float32 renderer: optimistix's

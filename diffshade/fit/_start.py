@@ -48,6 +48,10 @@ def _scan(xi, candidates, index, lin, lo, hi, data: Data, *, spec: Spec):
     exponent and lights, so one Gauss-Newton step from anywhere is their exact
     least-squares solution; ``pinv`` gives the minimum-norm one when the pixels do
     not determine them all.
+
+    Returns ``(best xi, losses, loss at xi)``: the first candidate is the current
+    value, so its residuals before the linear step are those at ``xi`` itself,
+    which the fit reports as its start (no separate evaluation).
     """
 
     def one(value):
@@ -59,6 +63,7 @@ def _scan(xi, candidates, index, lin, lo, hi, data: Data, *, spec: Spec):
         x = trial[lin]
         if lin.shape[0]:
             r, lin_fn = jax.linearize(r_of, x)  # one trace of the shading stage, its Jacobian by vmap
+            before = _sum_squares(r)
             J = jax.vmap(lin_fn, out_axes=1)(jnp.eye(x.shape[0], dtype=x.dtype))
             step = -jnp.linalg.pinv(J.T @ J, hermitian=True) @ (J.T @ r)
             new = jnp.clip(x + step, lo, hi)
@@ -66,11 +71,18 @@ def _scan(xi, candidates, index, lin, lo, hi, data: Data, *, spec: Spec):
             r = r + J @ (new - x)  # exact: the residuals are linear in these (approximate under Huber)
         else:
             r = r_of(x)
+            before = _sum_squares(r)
         loss = jnp.sum(r * r)
-        return jnp.where(jnp.isfinite(loss), loss, jnp.inf), trial
+        return jnp.where(jnp.isfinite(loss), loss, jnp.inf), trial, before
 
-    losses, trials = jax.lax.map(one, candidates)
-    return trials[jnp.argmin(losses)], losses
+    losses, trials, before = jax.lax.map(one, candidates)
+    return trials[jnp.argmin(losses)], losses, before[0]
+
+
+def _sum_squares(r):
+    """Sum of squares in JAX's default float (float64 with x64), as the fit reports its losses."""
+    r = r.astype(jnp.result_type(float))
+    return jnp.sum(r * r)
 
 
 def simplex_grid(total: float, steps: int = SIMPLEX_STEPS) -> np.ndarray:
@@ -107,11 +119,16 @@ def _linear_coordinates(spec: Spec, dtype):
 
 
 def scan_start(spec: Spec, xi, data: Data, dtype) -> tuple:
-    """``(xi, seconds compiling)``: the start improved by the scans (module docstring)."""
+    """``(xi, seconds compiling, loss at the given xi)``: the start improved by the scans (module docstring).
+
+    The loss (sum of squared residuals) at the given ``xi`` comes from the first
+    scan's first candidate; it is None when no value is scanned (``xi`` is then
+    returned unchanged).
+    """
     offsets = np.cumsum((0,) + spec.sizes)
     lin, lo, hi = _linear_coordinates(spec, dtype)
     xi = jnp.asarray(xi, dtype)
-    compile_s = 0.0
+    compile_s, start_loss = 0.0, None
     for i, v in enumerate(spec.values):
         cands = _candidates(v, np.asarray(xi[offsets[i] : offsets[i + 1]], np.float64))
         if cands is None:
@@ -120,8 +137,10 @@ def scan_start(spec: Spec, xi, data: Data, dtype) -> tuple:
         example = (xi, jnp.asarray(cands, dtype), index, lin, lo, hi, data)
         scan_fn, c = compiled("scan", functools.partial(_scan, spec=spec), spec, *example)
         compile_s += c
-        xi, _ = scan_fn(*example)
-    return np.asarray(xi, np.float64), compile_s
+        xi, _, before = scan_fn(*example)
+        if start_loss is None:
+            start_loss = float(before)
+    return np.asarray(xi, np.float64), compile_s, start_loss
 
 
 def column_scale(spec: Spec, u: np.ndarray, J_xi: np.ndarray) -> np.ndarray:
