@@ -5,7 +5,9 @@ What a user feels the first time, and every time after: each process of
 solves. The first ``prepare``/``fit`` of a process switches on JAX's
 persistent compilation cache (``diffshade._xla.enable_compilation_cache``,
 ``$XDG_CACHE_HOME/diffshade/jax``), so a second process reads what the first
-compiled.
+compiled; the fit's own pieces are also kept there as ``jax.export`` programs
+(``exported/``, ``diffshade/fit/_compile.py``), so that the second process
+does not trace them either (serialising them needs the ``flatbuffers`` package).
 
 The problem is ``diffshade demo``'s (diffshade/cli/_main.py): the built-in
 ``sphere`` at 128 x 128, its Phong material the hidden truth, rendered by
