@@ -544,7 +544,8 @@ def test_exported_pieces_are_read_back_and_agree(tmp_path, monkeypatch):
     Reference: the same fit with the disk copies off (every piece traced and
     jitted). Exported and jitted programs are the same StableHLO, so the values
     agree to rounding (1e-9 relative; the fit itself is 1e-6 from the truth).
-    A damaged file is exported again; a solver known only by a function's name
+    A damaged file is exported again; a piece that cannot be exported is traced,
+    and later fits do not try again; a solver known only by a function's name
     gets no key (two different functions would share it).
     """
     pieces = importlib.import_module("diffshade.fit._compile")  # by name: the function ds.fit shadows the package
@@ -574,7 +575,18 @@ def test_exported_pieces_are_read_back_and_agree(tmp_path, monkeypatch):
     step_file.write_bytes(b"not a program")
     again = run()
     assert len(exports) == 5 and step_file.stat().st_size > 100
-    for r in (written, read, again):
+
+    def refuse(*args, **kwargs):  # as for a program with a host callback
+        exports.append(1)
+        raise RuntimeError("this program cannot be exported")
+
+    monkeypatch.setattr(jax.export, "export", refuse)
+    monkeypatch.setattr(pieces, "enable_compilation_cache", lambda: str(tmp_path / "other"))
+    traced = run()
+    assert len(exports) == 9 and len(list((tmp_path / "other" / "exported").glob("*.none"))) == 4
+    retraced = run()
+    assert len(exports) == 9  # the refusal is remembered
+    for r in (written, read, again, traced, retraced):
         assert r.converged and r.iterations == plain.iterations
         for k, v in plain.params.items():
             assert _rel(r.params[k], v) < 1e-9, k

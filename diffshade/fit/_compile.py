@@ -12,15 +12,18 @@ pieces that was most of a warm process's compile time (``benchmarks/cold_start.p
 So each piece is also kept as a serialised ``jax.export`` program next to that
 cache (``exported/``), keyed by everything its program depends on
 (``_disk_key``: the kind, the static problem's and the arguments' structure,
-their shapes and dtypes, the x64 flag, the platform, the versions of jax,
+their shapes and dtypes, the x64 flag and the other settings that change a
+trace (``_FLAGS``), the platform, the versions of jax,
 jaxlib, equinox, lineax and optimistix, and a hash of diffshade's own source).
 A later process deserialises it and compiles that (a read of the persistent
 cache) without tracing. Serialising needs the ``flatbuffers`` package; without
-it the pieces are traced in every process, as before. Anything that makes the key unsafe (an object whose
-``repr`` hides its value: a function, an array) or any error on the way
-(a program ``jax.export`` cannot serialise, a damaged file) falls back to
-tracing, as without the cache. The pieces return plain arrays and tuples for
-that (``_loop``: the solver's result as a code).
+it the pieces are traced in every process. Anything that makes the key unsafe
+(an object whose ``repr`` hides its value: a function, an array) or any error
+on the way (a program ``jax.export`` cannot carry, such as one with a host
+callback; a damaged file) falls back to tracing, as without the cache; a piece
+that cannot be exported leaves an empty ``.none`` file under its key, so that
+later processes do not try again. The pieces return plain arrays and tuples
+for that (``_loop``: the solver's result as a code).
 
 Neighbours: _start.py (the scan), _loop.py (the step), _fit.py (the Jacobian).
 """
@@ -78,6 +81,9 @@ def compiled(kind: str, fn, static, *example):
 #: The libraries whose versions change what a piece traces to (part of every key).
 _LIBRARIES = ("jax", "jaxlib", "equinox", "lineax", "optimistix")
 
+#: JAX settings that change what a function traces or lowers to (part of every key).
+_FLAGS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_dtype_promotion", "jax_numpy_rank_promotion")
+
 #: Angle-bracket reprs (functions) that name one fixed function of optimistix: safe in a key.
 _SAFE_REPRS = frozenset({"<function max_norm>", "<function rms_norm>", "<function two_norm>", "<function _default_no_verbose>"})
 
@@ -120,7 +126,8 @@ def _disk_key(kind: str, static, treedef, leaves) -> str | None:
         return None  # an array in the static problem, shown by shape only: its values would not be in the key
     avals = [(tuple(np.shape(x)), str(jnp.result_type(x)), isinstance(x, (int, float, complex))) for x in leaves]
     device = jax.devices()[0]
-    text = repr((described, avals, bool(jax.config.jax_enable_x64), device.platform, device.device_kind, _versions(), _source_hash()))
+    flags = tuple(getattr(jax.config, f, None) for f in _FLAGS)
+    text = repr((described, avals, flags, device.platform, device.device_kind, _versions(), _source_hash()))
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -144,6 +151,9 @@ def _exported(kind: str, fn, static, example):
     if key is None:
         return None
     path = Path(folder) / "exported" / f"{kind}-{key}.bin"
+    refused = path.with_suffix(".none")
+    if refused.exists():
+        return None
     try:
         program = _read(path, leaves)
         if program is None:
@@ -151,6 +161,7 @@ def _exported(kind: str, fn, static, example):
             _write(path, program.serialize())
         run = jax.jit(program.call).lower(*leaves).compile()
     except Exception:  # noqa: BLE001 (anything export cannot carry, e.g. host callbacks: trace as usual)
+        _write(refused, b"")
         return None
     return lambda *args: run(*jax.tree_util.tree_leaves(args))
 
