@@ -480,6 +480,26 @@ def test_mesh_is_convex(mesh, convex):
     assert mesh_is_convex(mesh.vertices, mesh.faces) is convex
 
 
+def test_component_labels_match_scipy():
+    # mesh_is_convex's one-piece test: its numpy connected components against scipy.sparse.csgraph
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from diffshade.scene._scene import _component_labels
+
+    rng = np.random.default_rng(0)
+    graphs = [(int(rng.integers(1, 60)), int(rng.integers(0, 80))) for _ in range(200)]
+    for n, m in graphs:
+        a, b = rng.integers(0, n, m), rng.integers(0, n, m)
+        label = _component_labels(n, a, b)
+        count, ref = connected_components(coo_matrix((np.ones(m), (a, b)), shape=(n, n)), directed=False)
+        assert np.unique(label).size == count
+        assert all(np.unique(label[ref == c]).size == 1 for c in range(count))
+    n = 5000  # a long shuffled path: one piece, the slowest case for label propagation
+    order = rng.permutation(n)
+    assert np.unique(_component_labels(n, order[:-1], order[1:])).size == 1
+
+
 def test_roof_normals_point_away_from_each_other():
     # the reference classification of _roof: each face's normal points away from the other face
     m = _roof()

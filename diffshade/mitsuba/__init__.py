@@ -14,14 +14,21 @@
 Importing this package registers the plugins with Mitsuba for the variants
 diffshade uses (``PLUGIN_VARIANTS``: ``scalar_rgb`` for loading, ``llvm_ad_rgb``
 for rendering), so that scenes using them load in Mitsuba itself too. The
-caller's Mitsuba variant is left as it was.
+caller's Mitsuba variant is left as it was; where none was set, the rendering
+variant ``llvm_ad_rgb`` is left set (where it registered): the geometry stage's
+Mitsuba back-end casts rays in it, and every switch into a JIT variant makes
+Mitsuba reload its AD integrators (about 0.08 s), which a fresh ``diffshade
+fit`` process would otherwise pay once per ray query.
 
 Neighbours: scene/ (what ``load`` builds and ``to_mitsuba`` reads), io/metrics.py
 (``compare``'s measures).
 """
 
+import mitsuba as _mi
+
 from ._plugins import PLUGIN_VARIANTS as PLUGIN_VARIANTS, register as register
 
+_caller_variant = _mi.variant()
 for _variant in PLUGIN_VARIANTS:
     try:
         register(_variant)
@@ -31,7 +38,12 @@ for _variant in PLUGIN_VARIANTS:
         # register(variant) again and then raise Mitsuba's own error.
         if _variant == "scalar_rgb":
             raise
-del _variant
+if _caller_variant is None and "llvm_ad_rgb" in PLUGIN_VARIANTS:
+    try:
+        _mi.set_variant("llvm_ad_rgb")
+    except Exception:  # noqa: BLE001  (no LLVM: loading still works in scalar_rgb, as above)
+        pass
+del _variant, _caller_variant
 
 from ._compare import (  # noqa: E402  (after the plugins are registered)
     Comparison as Comparison,

@@ -225,6 +225,31 @@ def can_occlude(shapes) -> bool:
     return not _mesh_is_convex_cached(shapes[0].mesh)
 
 
+def _component_labels(n: int, a, b) -> np.ndarray:
+    """(n,) the smallest vertex index of each vertex's connected component, edges ``a[k] -- b[k]``.
+
+    Hooking and pointer jumping (Shiloach and Vishkin): every root takes the
+    smallest root across its edges, then every vertex jumps to its root, until
+    nothing changes; a few passes for a mesh. Plain numpy: scipy's graph
+    routines would cost a fresh process 0.15 to 0.3 s to import for this one test.
+    """
+    label = np.arange(n)
+    while True:
+        la, lb = label[a], label[b]
+        low = np.minimum(la, lb)
+        hooked = label.copy()
+        np.minimum.at(hooked, la, low)
+        np.minimum.at(hooked, lb, low)
+        while True:  # jump to the roots
+            jumped = hooked[hooked]
+            if np.array_equal(jumped, hooked):
+                break
+            hooked = jumped
+        if np.array_equal(hooked, label):
+            return label
+        label = hooked
+
+
 def mesh_is_convex(vertices, faces, rtol=CONVEXITY_RTOL) -> bool:
     """Whether a triangle mesh (closed or open) is convex, so that it cannot cast a shadow on itself.
 
@@ -244,11 +269,6 @@ def mesh_is_convex(vertices, faces, rtol=CONVEXITY_RTOL) -> bool:
     Args:
         vertices: (V, 3) positions; faces: (F, 3) vertex indices.
     """
-    # scipy.sparse on first use: only this test needs its graph routines, and importing
-    # it would add to every ``import diffshade``
-    from scipy.sparse import coo_matrix  # noqa: PLC0415
-    from scipy.sparse.csgraph import connected_components  # noqa: PLC0415
-
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     f = np.asarray(faces).reshape(-1, 3)
     if f.shape[0] == 0:
@@ -273,8 +293,7 @@ def mesh_is_convex(vertices, faces, rtol=CONVEXITY_RTOL) -> bool:
     # one connected piece (vertices joined by face edges)
     a = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
     b = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
-    graph = coo_matrix((np.ones(a.size), (a, b)), shape=(n_vert, n_vert))
-    _, label = connected_components(graph, directed=False)
+    label = _component_labels(n_vert, a, b)
     if np.unique(label[np.unique(f)]).size > 1:
         return False
     # every edge with its face and the face's opposite corner
