@@ -928,11 +928,17 @@ def t_fit_mitsuba(R):
     rows = []
     for name, p in _fvm(R).items():
         for r in p["mitsuba"]:
-            rows.append([name, f"{r['lr']:g}", r["spp"], ms(1e3 * r["median_iteration_s"]),
+            rows.append([name, f"{r['lr']:g}", _decay(r), r["spp"], ms(1e3 * r["median_iteration_s"]),
                          _never(r["reach_iter_rest"], str), _never(r["reach_s_rest"], sec), _never(r["reach_warm_s_rest"], sec),
                          _never(r["reach_iter_hold10"], str), sci(r["final_error"]), sci(r["best_error"])])
-    return table(["problem", "lr", "spp", "ms / iteration", "<= 1 % for good from iteration", "time to it [s]",
-                  "warm [s]", "<= 1 % for 10 iterations from", "final error", "best error"], rows, "lrrrrrrrrr")
+    return table(["problem", "lr", "lr decay", "spp", "ms / iteration", "<= 1 % for good from iteration", "time to it [s]",
+                  "warm [s]", "<= 1 % for 10 iterations from", "final error", "best error"], rows, "lrlrrrrrrrr")
+
+
+def _decay(r):
+    """The learning-rate schedule of a Mitsuba run: constant, or decaying to a fraction of it."""
+    d = r.get("decay")
+    return "constant" if not d else f"to {d:g} x"
 
 
 def t_fit_diffshade(R):
@@ -951,7 +957,8 @@ def t_fit_diffshade(R):
 
 def t_fit_ratio(R):
     def mit(b):
-        return "never" if b is None else f"{b['seconds']:.2f} s (lr {b['lr']:g}, {b['spp']} spp, iteration {b['iteration']})"
+        return "never" if b is None else (f"{b['seconds']:.2f} s (lr {b['lr']:g}" + ("" if not b.get("decay") else
+                                          f" decaying to {b['decay']:g} x") + f", {b['spp']} spp, iteration {b['iteration']})")
 
     def dif(d, digits=2):
         return "never" if d is None else f"{d['seconds']:.{digits}f} s (supersample {d['supersample']})"
@@ -1105,8 +1112,25 @@ def _rmse_over_noise(R):
     return [c["rel_rmse"] / c["noise_rel_rmse"] for c in R["agree"]["cases"] if c.get("noise_rel_rmse")]
 
 
+def t_cold_start(R):
+    c = R["cold"]
+    goals = {"first": 2.5, "second": 1.0}
+    rows = []
+    for kind, label in (("first", "first process (empty cache)"), ("second", "second process (warm cache)"),
+                        ("uncached", "cache off")):
+        m = c["median"][kind]
+        sd = m["seconds"]
+        goal = goals.get(kind)
+        rows.append([label, sec(m["fit_s"]), sec(sd["geometry"]), sec(sd["init"]), sec(sd["compile"]), sec(sd["solve"]),
+                     sec(m["process_s"]), "–" if goal is None else (f"<= {goal:g} s: " + ("met" if m["fit_s"] <= goal
+                                                                                          else "**not met**"))])
+    return table(["process", "fitting [s]", "geometry", "start scan", "compile", "solve", "whole process [s]", "goal"], rows,
+                 "lrrrrrrl")
+
+
 TABLES = {
     "machine": t_machine,
+    "cold-start": t_cold_start,
     "tessellation": t_tessellation,
     "shading-cost": t_shading_cost,
     "phong-vs-gouraud": t_phong_vs_gouraud,
@@ -1348,6 +1372,10 @@ VALUES = {
     "area.reference_noise": lambda R: sci(R["spp"]["area"]["reference_noise_rel_rmse"]),
     "area.reference_spp": lambda R: R["spp"]["area"]["reference"].split("x ")[-1].split(" spp")[0],
     # material fitting
+    "cold.first_fit": lambda R: f"{R['cold']['median']['first']['fit_s']:.2f}",
+    "cold.second_fit": lambda R: f"{R['cold']['median']['second']['fit_s']:.2f}",
+    "cold.repeats": lambda R: str(R["cold"]["repeats"]),
+    "cold.loadavg": lambda R: f"{R['cold']['machine']['loadavg_at_start'][0]:.1f}",
     "fvm.size": lambda R: str(R["fvm"]["config"]["size"]),
     "fvm.target_spp": lambda R: str(R["fvm"]["config"]["target_spp"]),
     "fvm.iterations": lambda R: str(R["fvm"]["config"]["iterations"]),
