@@ -84,7 +84,8 @@ def parameter_sets(fn):
         if mark.name != "parametrize":
             continue
         names = [n.strip() for n in mark.args[0].split(",")] if isinstance(mark.args[0], str) else list(mark.args[0])
-        values = [v if len(names) > 1 else (v,) for v in mark.args[1]]
+        # a pytest.param(...) holds its values as a tuple already (its marks are not values)
+        values = [v.values if hasattr(v, "marks") else (v if len(names) > 1 else (v,)) for v in mark.args[1]]
         axes.append([dict(zip(names, v)) for v in values])
     return [functools.reduce(lambda a, b: {**a, **b}, combo, {}) for combo in itertools.product(*axes)]
 
