@@ -27,8 +27,12 @@ $(LLVM): scripts/ensure_llvm.sh | $(STAMP)
 demo: setup
 	$(RUN) $(PY) -m diffshade.cli demo --out out/demo
 
+# Two pytest workers, whole files to each (module fixtures stay shared): most of the
+# suite's time is single-threaded compilation, which two processes overlap.
+TEST_WORKERS ?= 2
+
 test: setup
-	$(RUN) $(PY) -m pytest -q
+	$(RUN) $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 # Every benchmark, one after another (their timings must not disturb each other), then
 # the docs regenerated from the results and checked against the code they measured.

@@ -510,9 +510,10 @@ solver gives the same fit, a few times slower at these sizes.
 A fit can only be as right as its forward model: the fitted reflectances absorb
 the renderer's error against Mitsuba (sections 3 and 4), mostly by coming out
 too high where radiosity is too dark. So the fit is run twice: at 1000 patches
-with the default (Gouraud) display, and at 4000 with the flat one (the more
+with the default (Gouraud) display, and at 2000 with the flat one (the more
 accurate for wall means, section 3). The largest error should follow the forward
-model's wall errors.
+model's wall errors; `fits/fit_cornell_walls.py` runs the same fit at 4000
+patches, where it comes within 2%.
 """)
 
 code(r"""
@@ -542,7 +543,7 @@ def largest_error(result):
 
 
 fits = {}
-for count, shading in ((1000, "gouraud"), (4000, "flat")):
+for count, shading in ((1000, "gouraud"), (2000, "flat")):
     result, msgs = fit_walls(count, shading)
     for m in msgs:
         print(f"{count} {shading}: warning: {m}")
@@ -552,7 +553,7 @@ for count, shading in ((1000, "gouraud"), (4000, "flat")):
               f"{result.seconds['total']:.1f} s (geometry {result.seconds['geometry']:.1f} s, compile "
               f"{result.seconds['compile']:.1f} s); largest relative error {largest_error(result):.2%}")
 
-for key in ((1000, "gouraud"), (4000, "flat")):
+for key in ((1000, "gouraud"), (2000, "flat")):
     if key not in fits:
         continue
     result = fits[key]

@@ -15,8 +15,9 @@
   starts (notebook kernels, command-line runs) and the files after a release
   read what the session compiled already. ``DIFFSHADE_JAX_CACHE`` set by the
   caller is kept.
-- The terminal summary lists each file's wall time and the resident memory of
-  this process after it (``--file-times`` to show it in a plain run; shown
+- The terminal summary lists each file's time (its tests' setup, call and
+  teardown) and the resident memory of the process that ran it after it (under
+  pytest-xdist, each worker's figures are collected by the controller) (``--file-times`` to show it in a plain run; shown
   whenever ``--durations`` is given), so a slow or heavy file stands out.
 """
 
@@ -26,7 +27,6 @@ import resource
 import shutil
 import sys
 import tempfile
-import time
 from collections import defaultdict
 
 import jax
@@ -65,13 +65,27 @@ _skipped = []
 
 
 def pytest_runtest_logreport(report):
+    # runs where the report is made and, under pytest-xdist, again in the controller
     if report.skipped:
         _skipped.append(report.nodeid)
+    _file_seconds[report.nodeid.split("::")[0]] += report.duration
 
 
 def pytest_sessionfinish(session, exitstatus):
+    workeroutput = getattr(session.config, "workeroutput", None)
+    if workeroutput is not None:  # a pytest-xdist worker: its memory figures go to the controller
+        workeroutput["diffshade_file_rss"] = dict(_file_rss)
+        workeroutput["diffshade_peak_kb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     if _skipped and exitstatus == 0:
         session.exitstatus = 1
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node, error):
+    """pytest-xdist's controller: collect a finished worker's memory figures."""
+    out = getattr(node, "workeroutput", None) or {}
+    _file_rss.update(out.get("diffshade_file_rss", {}))
+    _worker_peaks_kb.append(out.get("diffshade_peak_kb", 0))
 
 
 def pytest_terminal_summary(terminalreporter, config):
@@ -87,6 +101,7 @@ def pytest_terminal_summary(terminalreporter, config):
 
 _file_seconds: dict = defaultdict(float)
 _file_rss: dict = {}
+_worker_peaks_kb: list = []
 
 
 def pytest_addoption(parser):
@@ -114,19 +129,18 @@ def _release_caches():
 
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(item, nextitem):
-    start = time.perf_counter()
     yield
     path = item.nodeid.split("::")[0]
-    _file_seconds[path] += time.perf_counter() - start
     if nextitem is None or nextitem.nodeid.split("::")[0] != path:
         _release_caches()
         _file_rss[path] = _rss_bytes()
 
 
 def _report_files(terminalreporter):
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # kB on Linux
+    peak = max([resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, *_worker_peaks_kb]) / 2**20  # kB on Linux
     total = sum(_file_seconds.values())
-    terminalreporter.write_sep("=", f"time per test file ({total:.0f} s in all; peak memory {peak:.2f} GB)")
+    where = f"of the largest of {len(_worker_peaks_kb)} worker processes" if _worker_peaks_kb else "of this process"
+    terminalreporter.write_sep("=", f"time per test file ({total:.0f} s of tests in all; peak memory {where} {peak:.2f} GB)")
     for path, seconds in sorted(_file_seconds.items(), key=lambda kv: -kv[1]):
         rss = _file_rss.get(path, 0) / 2**30
         terminalreporter.write_line(f"{seconds:8.1f} s {100 * seconds / max(total, 1e-9):5.1f} %   {rss:5.2f} GB after   {path}")
