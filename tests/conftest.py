@@ -59,26 +59,6 @@ def mitsuba_scalar():
         mi.set_variant(previous)
 
 
-# The longest files first (measured: the time-per-file table), so that under
-# pytest-xdist's --dist loadfile no long file starts last and runs alone at the end
-# (longest-processing-time-first scheduling). The order of tests within a file is kept.
-_LONGEST_FIRST = (
-    "tests/test_notebooks.py",
-    "tests/test_radiosity_render.py",
-    "tests/test_fit.py",
-    "tests/test_radiosity_solve.py",
-    "tests/test_fits.py",
-    "tests/test_mitsuba.py",
-    "tests/test_area_light.py",
-    "tests/test_cli_fit.py",
-)
-
-
-def pytest_collection_modifyitems(session, config, items):
-    rank = {path: k for k, path in enumerate(_LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))  # stable: files stay whole
-
-
 # A skipped test is a hole in the cross-validation, not a pass (Mitsuba and the
 # notebooks must run for real): any skip fails the session.
 _skipped = []
