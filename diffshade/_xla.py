@@ -93,6 +93,20 @@ def xyz_columns(a):
 
 # ------------------------------------------------------------------ the fit's cold start
 
+def device_array(a, dtype=None):
+    """``a`` (array-like) as a JAX array of ``dtype`` (default: its own), copied in by ``jax.device_put``.
+
+    What JAX does: ``jnp.asarray`` of a host array dispatches a small compiled
+    conversion, which in a fresh process is compiled once per shape and dtype,
+    milliseconds each; the geometry stage hands over tens of arrays, and a warm
+    ``diffshade fit`` is about a second (``benchmarks/cold_start.py``). What
+    diffshade does: the host array is converted by numpy and put on the device
+    as it is, which compiles nothing. Use it for geometry-stage constants, not
+    inside traced code.
+    """
+    return jax.device_put(np.asarray(a, dtype=None if dtype is None else np.dtype(dtype)))
+
+
 #: Environment variable: ``0`` (or ``off``, ``false``, ``no``) keeps the persistent cache off;
 #: a path puts it there instead of ``$XDG_CACHE_HOME/diffshade/jax``.
 CACHE_ENV = "DIFFSHADE_JAX_CACHE"

@@ -30,6 +30,7 @@ Neighbours: _start.py (the scan), _loop.py (the step), _fit.py (the Jacobian).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib.metadata
 import importlib.util
@@ -102,6 +103,7 @@ def _source_hash() -> str:
     return _state["source"]
 
 
+@functools.cache
 def _versions() -> str:
     out = []
     for name in _LIBRARIES:

@@ -204,12 +204,12 @@ class _Start(NamedTuple):
 def _start(spec: Spec, xi0, data: Data, jac_fn, use_scan: bool, dtype, m_res: int) -> tuple:
     """``(start, data with the solver's scale)``: the scan (if asked), then the column scale at its result."""
     t0 = time.perf_counter()
-    xi, compile_s, start_loss = xi0, 0.0, None
-    if use_scan:  # the scan reports the loss at xi0 too: the Jacobian is needed only where it ends
-        xi, compile_s, start_loss = scan_start(spec, xi0, data, dtype)
-    r, J = jac_fn(jnp.asarray(xi, dtype), data)
-    if start_loss is None:  # no scan, or nothing to scan: xi is xi0
-        start_loss = float(np.sum(np.asarray(r, np.float64) ** 2))
+    r, J = jac_fn(jnp.asarray(xi0, dtype), data)
+    start_loss = float(np.sum(np.asarray(r, np.float64) ** 2))
+    xi, compile_s = xi0, 0.0
+    if use_scan:
+        xi, compile_s = scan_start(spec, xi0, data, dtype)
+        r, J = jac_fn(jnp.asarray(xi, dtype), data)
     u0 = spec.u_from_xi(xi)
     scale = column_scale(spec, u0, np.asarray(J, np.float64))
     # The solver's own vector is in JAX's default float even for a float32 renderer: optimistix's
@@ -230,17 +230,16 @@ def _history(spec: Spec, run: Solve, scale: np.ndarray, m_res: int) -> list:
 
 
 def _data(opts: _Options, spec: Spec, renderers, mask, weights, supersample, allow_negative, huber_delta) -> Data:
-    """The fit's arrays: the fitted pixels of every target, their weights, Huber's delta (default 5% of the median)."""
+    """The fit's arrays: renderers of the fitted pixels alone, those pixels of every target, their weights, Huber's delta (default 5% of the median)."""
     tgts, idxs, sqrtws = pixel_data(
         opts.scenes, renderers, opts.targets, mask, weights, supersample=supersample, allow_negative=allow_negative, dtype=opts.dtype
     )
     if huber_delta is None:
         huber_delta = max(0.05 * float(np.median(np.concatenate([np.asarray(t).reshape(-1) for t in tgts]))), 1e-12)
     return Data(
-        renderers=tuple(renderers),
+        renderers=tuple(r.at_pixels(i) for r, i in zip(renderers, idxs)),
         base=tuple(cast_floats(s.params, opts.dtype) for s in opts.scenes),
         targets=tgts,
-        idx=idxs,
         sqrtw=sqrtws,
         huber_delta=jnp.asarray(float(huber_delta), dtype=opts.dtype),
         scale=jnp.ones((sum(spec.sizes),), dtype=jnp.result_type(float)),
@@ -361,7 +360,7 @@ def fit(
     renderers = jax.block_until_ready(_renderers(opts, method, shading, supersample, backend, method_options))
     t_geometry = time.perf_counter() - t0
     data = _data(opts, spec, renderers, mask, weights, supersample, allow_negative, huber_delta)
-    m_res = sum(int(i.size) * 3 for i in data.idx)
+    m_res = sum(int(t.size) for t in data.targets)
     jac_fn, jac_compile = compiled("jac", functools.partial(jacobian_xi, spec=spec), spec, jnp.asarray(xi0, opts.dtype), data)
     use_scan = opts.init == "scan" or (opts.init == "auto" and any(v.field in ("n", "attenuation") for v in values))
     start, data = _start(spec, xi0, data, jac_fn, use_scan, opts.dtype, m_res)

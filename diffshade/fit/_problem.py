@@ -5,8 +5,9 @@ every target. This module holds its typed records and the functions of them:
 
 * ``Value``: one fitted value (its name, where it lives in each scene, its
   ``_maps`` map); ``Spec``: the static, hashable problem (a compile-cache key);
-* ``Data``: the arrays the compiled pieces take (renderers, targets, pixel
-  indices, square-root weights, Huber's delta, the solver's column scale);
+* ``Data``: the arrays the compiled pieces take (renderers of the fitted
+  pixels alone, targets, square-root weights, Huber's delta, the solver's
+  column scale);
 * ``fitted_values``: names -> ``Value``s and their starts, with the scale
   convention for attenuation; ``pixel_data``: targets, masks and weights
   checked and gathered;
@@ -111,10 +112,9 @@ class Spec(NamedTuple):
 class Data(NamedTuple):
     """The arrays of a fit (a pytree: the compiled pieces take it as an argument)."""
 
-    renderers: tuple
+    renderers: tuple  # per scene, shading the fitted pixels alone (``at_pixels``): images (pixels, 3)
     base: tuple  # each scene's ShadingParams, in the shading dtype
     targets: tuple  # (pixels, 3) per scene
-    idx: tuple  # flat pixel indices of the mask, per scene
     sqrtw: tuple  # (pixels, 3) square-root weights, per scene
     huber_delta: jax.Array
     scale: jax.Array  # (p,): the solver's y = u * scale
@@ -250,7 +250,7 @@ def pixel_data(scenes, renderers, targets, mask, weights, *, supersample, allow_
             raise ValueError(f"{where}: the mask selects no pixel (nothing of the scene is covered there)")
         if not np.any(tt.reshape(-1, 3)[idx] > 0):
             raise ValueError(f"{where} is zero on every fitted pixel: there is nothing to fit")
-        idxs.append(jnp.asarray(idx, dtype=jnp.int32))
+        idxs.append(idx)
         tgts.append(jnp.asarray(tt.reshape(-1, 3)[idx], dtype=dtype))
         sqrtws.append(jnp.asarray(np.sqrt(w.reshape(-1, 3)[idx]), dtype=dtype))
     return tuple(tgts), tuple(idxs), tuple(sqrtws)
@@ -275,8 +275,8 @@ def huber_residual(r, delta):
 def residuals_xi(xi, data: Data, spec: Spec):
     """Weighted residuals over every scene's masked pixels, as one vector (in xi coordinates)."""
     parts = []
-    for k, (renderer, base, target, idx, sqrtw) in enumerate(zip(data.renderers, data.base, data.targets, data.idx, data.sqrtw)):
-        image = renderer(spec.with_values(base, xi, k)).reshape(-1, 3)[idx]
+    for k, (renderer, base, target, sqrtw) in enumerate(zip(data.renderers, data.base, data.targets, data.sqrtw)):
+        image = renderer(spec.with_values(base, xi, k))  # (pixels, 3): the renderer shades the fitted pixels only
         parts.append(((image - target) * sqrtw).reshape(-1))
     r = jnp.concatenate(parts) if len(parts) > 1 else parts[0]
     if spec.huber:

@@ -26,12 +26,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._xla import device_array
 from ._compile import compiled
 from ._maps import ScaledSimplex
 from ._names import LINEAR_FIELDS
 from ._problem import Data, Spec, residuals_xi
 
-__all__ = ["SCAN_EXPONENTS", "SIMPLEX_STEPS", "scan_start", "column_scale", "simplex_grid"]
+__all__ = ["SCAN_EXPONENTS", "SIMPLEX_STEPS", "SCAN_PIXELS", "scan_start", "column_scale", "simplex_grid"]
 
 #: Exponents tried by the ``"scan"`` start (log-spaced, ratio sqrt 2).
 SCAN_EXPONENTS = tuple(float(x) for x in np.geomspace(1.0, 1024.0, 21))
@@ -39,6 +40,10 @@ SCAN_EXPONENTS = tuple(float(x) for x in np.geomspace(1.0, 1024.0, 21))
 #: Attenuation shapes tried by the ``"scan"`` start: the interior points of a triangular grid of
 #: this many steps per side on the simplex c + l + q = S (36 shapes).
 SIMPLEX_STEPS = 10
+
+#: At most this many fitted pixels per target take part in the scan (module docstring): each
+#: candidate costs a Jacobian, and 21 candidates on a 128 x 128 fit were most of its start.
+SCAN_PIXELS = 2048
 
 
 def _scan(xi, candidates, index, lin, lo, hi, data: Data, *, spec: Spec):
@@ -49,9 +54,7 @@ def _scan(xi, candidates, index, lin, lo, hi, data: Data, *, spec: Spec):
     least-squares solution; ``pinv`` gives the minimum-norm one when the pixels do
     not determine them all.
 
-    Returns ``(best xi, losses, loss at xi)``: the first candidate is the current
-    value, so its residuals before the linear step are those at ``xi`` itself,
-    which the fit reports as its start (no separate evaluation).
+    Returns ``(best xi, losses)``; the first candidate is the current value.
     """
 
     def one(value):
@@ -63,7 +66,6 @@ def _scan(xi, candidates, index, lin, lo, hi, data: Data, *, spec: Spec):
         x = trial[lin]
         if lin.shape[0]:
             r, lin_fn = jax.linearize(r_of, x)  # one trace of the shading stage, its Jacobian by vmap
-            before = _sum_squares(r)
             J = jax.vmap(lin_fn, out_axes=1)(jnp.eye(x.shape[0], dtype=x.dtype))
             step = -jnp.linalg.pinv(J.T @ J, hermitian=True) @ (J.T @ r)
             new = jnp.clip(x + step, lo, hi)
@@ -71,18 +73,11 @@ def _scan(xi, candidates, index, lin, lo, hi, data: Data, *, spec: Spec):
             r = r + J @ (new - x)  # exact: the residuals are linear in these (approximate under Huber)
         else:
             r = r_of(x)
-            before = _sum_squares(r)
         loss = jnp.sum(r * r)
-        return jnp.where(jnp.isfinite(loss), loss, jnp.inf), trial, before
+        return jnp.where(jnp.isfinite(loss), loss, jnp.inf), trial
 
-    losses, trials, before = jax.lax.map(one, candidates)
-    return trials[jnp.argmin(losses)], losses, before[0]
-
-
-def _sum_squares(r):
-    """Sum of squares in JAX's default float (float64 with x64), as the fit reports its losses."""
-    r = r.astype(jnp.result_type(float))
-    return jnp.sum(r * r)
+    losses, trials = jax.lax.map(one, candidates)
+    return trials[jnp.argmin(losses)], losses
 
 
 def simplex_grid(total: float, steps: int = SIMPLEX_STEPS) -> np.ndarray:
@@ -118,17 +113,32 @@ def _linear_coordinates(spec: Spec, dtype):
     return jnp.asarray(np.array(lin, dtype=np.int32)), jnp.asarray(np.array(lo), dtype), jnp.asarray(np.array(hi), dtype)
 
 
-def scan_start(spec: Spec, xi, data: Data, dtype) -> tuple:
-    """``(xi, seconds compiling, loss at the given xi)``: the start improved by the scans (module docstring).
+def _scan_pixels(data: Data, limit: int = SCAN_PIXELS) -> Data:
+    """``data`` on every k-th fitted pixel of each target, at most ``limit`` of them (``Renderer.at_pixels``)."""
+    if all(t.shape[0] <= limit for t in data.targets):
+        return data
+    renderers, targets, sqrtw = [], [], []
+    for r, t, w in zip(data.renderers, data.targets, data.sqrtw):
+        if t.shape[0] <= limit:
+            renderers.append(r), targets.append(t), sqrtw.append(w)
+            continue
+        keep = np.arange(0, t.shape[0], -(-t.shape[0] // limit))
+        renderers.append(r.at_pixels(keep))
+        targets.append(device_array(np.asarray(t)[keep]))  # on the host: an eager gather would compile
+        sqrtw.append(device_array(np.asarray(w)[keep]))
+    return data._replace(renderers=tuple(renderers), targets=tuple(targets), sqrtw=tuple(sqrtw))
 
-    The loss (sum of squared residuals) at the given ``xi`` comes from the first
-    scan's first candidate; it is None when no value is scanned (``xi`` is then
-    returned unchanged).
+
+def scan_start(spec: Spec, xi, data: Data, dtype) -> tuple:
+    """``(xi, seconds compiling)``: the start improved by the scans (module docstring), on at most ``SCAN_PIXELS`` pixels.
+
+    ``xi`` is returned unchanged when no value is scanned.
     """
+    data = _scan_pixels(data)
     offsets = np.cumsum((0,) + spec.sizes)
     lin, lo, hi = _linear_coordinates(spec, dtype)
     xi = jnp.asarray(xi, dtype)
-    compile_s, start_loss = 0.0, None
+    compile_s = 0.0
     for i, v in enumerate(spec.values):
         cands = _candidates(v, np.asarray(xi[offsets[i] : offsets[i + 1]], np.float64))
         if cands is None:
@@ -137,10 +147,8 @@ def scan_start(spec: Spec, xi, data: Data, dtype) -> tuple:
         example = (xi, jnp.asarray(cands, dtype), index, lin, lo, hi, data)
         scan_fn, c = compiled("scan", functools.partial(_scan, spec=spec), spec, *example)
         compile_s += c
-        xi, _, before = scan_fn(*example)
-        if start_loss is None:
-            start_loss = float(before)
-    return np.asarray(xi, np.float64), compile_s, start_loss
+        xi, _ = scan_fn(*example)
+    return np.asarray(xi, np.float64), compile_s
 
 
 def column_scale(spec: Spec, u: np.ndarray, J_xi: np.ndarray) -> np.ndarray:

@@ -35,6 +35,7 @@ Neighbours: _patches.py, _form_factors.py, _solve.py (the three stages),
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import NamedTuple
 
@@ -45,7 +46,7 @@ import numpy as np
 
 from ..render import box_filter, cast_floats
 from ..scene import AreaLight, Scene
-from ..visibility import GBuffer, gbuffer, scene_geometry
+from ..visibility import GBuffer, gbuffer, pixel_samples, scene_geometry, take_samples
 from ._form_factors import AbstractFormFactorMethod, as_form_factor_method, form_factor_matrix
 from ._patches import locate, make_patches
 from ._solve import AbstractSolver, as_solver, solve
@@ -86,6 +87,8 @@ class RadiosityRenderer(eqx.Module):
         vertex_index: (N, 3) patch corners (welded vertices), for interpolation.
         vertex_weight: (N, 3) ``A_p / sum of the areas at that vertex``.
         solver: the radiosity solver (an ``AbstractSolver``, static).
+        pixels: None for the whole image; else the number of pixels a renderer
+            from ``at_pixels`` shows (its images are then ``(pixels, 3)``).
     """
 
     gbuffer: GBuffer
@@ -101,10 +104,25 @@ class RadiosityRenderer(eqx.Module):
     interpolate: bool = eqx.field(static=True)
     solver: AbstractSolver = eqx.field(static=True)
     supersample: int = eqx.field(static=True)
+    pixels: int | None = eqx.field(static=True, default=None)
 
     @property
     def dtype(self):
         return self.F.dtype
+
+    def at_pixels(self, idx) -> "RadiosityRenderer":
+        """The same solve displayed on the pixels ``idx`` alone (as ``Renderer.at_pixels``): images ``(len(idx), 3)``.
+
+        On a renderer from ``at_pixels``, ``idx`` index its ``pixels`` (a ``1 x pixels`` image).
+        """
+        index = pixel_samples(idx, self.supersample, self.gbuffer.shape)
+        return dataclasses.replace(
+            self,
+            gbuffer=self.gbuffer.at_samples(index),
+            pixel_patch=take_samples(self.pixel_patch, index),
+            pixel_bary=take_samples(self.pixel_bary, index),
+            pixels=index.size // self.supersample**2,
+        )
 
     @property
     def count(self) -> int:
@@ -157,8 +175,8 @@ class RadiosityRenderer(eqx.Module):
             image = jnp.einsum("hwk,hwkc->hwc", self.pixel_bary, corners)
         else:
             image = L[patch]
-        image = jnp.where(seen[..., None], image, 0.0)
-        return box_filter(image, self.supersample)
+        image = box_filter(jnp.where(seen[..., None], image, 0.0), self.supersample)
+        return image if self.pixels is None else image.reshape(self.pixels, 3)
 
     def __call__(self, params):
         B, _ = self.radiosities(params)

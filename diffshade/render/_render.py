@@ -29,11 +29,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._xla import enable_compilation_cache
+from .._xla import device_array, enable_compilation_cache
 from ..scene import AreaLight
 from ..scene import EFFECTS, Scene, ShadingParams, effects as scene_effects
 from ..shading import SHADING_ALGORITHMS, shade_components, shading_points
-from ..visibility import GEOMETRY_BACKENDS, GBuffer, SceneGeometry, gbuffer, scene_geometry, shadow_visibility
+from ..visibility import GEOMETRY_BACKENDS, GBuffer, SceneGeometry, gbuffer, pixel_samples, scene_geometry, shadow_visibility
 
 __all__ = [
     "Renderer",
@@ -87,6 +87,8 @@ class Renderer(eqx.Module):
             ``"shadows"``); their positions are fixed, read by ``with_shading``.
         emitters: static ``(light index, shape index)`` of area lights with a
             visible shape.
+        pixels: None for the whole image; else the number of pixels a renderer
+            from ``at_pixels`` shades (its images are then ``(pixels, 3)``).
     """
 
     gbuffer: GBuffer
@@ -99,10 +101,27 @@ class Renderer(eqx.Module):
     supersample: int = eqx.field(static=True)
     emitters: tuple = eqx.field(static=True, default=())
     shadow_backend: str = eqx.field(static=True, default="auto")
+    pixels: int | None = eqx.field(static=True, default=None)
 
     @property
     def dtype(self):
         return self.eye.dtype
+
+    def at_pixels(self, idx) -> "Renderer":
+        """The same shading stage run on the pixels ``idx`` alone: its images are ``(len(idx), 3)``.
+
+        ``idx`` are flat indices into the ``(H, W)`` image (``np.flatnonzero(mask)``),
+        in the order the result takes. The G-buffer keeps only those pixels'
+        samples (``visibility.pixel_samples``), and per-sample shadow visibility
+        (Phong shading) with them; flat and Gouraud shading still evaluate
+        every face or vertex. A fit shades only its masked pixels so. On a
+        renderer from ``at_pixels``, ``idx`` index its ``pixels`` (a ``1 x pixels`` image).
+        """
+        index = pixel_samples(idx, self.supersample, self.gbuffer.shape)
+        visibility = self.visibility
+        if visibility is not None and self.shading == "phong":  # one entry per sample: keep the chosen ones
+            visibility = tuple(device_array(np.asarray(v)[index.reshape(-1)]) for v in visibility)
+        return dataclasses.replace(self, gbuffer=self.gbuffer.at_samples(index), visibility=visibility, pixels=index.size // self.supersample**2)
 
     def with_shading(self, shading: str) -> "Renderer":
         """The same geometry stage shaded with another algorithm (no re-rasterisation).
@@ -148,7 +167,7 @@ def _trace_shadows(shading, gbuf, geometry, lights, backend, dtype):
         shading_normals=f64(at.normals),
         mask=np.asarray(at.mask),
     )
-    return tuple(jnp.asarray(v, dtype=dtype) for v in vis)
+    return tuple(device_array(v, dtype) for v in vis)
 
 
 def _shade_impl(renderer: Renderer, params):
@@ -162,7 +181,10 @@ def _shade_impl(renderer: Renderer, params):
         emitters=renderer.emitters,
     )
     k = renderer.supersample
-    return tuple(box_filter(x, k) for x in terms)
+    out = tuple(box_filter(x, k) for x in terms)
+    if renderer.pixels is not None:  # (1, P, 3) from at_pixels' layout
+        out = tuple(x.reshape(renderer.pixels, x.shape[-1]) for x in out)
+    return out
 
 
 def _shade_total_impl(renderer: Renderer, params):
@@ -221,7 +243,7 @@ def prepare(
     dtype = jnp.dtype(dtype) if dtype is not None else jnp.result_type(float)
     geometry = scene_geometry(scene.shapes)
     gbuf = gbuffer(scene.camera, geometry, supersample=supersample, backend=backend, dtype=dtype)
-    geometry_j = cast_floats(jax.tree_util.tree_map(jnp.asarray, geometry), dtype)
+    geometry_j = jax.tree_util.tree_map(lambda a: device_array(a, dtype if np.issubdtype(a.dtype, np.floating) else None), geometry)
     visibility = shadow_lights = None
     if "shadows" in effects and scene.lights:
         shadow_lights = scene.lights
@@ -235,7 +257,7 @@ def prepare(
     return Renderer(
         gbuffer=gbuf,
         geometry=geometry_j,
-        eye=jnp.asarray(scene.camera.origin, dtype=dtype),
+        eye=device_array(scene.camera.origin, dtype),
         visibility=visibility,
         shadow_lights=shadow_lights,
         shading=shading,

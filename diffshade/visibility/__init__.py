@@ -38,8 +38,10 @@ from ._gbuffer import (
     GBuffer as GBuffer,
     SceneGeometry as SceneGeometry,
     gbuffer as gbuffer,
+    pixel_samples as pixel_samples,
     scene_geometry as scene_geometry,
     shadow_visibility as shadow_visibility,
     sphere_gbuffer as sphere_gbuffer,
+    take_samples as take_samples,
 )
 from ._raster import Fragments as Fragments, edge_records as edge_records, rasterize as rasterize

@@ -29,6 +29,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from .._xla import device_array
 from ..scene import concatenate, normalize_rows
 from ._backends import GEOMETRY_BACKENDS, ray_backend
 from ._epsilons import SHADOW_TMAX_SHRINK, shadow_ray_offset
@@ -40,6 +41,8 @@ __all__ = [
     "gbuffer",
     "sphere_gbuffer",
     "shadow_visibility",
+    "pixel_samples",
+    "take_samples",
 ]
 
 
@@ -116,6 +119,46 @@ class GBuffer(eqx.Module):
     def shape(self):
         return self.face_id.shape
 
+    def at_samples(self, index) -> "GBuffer":
+        """The G-buffer at the (super)samples ``index`` (flat indices into ``shape``; any shape, e.g. ``pixel_samples``'s)."""
+        fields = {f: take_samples(getattr(self, f), index) for f in _PER_SAMPLE}
+        return GBuffer(eye=self.eye, **fields)
+
+
+#: The GBuffer fields with one entry per (super)sample (all but ``eye``).
+_PER_SAMPLE = ("face_id", "barycentric", "depth", "position", "geometric_normal", "shading_normal", "view_dir", "material_id", "hit", "front")
+
+
+def take_samples(a, index):
+    """``a`` (H, W, ...) per (super)sample at the flat sample indices ``index``: ``index.shape + a.shape[2:]``.
+
+    Gathered on the host (a geometry-stage array is a constant): an eager JAX
+    gather dispatches a small compiled program per array (``_xla.device_array``).
+    """
+    host = np.asarray(a)
+    return device_array(host.reshape(-1, *host.shape[2:])[np.asarray(index)])
+
+
+def pixel_samples(idx, supersample: int, film) -> np.ndarray:
+    """(s, P s) flat indices into the ``(s H, s W)`` film ``film`` of the ``s x s`` samples of the pixels ``idx``.
+
+    ``idx`` (P,) are flat indices into the ``H x W`` image. Sample (i, j) of
+    pixel ``idx[p]`` is at ``[i, p s + j]``, so that an ``s x s`` box filter of
+    an array laid out so gives ``(1, P)`` in the order of ``idx``: a shading
+    stage run on those samples alone shades those pixels alone
+    (``Renderer.at_pixels``, a fit's masked pixels).
+    """
+    s = int(supersample)
+    H, W = film[0] // s, film[1] // s
+    idx = np.asarray(idx).reshape(-1)
+    if idx.size == 0 or not np.issubdtype(idx.dtype, np.integer) or idx.min() < 0 or idx.max() >= H * W:
+        got = f"{idx.size} of dtype {idx.dtype}" + (f" from {idx.min()} to {idx.max()}" if idx.size else "")
+        raise ValueError(f"pixel indices must be 1 or more integers from 0 to {H * W - 1} (a {W} x {H} image), got {got}")
+    py, px = np.divmod(idx.astype(np.int64), W)
+    rows = py[None, :, None] * s + np.arange(s)[:, None, None]  # (s, P, 1)
+    cols = px[None, :, None] * s + np.arange(s)[None, None, :]  # (1, P, s)
+    return (rows * (W * s) + cols).reshape(s, -1)
+
 
 def _float_dtype(dtype):
     return jnp.dtype(dtype) if dtype is not None else jnp.result_type(float)
@@ -124,9 +167,9 @@ def _float_dtype(dtype):
 def _as_gbuffer(face_id, bary, depth, position, n_geo, n_shade, view, eye, material, dtype) -> GBuffer:
     hit = face_id >= 0
     front = hit & (np.sum(n_geo * view, axis=-1) > 0)
-    f = lambda a: jnp.asarray(a, dtype=dtype)  # noqa: E731
+    f = lambda a: device_array(a, dtype)  # noqa: E731
     return GBuffer(
-        face_id=jnp.asarray(face_id, dtype=jnp.int32),
+        face_id=device_array(face_id, np.int32),
         barycentric=f(bary),
         depth=f(depth),
         position=f(position),
@@ -134,9 +177,9 @@ def _as_gbuffer(face_id, bary, depth, position, n_geo, n_shade, view, eye, mater
         shading_normal=f(n_shade),
         view_dir=f(view),
         eye=f(eye),
-        material_id=jnp.asarray(material, dtype=jnp.int32),
-        hit=jnp.asarray(hit),
-        front=jnp.asarray(front),
+        material_id=device_array(material, np.int32),
+        hit=device_array(hit),
+        front=device_array(front),
     )
 
 
