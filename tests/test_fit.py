@@ -96,6 +96,77 @@ def test_high_exponent_from_a_low_start(sharp_target):
     assert abs(np.log(r.history[0]["params"]["n"] / 200.0)) <= 0.5 * np.log(np.sqrt(2.0)) + 1e-9
 
 
+def test_high_exponent_from_a_low_start_scanning_a_subsample(sharp_target, monkeypatch):
+    """The same fit when the scan sees only every k-th fitted pixel (``_start.SCAN_PIXELS``; here 256 of ~1500).
+
+    A large fit scans a subsample by the forward Jacobian; the solver then fits
+    every pixel, so the answer must be as exact, and the scan's start as close.
+    """
+    start_mod = importlib.import_module("diffshade.fit._start")
+    loop_mod = importlib.import_module("diffshade.fit._loop")
+    monkeypatch.setattr(start_mod, "SCAN_PIXELS", 256)
+    used = []
+    real = loop_mod.Pieces.jacobian_on
+    monkeypatch.setattr(loop_mod.Pieces, "jacobian_on", lambda self, data: used.append(data.targets[0].shape[0]) or real(self, data))
+    scene, target = sharp_target
+    start = _with_material(scene, ka=0.5, kd=0.5, ks=0.1, n=5.0)
+    r = fit(start, target, ["ka", "kd", "ks", "n"])
+    assert used and 128 < used[0] <= 256 and r.residuals > 3 * 256 * 3  # the scan saw a subsample, the fit all pixels
+    assert r.converged
+    assert _rel(r.params["n"], 200.0) < EXACT
+    assert _rel(r.params["ks"], TRUTH["ks"]) < EXACT
+    assert abs(np.log(r.history[0]["params"]["n"] / 200.0)) <= 0.5 * np.log(np.sqrt(2.0)) + 1e-9
+
+
+def test_solver_step_evaluates_residuals_and_jacobian(sphere_target):
+    """``Pieces.evaluate`` (the Jacobian the solver's state holds after its first step) against float64 central differences.
+
+    The same program serves the scan, the start's scale and the uncertainty, so
+    its Jacobian in the physical coordinates must be the residuals' own
+    derivative: checked column by column against (r(xi + h) - r(xi - h)) / 2h of
+    the forward Jacobian's residuals, and its residuals against those.
+    """
+    fit_mod = importlib.import_module("diffshade.fit._fit")
+    loop_mod = importlib.import_module("diffshade.fit._loop")
+    problem = importlib.import_module("diffshade.fit._problem")
+    scene, target = sphere_target
+    start = _with_material(scene, ka=0.5, kd=0.4, ks=0.2, n=20.0)
+    opts = fit_mod._options(start, target, ["ka", "kd", "ks", "n"], (), "l2", "start", None, "lm", None, None, None)
+    values, xi0, _ = problem.fitted_values(opts.scenes, opts.params, (), {})
+    spec = problem.Spec(values, False, False)
+    renderers = fit_mod._renderers(opts, "raster", None, 1, "auto", None)
+    data = fit_mod._data(opts, spec, renderers, None, None, 1, False, None)
+    pieces = loop_mod.Pieces(spec, opts.solver, data, jax.numpy.asarray(spec.u_from_xi(xi0)), opts.dtype)
+    r, J = pieces.evaluate(xi0)
+    residual = pieces.jacobian_on(data)
+    r_ref, _ = residual(xi0)
+    np.testing.assert_allclose(r, r_ref, rtol=0, atol=1e-13)
+    for k in range(xi0.size):
+        h = 1e-6 * max(1.0, abs(xi0[k]))
+        e = np.zeros_like(xi0)
+        e[k] = h
+        fd = (residual(xi0 + e)[0] - residual(xi0 - e)[0]) / (2 * h)
+        scale = np.abs(fd).max()
+        assert scale > 0
+        assert np.abs(J[:, k] - fd).max() <= 1e-6 * scale, k
+
+
+def test_stall_rule_ends_a_fit_stuck_behind_rejected_steps():
+    """``_loop._stalled``: three rejected steps after an accepted gain below ``STALL_GAIN`` end the fit; a larger gain does not."""
+    loop_mod = importlib.import_module("diffshade.fit._loop")
+    a, b = np.array([1.0, 2.0]), np.array([1.0, 2.0 + 1e-9])
+    stuck = [a, b, b, b, b]  # one accepted step (a -> b), then three rejected ones
+
+    def losses(gain):
+        return [1.0] + [1.0 - gain] * 4
+
+    assert loop_mod._stalled(stuck, losses(0.5 * loop_mod.STALL_GAIN), 1e-10)
+    assert not loop_mod._stalled(stuck, losses(1e-6), 1e-10)  # it still gained 1e-6
+    assert not loop_mod._stalled(stuck[:-1], losses(0.0)[:-1], 1e-10)  # only two rejections
+    assert loop_mod._stalled(stuck, losses(1e-7), 1e-6)  # a looser rtol is used as given
+    assert not loop_mod._stalled(stuck, losses(0.0), None)  # a solver without rtol
+
+
 def test_high_exponent_from_a_true_start_at_n_5(sharp_target):
     """n = 200 from the true ka, kd, ks and n = 5, without the scan: LM itself must climb to n = 200.
 
@@ -567,14 +638,15 @@ def test_exported_pieces_are_read_back_and_agree(tmp_path, monkeypatch):
     assert not exports and not folder.exists()
     monkeypatch.setitem(pieces._state, "flatbuffers", None)
     written = run()
+    # a small fit scans with the solver's own step: two pieces (a large one adds the scan's Jacobian)
     files = sorted(p.name.split("-")[0] for p in (folder / "exported").iterdir())
-    assert files == ["first", "jac", "scan", "step"] and len(exports) == 4
+    assert files == ["first", "step"] and len(exports) == 2
     read = run()
-    assert len(exports) == 4  # all four read back
+    assert len(exports) == 2  # both read back
     step_file = next((folder / "exported").glob("step-*.bin"))
     step_file.write_bytes(b"not a program")
     again = run()
-    assert len(exports) == 5 and step_file.stat().st_size > 100
+    assert len(exports) == 3 and step_file.stat().st_size > 100
 
     def refuse(*args, **kwargs):  # as for a program with a host callback
         exports.append(1)
@@ -583,9 +655,9 @@ def test_exported_pieces_are_read_back_and_agree(tmp_path, monkeypatch):
     monkeypatch.setattr(jax.export, "export", refuse)
     monkeypatch.setattr(pieces, "enable_compilation_cache", lambda: str(tmp_path / "other"))
     traced = run()
-    assert len(exports) == 9 and len(list((tmp_path / "other" / "exported").glob("*.none"))) == 4
+    assert len(exports) == 5 and len(list((tmp_path / "other" / "exported").glob("*.none"))) == 2
     retraced = run()
-    assert len(exports) == 9  # the refusal is remembered
+    assert len(exports) == 5  # the refusal is remembered
     for r in (written, read, again, traced, retraced):
         assert r.converged and r.iterations == plain.iterations
         for k, v in plain.params.items():

@@ -176,3 +176,13 @@ def test_radiosity_bad_scenes():
         ds.render(furnace, method="radiosity", shading="phong")
     with pytest.raises(ValueError, match="reflectances \\(kd\\) and area-light intensities, not \\['room.n'\\]"):
         ds.fit(furnace, np.ones((24, 24, 3)), ["room.n"], method="radiosity")
+
+
+def test_at_pixels_shows_exactly_those_pixels(cornell, cornell_500):
+    """``RadiosityRenderer.at_pixels``: the same solve, shown on the chosen pixels alone (reference: the full image there)."""
+    scene, _ = cornell
+    image = np.asarray(cornell_500(scene.params)).reshape(-1, 3)
+    idx = np.random.default_rng(1).permutation(image.shape[0])[:50]
+    got = np.asarray(cornell_500.at_pixels(idx)(scene.params))
+    assert got.shape == (50, 3) and np.any(got > 0)
+    np.testing.assert_allclose(got, image[idx], rtol=1e-10, atol=1e-14)

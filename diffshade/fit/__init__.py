@@ -13,5 +13,5 @@ from ._loop import MAX_RESTARTS as MAX_RESTARTS, SOLVERS as SOLVERS
 from ._maps import AbstractMap as AbstractMap, ScaledSimplex as ScaledSimplex, Sigmoid as Sigmoid, Softplus as Softplus
 from ._names import DEFAULT_BOUNDS as DEFAULT_BOUNDS, PARAMETERS as PARAMETERS
 from ._result import FitResult as FitResult
-from ._start import SCAN_EXPONENTS as SCAN_EXPONENTS
+from ._start import SCAN_EXPONENTS as SCAN_EXPONENTS, SCAN_PIXELS as SCAN_PIXELS
 from .plots import convergence_figure as convergence_figure, coordinates as coordinates, demo_figure as demo_figure, residual_figure as residual_figure

@@ -56,10 +56,13 @@ The pieces
 attenuation-shape scans), iterates (``_loop.solve``: the compiled step driven
 from Python, restarts), and reads the uncertainty at the optimum
 (``_uncertainty``, sentences by ``_diagnostics``) into a ``FitResult``
-(``_result``). Two programs are compiled per problem structure besides the
-scan: the forward Jacobian (for the start's loss and scale and for the
-uncertainty) and the solver's step, which reuses one forward Jacobian for its
-normal equations (``_problem.residuals_y``). The first ``fit`` or ``prepare``
+(``_result``). The fitted pixels alone are shaded (``Renderer.at_pixels``).
+Two programs are compiled per problem structure (``_loop.Pieces``): the
+solver's first state and its step, which reuses one forward Jacobian for its
+normal equations (``_problem.residuals_y``); the Jacobian its state holds
+serves the start's loss and scale, a small fit's scan and the uncertainty.
+A large fit's scan adds the forward Jacobian on a subsample of its pixels
+(``_start.SCAN_PIXELS``). The first ``fit`` or ``prepare``
 of a process switches on JAX's persistent compilation cache
 (``diffshade._xla.enable_compilation_cache``; opt out with
 ``DIFFSHADE_JAX_CACHE=0``), so that a second process reads them from disk,
@@ -106,12 +109,11 @@ from .._xla import enable_compilation_cache
 from ..radiosity import prepare as prepare_radiosity
 from ..render import cast_floats, prepare
 from ..scene import Scene
-from ._compile import compiled
 from ._diagnostics import diagnostics
-from ._loop import Solver, Solve, solve, solver_from
-from ._problem import Data, Spec, fitted_values, jacobian_xi, pixel_data
+from ._loop import Pieces, Solver, Solve, solve, solver_from
+from ._problem import Data, Spec, fitted_values, pixel_data
 from ._result import FitResult
-from ._start import column_scale, scan_start
+from ._start import column_scale, scan_pixels, scan_start
 from ._uncertainty import uncertainty
 
 __all__ = ["fit"]
@@ -197,29 +199,31 @@ class _Start(NamedTuple):
     scale: np.ndarray  # y = u * scale
     loss: float  # sum of squared residuals at y0
     start_loss: float  # mean squared residual at the scene's own values
-    compile_seconds: float
     seconds: float
 
 
-def _start(spec: Spec, xi0, data: Data, jac_fn, use_scan: bool, dtype, m_res: int) -> tuple:
+def _start(spec: Spec, xi0, data: Data, pieces: Pieces, use_scan: bool, m_res: int) -> tuple:
     """``(start, data with the solver's scale)``: the scan (if asked), then the column scale at its result."""
-    t0 = time.perf_counter()
-    r, J = jac_fn(jnp.asarray(xi0, dtype), data)
-    start_loss = float(np.sum(np.asarray(r, np.float64) ** 2))
-    xi, compile_s = xi0, 0.0
+    t0, compiling = time.perf_counter(), pieces.compile_seconds
+    r, J = at_xi0 = pieces.evaluate(xi0)
+    start_loss = float(r @ r)
+    xi = np.asarray(xi0, np.float64)
     if use_scan:
-        xi, compile_s = scan_start(spec, xi0, data, dtype)
-        r, J = jac_fn(jnp.asarray(xi, dtype), data)
+        few = scan_pixels(data)  # a large fit scans a subsample of its pixels (``_start``)
+        if few is None:
+            xi = scan_start(spec, xi0, pieces.evaluate, at_xi0)
+        else:
+            xi = scan_start(spec, xi0, pieces.jacobian_on(few))
+        r, J = pieces.evaluate(xi)
     u0 = spec.u_from_xi(xi)
-    scale = column_scale(spec, u0, np.asarray(J, np.float64))
+    scale = column_scale(spec, u0, J)
     # The solver's own vector is in JAX's default float even for a float32 renderer: optimistix's
     # damping terms are default-float Python scalars, and a float64 y keeps its operator's
     # structure consistent (the residuals, the costly part, stay in ``dtype``).
     ydtype = jnp.result_type(float)
     data = data._replace(scale=jnp.asarray(scale, dtype=ydtype))
-    loss = float(np.sum(np.asarray(r, np.float64) ** 2))
-    seconds = time.perf_counter() - t0 - compile_s
-    return _Start(jnp.asarray(u0 * scale, dtype=ydtype), u0, scale, loss, start_loss / m_res, compile_s, seconds), data
+    seconds = time.perf_counter() - t0 - (pieces.compile_seconds - compiling)
+    return _Start(jnp.asarray(u0 * scale, dtype=ydtype), u0, scale, float(r @ r), start_loss / m_res, seconds), data
 
 
 def _history(spec: Spec, run: Solve, scale: np.ndarray, m_res: int) -> list:
@@ -361,25 +365,28 @@ def fit(
     t_geometry = time.perf_counter() - t0
     data = _data(opts, spec, renderers, mask, weights, supersample, allow_negative, huber_delta)
     m_res = sum(int(t.size) for t in data.targets)
-    jac_fn, jac_compile = compiled("jac", functools.partial(jacobian_xi, spec=spec), spec, jnp.asarray(xi0, opts.dtype), data)
+    pieces = Pieces(spec, opts.solver, data, jnp.asarray(spec.u_from_xi(xi0), jnp.result_type(float)), opts.dtype)
     use_scan = opts.init == "scan" or (opts.init == "auto" and any(v.field in ("n", "attenuation") for v in values))
-    start, data = _start(spec, xi0, data, jac_fn, use_scan, opts.dtype, m_res)
+    start, data = _start(spec, xi0, data, pieces, use_scan, m_res)
     scale = start.scale
 
     def on_step(k, loss_value, y):
         progress(k, loss_value / m_res, spec.reported(spec.xi_from_u(np.asarray(y, np.float64) / scale, np)))
 
-    run = solve(spec, opts.solver, data, start.y0, start.loss, start.u0, opts.max_steps, on_step if progress else None)
-    t0 = time.perf_counter()
-    xi_opt = spec.xi_from_u(run.y / scale, np)
-    r_opt, J = (np.asarray(x, np.float64) for x in jac_fn(jnp.asarray(xi_opt, opts.dtype), data))
+    run = solve(spec, pieces, data, start.y0, start.loss, start.u0, opts.max_steps, on_step if progress else None)
+    t0, compiling = time.perf_counter(), pieces.compile_seconds
+    u_opt = run.y / scale
+    xi_opt = spec.xi_from_u(u_opt, np)
+    # the state's residuals and Jacobian at the optimum (in y = u * scale), else evaluated there
+    J = None if run.jacobian is None else spec.jacobian_in_xi(u_opt, run.jacobian * scale)
+    r_opt, J = (run.residual, J) if J is not None else pieces.evaluate(xi_opt)
     found = uncertainty(spec, xi_opt, r_opt, J, opts.f64)
     seconds = {
         "geometry": t_geometry,
         "init": start.seconds,
-        "compile": jac_compile + start.compile_seconds + run.compile_seconds,
+        "compile": pieces.compile_seconds,
         "solve": run.seconds,
-        "uncertainty": time.perf_counter() - t0,
+        "uncertainty": time.perf_counter() - t0 - (pieces.compile_seconds - compiling),
     }
     if method == "radiosity":  # the solve at the optimum, eagerly: an unconverged one warns here
         for k, (r, base) in enumerate(zip(renderers, data.base)):

@@ -14,9 +14,13 @@ non-finite values ends the fit at the last finite iterate, not converged.
 At the optimum, rounding can make every trial step look no better than the
 iterate: a trust-region solver then rejects step after step, shrinking its
 region, and tests its tolerance only on an accepted step (a float32-rounded
-target took 10 such steps after the optimum). So ``STALL`` rejected steps in a
-row after an accepted step that gained less than the solver's ``rtol`` end the
-fit as converged: the iterate cannot change at working precision.
+target took 10 such steps after the optimum, and a float64 demo fit whose last
+accepted step gained 4e-10 of the loss took 19). So ``STALL`` rejected steps in
+a row after an accepted step that gained less than ``STALL_GAIN`` of the loss
+(or the solver's ``rtol``, if larger) end the fit as converged: the iterate
+cannot usefully change. A gain of 1e-8 of the loss ``L = s^2 (m - p)`` is a
+parameter change of about ``1e-4 sqrt(m)`` standard errors, 1% of one at
+m = 1e4 residuals.
 
 Neighbours: _problem.py (the objective), _maps.py (``saturated``), _fit.py.
 """
@@ -36,9 +40,9 @@ import numpy as np
 import optimistix as optx
 
 from ._compile import compiled
-from ._problem import Data, Spec, objective
+from ._problem import Data, Spec, jacobian_xi, objective
 
-__all__ = ["SOLVERS", "MAX_RESTARTS", "Solver", "solver_from", "Solve", "solve"]
+__all__ = ["SOLVERS", "MAX_RESTARTS", "Solver", "solver_from", "Pieces", "Solve", "solve"]
 
 #: Solver shorthands accepted by ``fit(solver=...)``.
 SOLVERS = ("lm", "gauss_newton", "dogleg", "bfgs")
@@ -84,17 +88,16 @@ def solver_from(solver, rtol: float, atol: float) -> Solver:
 
 def _state(y, data: Data, spec: Spec, solver):
     fn = functools.partial(objective, spec=spec)
-    f_struct, aux_struct = jax.eval_shape(lambda: fn(y, data))
-    return fn, solver.init(fn, y, data, {}, f_struct, aux_struct, frozenset())
+    # the objective's output structure, known without tracing the shading stage for it
+    f_struct = jax.ShapeDtypeStruct(() if spec.minimiser else (sum(int(t.size) for t in data.targets),), y.dtype)
+    return fn, solver.init(fn, y, data, {}, f_struct, None, frozenset())
 
 
 def _leaves(y, state) -> tuple:
     return tuple(jax.tree_util.tree_leaves(eqx.filter((y, state), eqx.is_array)))
 
 
-#: The members of ``optx.RESULTS`` (optimistix's and lineax's), in the order of their codes: the
-#: compiled pieces return a result as its index here (0: successful), a plain integer array, so
-#: that their outputs are plain arrays and tuples (what ``jax.export`` serialises, ``_compile``).
+#: The members of ``optx.RESULTS`` (optimistix's and lineax's) this module names in messages.
 _RESULT_NAMES = tuple(
     n for n in ("successful", "max_steps_reached", "singular", "breakdown", "stagnation", "conlim", "nonfinite_input",
                 "nonlinear_max_steps_reached", "nonlinear_divergence", "nonfinite") if hasattr(optx.RESULTS, n)
@@ -102,19 +105,22 @@ _RESULT_NAMES = tuple(
 
 
 def _result_code(result):
-    """The index of ``result`` in ``_RESULT_NAMES`` (``len(_RESULT_NAMES)`` for a member not listed there)."""
-    hits = jnp.stack([result == getattr(optx.RESULTS, n) for n in _RESULT_NAMES] + [jnp.array(True)])
-    return jnp.argmax(hits).astype(jnp.int32)
+    """A result as a plain integer array, its enumeration's one leaf (0: successful).
+
+    The compiled pieces return plain arrays and tuples (what ``jax.export``
+    serialises, ``_compile``); ``_result_message`` reads the code back.
+    """
+    return jax.tree_util.tree_leaves(result)[0].astype(jnp.int32)
 
 
 def _result_message(code: int) -> str:
     """What a result code of the compiled pieces means: the member's name and optimistix's message."""
-    code = int(code)
-    if code >= len(_RESULT_NAMES):
-        return "an optimistix result this version of diffshade does not know"
-    name = _RESULT_NAMES[code]
-    message = optx.RESULTS[getattr(optx.RESULTS, name)]
-    return f"{name}: {message}" if message else name
+    for name in _RESULT_NAMES:
+        member = getattr(optx.RESULTS, name)
+        if int(jax.tree_util.tree_leaves(member)[0]) == int(code):
+            message = optx.RESULTS[member]
+            return f"{name}: {message}" if message else name
+    return "an optimistix result this version of diffshade does not know"
 
 
 def _loss(state, y, data: Data, spec: Spec):
@@ -134,12 +140,24 @@ def _loss(state, y, data: Data, spec: Spec):
     return 2.0 * out if spec.minimiser else jnp.sum(out * out)
 
 
+def _residual_jacobian(state):
+    """``(residuals, Jacobian)`` at the accepted iterate, where the state keeps them (the Gauss-Newton family); else ``(None, None)``."""
+    f_info = getattr(state, "f_info", None)
+    if isinstance(f_info, optx.FunctionInfo.ResidualJac):
+        return f_info.residual, f_info.jac.as_matrix()
+    return None, None
+
+
 def _step(leaves, data: Data, *, spec: Spec, solver):
-    """One solver step on the state's array leaves: ``(leaves, done, result code, loss)``.
+    """One solver step on the state's array leaves: ``(leaves, done, result code, loss, residuals, Jacobian)``.
 
     The state also holds static parts (the Jacobian operator's jaxpr), which cannot
     cross a jit boundary: they are rebuilt here by ``solver.init`` on the traced y
     and combined with the leaves, as optimistix's own loop does inside one trace.
+    The residuals and their Jacobian in y at the accepted iterate are the
+    state's own (``_residual_jacobian``; None for a minimiser): the fit reads its
+    start's scale, its scan and its uncertainty from them (``Pieces.evaluate``),
+    so that no other program traces the shading stage.
     """
     y = leaves[0]
     fn, state0 = _state(y, data, spec, solver)
@@ -147,7 +165,7 @@ def _step(leaves, data: Data, *, spec: Spec, solver):
     y, state = eqx.combine(jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(dynamic0), leaves), static)
     y, state, _ = solver.step(fn, y, data, {}, state, frozenset())
     done, result = solver.terminate(fn, y, data, {}, state, frozenset())
-    return _leaves(y, state), done, _result_code(result), _loss(state, y, data, spec)
+    return (_leaves(y, state), done, _result_code(result), _loss(state, y, data, spec), *_residual_jacobian(state))
 
 
 class _Run(NamedTuple):
@@ -159,6 +177,8 @@ class _Run(NamedTuple):
     result: int  # the solver's result code (``_result_message``); 0: successful
     losses: np.ndarray  # (steps + 1,) sums of squared residuals
     iterates: np.ndarray  # (steps + 1, p) solver coordinates y
+    residual: object  # at y, from the solver's state (a device array), or None
+    jacobian: object  # dr/dy at y, likewise
 
 
 def _first(y0, data: Data, *, spec: Spec, solver) -> tuple:
@@ -174,12 +194,13 @@ def _first(y0, data: Data, *, spec: Spec, solver) -> tuple:
 
 
 #: Steps in a row that leave the iterate unchanged (rejected trial steps) before a fit whose last
-#: accepted step changed the loss by less than the solver's rtol is called converged (module docstring).
+#: accepted step changed the loss by less than ``STALL_GAIN`` (relative) is called converged (module docstring).
 STALL = 3
+STALL_GAIN = 1e-8
 
 
 def _stalled(ys: list, losses: list, rtol) -> bool:
-    """The last ``STALL`` steps were rejected, and the accepted one before them gained less than ``rtol``."""
+    """The last ``STALL`` steps were rejected, and the accepted one before them gained less than ``max(rtol, STALL_GAIN)``."""
     if rtol is None or len(ys) < STALL + 2:
         return False
     if not all(np.array_equal(ys[-1], y) for y in ys[-STALL - 1 : -1]):
@@ -187,14 +208,14 @@ def _stalled(ys: list, losses: list, rtol) -> bool:
     k = len(ys) - STALL - 1  # the last accepted iterate, and the one before it
     while k > 0 and np.array_equal(ys[k], ys[k - 1]):
         k -= 1
-    return k > 0 and losses[k - 1] - losses[k] <= rtol * abs(losses[k])
+    return k > 0 and losses[k - 1] - losses[k] <= max(rtol, STALL_GAIN) * abs(losses[k])
 
 
 def _iterate(first: tuple, step_fn, start_loss: float, data: Data, max_steps: int, on_step, rtol=None) -> _Run:
     leaves, done, result = first
-    ys, losses, k = [np.asarray(leaves[0])], [start_loss], 0
+    ys, losses, k, r, J = [np.asarray(leaves[0])], [start_loss], 0, None, None
     while not bool(done) and k < max_steps:
-        leaves, done, result, loss = step_fn(leaves, data)
+        leaves, done, result, loss, r, J = step_fn(leaves, data)
         k += 1
         ys.append(np.asarray(leaves[0]))
         losses.append(float(loss))
@@ -202,7 +223,58 @@ def _iterate(first: tuple, step_fn, start_loss: float, data: Data, max_steps: in
             on_step(k, losses[-1], ys[-1])
         if _stalled(ys, losses, rtol):
             done = True
-    return _Run(np.asarray(leaves[0]), k, bool(done), int(result), np.array(losses), np.stack(ys))
+    return _Run(np.asarray(leaves[0]), k, bool(done), int(result), np.array(losses), np.stack(ys), r, J)
+
+
+class Pieces:
+    """The compiled programs of one fit: the solver's first state and its step, and what they evaluate.
+
+    ``evaluate(xi)`` gives the residuals and their Jacobian in the physical
+    coordinates ``xi`` from the step itself: the first state at ``u(xi)`` (with
+    the solver's scale at 1), whose first step is always accepted and leaves the
+    residuals and the Jacobian at that point in the state (``_step``). So the
+    scan, the start's scale and the uncertainty need no program of their own;
+    a minimiser (BFGS), whose state holds no Jacobian, compiles the forward
+    Jacobian (``_problem.jacobian_xi``) on first use instead.
+    """
+
+    def __init__(self, spec: Spec, solver: Solver, data: Data, y_example, dtype):
+        self.spec, self.solver, self.dtype = spec, solver, dtype
+        key = (spec, solver.solver)
+        self.first, c1 = compiled("first", functools.partial(_first, spec=spec, solver=solver.solver), key, y_example, data)
+        leaves = self.first(y_example, data)[0]
+        self.step, c2 = compiled("step", functools.partial(_step, spec=spec, solver=solver.solver), key, leaves, data)
+        self.compile_seconds = c1 + c2
+        self._unit = data._replace(scale=jnp.ones_like(data.scale))
+
+    def evaluate(self, xi) -> tuple:
+        """``(r, J)`` as float64 numpy arrays: the residuals at ``xi`` and ``dr/dxi``."""
+        xi = np.asarray(xi, np.float64)
+        u = self.spec.u_from_xi(xi)
+        if not self.solver.minimiser and np.all(np.isfinite(u)):
+            leaves = self.first(jnp.asarray(u, dtype=self._unit.scale.dtype), self._unit)[0]
+            _, _, _, _, r, J = self.step(leaves, self._unit)
+            if J is not None:
+                J_xi = self.spec.jacobian_in_xi(u, np.asarray(J, np.float64))
+                if J_xi is not None:
+                    return np.asarray(r, np.float64), J_xi
+        return self.jacobian(xi)
+
+    def jacobian(self, xi, data: Data | None = None) -> tuple:
+        """``(r, dr/dxi)`` by the forward Jacobian on ``data`` (default the fit's)."""
+        return self.jacobian_on(self._unit if data is None else data)(xi)
+
+    def jacobian_on(self, data: Data):
+        """``xi -> (r, dr/dxi)`` by the forward Jacobian on ``data``, compiled now (once per shape)."""
+        example = (jnp.asarray(np.zeros(sum(self.spec.sizes)), self.dtype), data)
+        fn, c = compiled("jac", functools.partial(jacobian_xi, spec=self.spec), self.spec, *example)
+        self.compile_seconds += c
+
+        def evaluate(xi):
+            r, J = fn(jnp.asarray(xi, self.dtype), data)
+            return np.asarray(r, np.float64), np.asarray(J, np.float64)
+
+        return evaluate
 
 
 class Solve(NamedTuple):
@@ -214,8 +286,9 @@ class Solve(NamedTuple):
     why: str  # why it stopped, when not converged
     losses: np.ndarray  # (steps + 1,) sums of squared residuals
     iterates: np.ndarray  # (steps + 1, p)
-    compile_seconds: float
     seconds: float
+    residual: np.ndarray | None  # at y, from the solver's state, where it keeps it
+    jacobian: np.ndarray | None  # dr/dy at y, likewise
 
 
 def _saturated(spec: Spec, u: np.ndarray) -> np.ndarray:
@@ -235,22 +308,18 @@ def _finite_prefix(run: _Run, solver_name: str) -> tuple:
         stacklevel=4,
     )
     iterates = run.iterates[: last + 1]
-    return run._replace(y=iterates[last], steps=last, losses=run.losses[: last + 1], iterates=iterates), False
+    return run._replace(y=iterates[last], steps=last, losses=run.losses[: last + 1], iterates=iterates, residual=None, jacobian=None), False
 
 
-def solve(spec: Spec, solver: Solver, data: Data, y0, start_loss: float, u0: np.ndarray, max_steps: int, on_step) -> Solve:
+def solve(spec: Spec, pieces: Pieces, data: Data, y0, start_loss: float, u0: np.ndarray, max_steps: int, on_step) -> Solve:
     """Iterate from ``y0`` (``u0``: its unconstrained coordinates), restarting saturated coordinates."""
-    key = (spec, solver.solver)
-    first_fn, c1 = compiled("first", functools.partial(_first, spec=spec, solver=solver.solver), key, y0, data)
-    first = first_fn(y0, data)
-    step_fn, c2 = compiled("step", functools.partial(_step, spec=spec, solver=solver.solver), key, first[0], data)
-    compile_s = c1 + c2
+    solver = pieces.solver
     scale = np.asarray(data.scale, np.float64)
     offset = [0]  # steps already reported, so a restart's progress lines continue the count
     report = None if on_step is None else (lambda k, loss, y: on_step(k + offset[0], loss, y))
     t0 = time.perf_counter()
     rtol = getattr(solver.solver, "rtol", None)  # optimistix's solvers have one; a user's may not
-    run = _iterate(first, step_fn, start_loss, data, max_steps, report, rtol)
+    run = _iterate(pieces.first(y0, data), pieces.step, start_loss, data, max_steps, report, rtol)
     for _ in range(MAX_RESTARTS):
         u_now = np.asarray(run.y, np.float64) / scale
         stuck = _saturated(spec, u_now)
@@ -259,7 +328,7 @@ def solve(spec: Spec, solver: Solver, data: Data, y0, start_loss: float, u0: np.
         offset[0] = run.steps
         y_try = jnp.asarray(np.where(stuck, u0, u_now) * scale, y0.dtype)
         # the restart's own start loss is never reported: its history continues the first run's
-        again = _iterate(first_fn(y_try, data), step_fn, np.nan, data, max_steps, report, rtol)
+        again = _iterate(pieces.first(y_try, data), pieces.step, np.nan, data, max_steps, report, rtol)
         if not (again.steps and again.losses[-1] < run.losses[-1] * (1.0 - 1e-9)):
             break
         run = again._replace(
@@ -270,4 +339,6 @@ def solve(spec: Spec, solver: Solver, data: Data, y0, start_loss: float, u0: np.
     seconds = time.perf_counter() - t0
     run, converged = _finite_prefix(run, solver.name)
     why = "the step limit" if run.steps >= max_steps else f"solver result {_result_message(run.result)!r}"
-    return Solve(np.asarray(run.y, np.float64), run.steps, bool(converged), why, run.losses, run.iterates, compile_s, seconds)
+    held = run.steps > 0 and run.jacobian is not None  # after a step, the state's (r, J) are at run.y
+    r, J = (np.asarray(run.residual, np.float64), np.asarray(run.jacobian, np.float64)) if held else (None, None)
+    return Solve(np.asarray(run.y, np.float64), run.steps, bool(converged), why, run.losses, run.iterates, seconds, r, J)

@@ -93,6 +93,30 @@ class Spec(NamedTuple):
     def u_from_xi(self, xi) -> np.ndarray:
         return np.concatenate([v.map.inverse(x) for v, x in zip(self.values, self.split(np.asarray(xi, np.float64)))])
 
+    def jacobian_u(self, u) -> np.ndarray:
+        """(p, p) ``d xi / d u`` at ``u``: block diagonal, one block per value (numpy)."""
+        p = sum(self.sizes)
+        out, k = np.zeros((p, p)), 0
+        for v, uu in zip(self.values, self.split(np.asarray(u, np.float64))):
+            out[k : k + v.size, k : k + v.size] = v.map.jacobian(uu)
+            k += v.size
+        return out
+
+    def jacobian_in_xi(self, u, J_u) -> np.ndarray | None:
+        """``J_u (d xi / d u)^-1``: a Jacobian in ``u`` taken to ``xi``; None where a map is flat to rounding.
+
+        The maps act value by value, so ``d xi / d u`` is block diagonal with
+        blocks of at most 2 x 2 and its inverse exact to rounding (a diagonal
+        block inverts entry by entry); where it is singular or leaves non-finite
+        values (a coordinate saturated past float range) the caller evaluates in ``xi``.
+        """
+        with np.errstate(all="ignore"):
+            try:
+                out = np.asarray(J_u, np.float64) @ np.linalg.inv(self.jacobian_u(u))
+            except np.linalg.LinAlgError:
+                return None
+        return out if np.all(np.isfinite(out)) else None
+
     def reported(self, xi) -> dict:
         """name -> reported value (``float`` for one component, else ``np.ndarray``)."""
         out = {}

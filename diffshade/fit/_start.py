@@ -10,29 +10,32 @@ squares; the best point is kept. Exponents: ``SCAN_EXPONENTS`` (log-spaced 1 to
 simplex ``c + l + q = S`` (``SIMPLEX_STEPS``), since from the inverse-square
 default a joint fit with kd otherwise slides into a corner.
 
+Each grid point costs one evaluation of the residuals and their Jacobian,
+``evaluate(xi) -> (r, J)``; the linear least squares are a few-by-few problem
+solved here in numpy. The scan needs to find the right region, not the
+optimum, so it looks at no more than ``SCAN_PIXELS`` of the fitted pixels of
+each target: every k-th in raster order, an even spread over the image, by the
+forward Jacobian on those (``scan_pixels``, ``_loop.Pieces.jacobian``). A
+smaller fit scans all its pixels with the solver's own step
+(``_loop.Pieces.evaluate``), which compiles nothing more.
+
 ``column_scale`` then sets the solver's coordinates ``y = u * scale`` from the
 Jacobian's column norms at the start, so that Levenberg-Marquardt's damping
 treats every coordinate alike whatever its units.
 
-Neighbours: _problem.py (residuals, the records), _compile.py (the compiled
-scan), _fit.py (the caller).
+Neighbours: _problem.py (the records), _loop.py (``Pieces``), _fit.py (the caller).
 """
 
 from __future__ import annotations
 
-import functools
-
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from .._xla import device_array
-from ._compile import compiled
 from ._maps import ScaledSimplex
 from ._names import LINEAR_FIELDS
-from ._problem import Data, Spec, residuals_xi
+from ._problem import Data, Spec
 
-__all__ = ["SCAN_EXPONENTS", "SIMPLEX_STEPS", "SCAN_PIXELS", "scan_start", "column_scale", "simplex_grid"]
+__all__ = ["SCAN_EXPONENTS", "SIMPLEX_STEPS", "SCAN_PIXELS", "scan_start", "scan_pixels", "column_scale", "simplex_grid"]
 
 #: Exponents tried by the ``"scan"`` start (log-spaced, ratio sqrt 2).
 SCAN_EXPONENTS = tuple(float(x) for x in np.geomspace(1.0, 1024.0, 21))
@@ -42,42 +45,25 @@ SCAN_EXPONENTS = tuple(float(x) for x in np.geomspace(1.0, 1024.0, 21))
 SIMPLEX_STEPS = 10
 
 #: At most this many fitted pixels per target take part in the scan (module docstring): each
-#: candidate costs a Jacobian, and 21 candidates on a 128 x 128 fit were most of its start.
+#: grid point costs a Jacobian, and 22 of them on a 128 x 128 fit were most of its start.
 SCAN_PIXELS = 2048
 
 
-def _scan(xi, candidates, index, lin, lo, hi, data: Data, *, spec: Spec):
-    """For every candidate value of ``xi[index]``: the linear coefficients by least squares (clipped), and the loss.
-
-    The image is jointly linear in the material coefficients (ka, kd, ks) at fixed
-    exponent and lights, so one Gauss-Newton step from anywhere is their exact
-    least-squares solution; ``pinv`` gives the minimum-norm one when the pixels do
-    not determine them all.
-
-    Returns ``(best xi, losses)``; the first candidate is the current value.
-    """
-
-    def one(value):
-        trial = xi.at[index].set(value)
-
-        def r_of(values):
-            return residuals_xi(trial.at[lin].set(values), data, spec)
-
-        x = trial[lin]
-        if lin.shape[0]:
-            r, lin_fn = jax.linearize(r_of, x)  # one trace of the shading stage, its Jacobian by vmap
-            J = jax.vmap(lin_fn, out_axes=1)(jnp.eye(x.shape[0], dtype=x.dtype))
-            step = -jnp.linalg.pinv(J.T @ J, hermitian=True) @ (J.T @ r)
-            new = jnp.clip(x + step, lo, hi)
-            trial = trial.at[lin].set(new)
-            r = r + J @ (new - x)  # exact: the residuals are linear in these (approximate under Huber)
-        else:
-            r = r_of(x)
-        loss = jnp.sum(r * r)
-        return jnp.where(jnp.isfinite(loss), loss, jnp.inf), trial
-
-    losses, trials = jax.lax.map(one, candidates)
-    return trials[jnp.argmin(losses)], losses
+def scan_pixels(data: Data, limit: int | None = None) -> Data | None:
+    """``data`` on every k-th fitted pixel of each target, at most ``limit`` (``SCAN_PIXELS``) of them; None where no target has more."""
+    limit = SCAN_PIXELS if limit is None else int(limit)
+    if all(t.shape[0] <= limit for t in data.targets):
+        return None
+    renderers, targets, sqrtw = [], [], []
+    for r, t, w in zip(data.renderers, data.targets, data.sqrtw):
+        if t.shape[0] <= limit:
+            renderers.append(r), targets.append(t), sqrtw.append(w)
+            continue
+        keep = np.arange(0, t.shape[0], -(-t.shape[0] // limit))
+        renderers.append(r.at_pixels(keep))
+        targets.append(device_array(np.asarray(t)[keep]))  # on the host: an eager gather would compile
+        sqrtw.append(device_array(np.asarray(w)[keep]))
+    return data._replace(renderers=tuple(renderers), targets=tuple(targets), sqrtw=tuple(sqrtw))
 
 
 def simplex_grid(total: float, steps: int = SIMPLEX_STEPS) -> np.ndarray:
@@ -100,7 +86,7 @@ def _candidates(value, current: np.ndarray) -> np.ndarray | None:
     return None
 
 
-def _linear_coordinates(spec: Spec, dtype):
+def _linear_coordinates(spec: Spec) -> tuple:
     """Indices of the linear coordinates (ka, kd, ks) and their clip bounds."""
     offsets = np.cumsum((0,) + spec.sizes)
     lin, lo, hi = [], [], []
@@ -110,54 +96,56 @@ def _linear_coordinates(spec: Spec, dtype):
             lin.extend(range(offsets[i], offsets[i + 1]))
             lo.extend(a)
             hi.extend(b)
-    return jnp.asarray(np.array(lin, dtype=np.int32)), jnp.asarray(np.array(lo), dtype), jnp.asarray(np.array(hi), dtype)
+    return np.array(lin, dtype=np.int64), np.array(lo, dtype=np.float64), np.array(hi, dtype=np.float64)
 
 
-def _scan_pixels(data: Data, limit: int = SCAN_PIXELS) -> Data:
-    """``data`` on every k-th fitted pixel of each target, at most ``limit`` of them (``Renderer.at_pixels``)."""
-    if all(t.shape[0] <= limit for t in data.targets):
-        return data
-    renderers, targets, sqrtw = [], [], []
-    for r, t, w in zip(data.renderers, data.targets, data.sqrtw):
-        if t.shape[0] <= limit:
-            renderers.append(r), targets.append(t), sqrtw.append(w)
-            continue
-        keep = np.arange(0, t.shape[0], -(-t.shape[0] // limit))
-        renderers.append(r.at_pixels(keep))
-        targets.append(device_array(np.asarray(t)[keep]))  # on the host: an eager gather would compile
-        sqrtw.append(device_array(np.asarray(w)[keep]))
-    return data._replace(renderers=tuple(renderers), targets=tuple(targets), sqrtw=tuple(sqrtw))
+def _linear_solve(trial, r, J, lin, lo, hi) -> tuple:
+    """``(trial, loss)`` with the linear coordinates at their least-squares values (clipped), from ``r``, ``J`` at ``trial``.
 
-
-def scan_start(spec: Spec, xi, data: Data, dtype) -> tuple:
-    """``(xi, seconds compiling)``: the start improved by the scans (module docstring), on at most ``SCAN_PIXELS`` pixels.
-
-    ``xi`` is returned unchanged when no value is scanned.
+    The image is jointly linear in the material coefficients (ka, kd, ks) at fixed
+    exponent and lights, so one Gauss-Newton step from anywhere is their exact
+    least-squares solution (approximate under Huber's loss); ``pinv`` gives the
+    minimum-norm one when the pixels do not determine them all.
     """
-    data = _scan_pixels(data)
+    if lin.size:
+        x, Jl = trial[lin], J[:, lin]
+        step = -np.linalg.pinv(Jl.T @ Jl, hermitian=True) @ (Jl.T @ r)
+        new = np.clip(x + step, lo, hi)
+        trial = trial.copy()
+        trial[lin] = new
+        r = r + Jl @ (new - x)
+    loss = float(r @ r)
+    return trial, loss if np.isfinite(loss) else np.inf
+
+
+def scan_start(spec: Spec, xi, evaluate, at_xi=None) -> np.ndarray:
+    """The start ``xi`` improved by the scans (module docstring); unchanged when no value is scanned.
+
+    ``evaluate(xi) -> (r, J)`` gives the residuals and their Jacobian in ``xi``;
+    ``at_xi``, if given, is its value at ``xi`` itself (the first candidate of
+    the first scan), so that it is not evaluated twice.
+    """
     offsets = np.cumsum((0,) + spec.sizes)
-    lin, lo, hi = _linear_coordinates(spec, dtype)
-    xi = jnp.asarray(xi, dtype)
-    compile_s = 0.0
+    lin, lo, hi = _linear_coordinates(spec)
+    xi = np.asarray(xi, np.float64)
     for i, v in enumerate(spec.values):
-        cands = _candidates(v, np.asarray(xi[offsets[i] : offsets[i + 1]], np.float64))
+        cands = _candidates(v, xi[offsets[i] : offsets[i + 1]])
         if cands is None:
             continue
-        index = jnp.arange(offsets[i], offsets[i + 1], dtype=jnp.int32)
-        example = (xi, jnp.asarray(cands, dtype), index, lin, lo, hi, data)
-        scan_fn, c = compiled("scan", functools.partial(_scan, spec=spec), spec, *example)
-        compile_s += c
-        xi, _ = scan_fn(*example)
-    return np.asarray(xi, np.float64), compile_s
+        best, best_loss = xi, np.inf
+        for k, c in enumerate(cands):
+            trial = xi.copy()
+            trial[offsets[i] : offsets[i + 1]] = c
+            r, J = at_xi if (k == 0 and at_xi is not None) else evaluate(trial)
+            trial, loss = _linear_solve(trial, r, J, lin, lo, hi)
+            if loss < best_loss:  # the first of equal losses, as an argmin
+                best, best_loss = trial, loss
+        xi, at_xi = best, None
+    return xi
 
 
 def column_scale(spec: Spec, u: np.ndarray, J_xi: np.ndarray) -> np.ndarray:
     """(p,) column norms of the Jacobian in ``u`` at the start (1 where a column is 0 or not finite)."""
-    p = u.size
-    dxi_du, k = np.zeros((p, p)), 0
-    for v, uu in zip(spec.values, spec.split(u)):
-        dxi_du[k : k + v.size, k : k + v.size] = v.map.jacobian(uu)
-        k += v.size
-    colnorm = np.linalg.norm(np.asarray(J_xi, np.float64) @ dxi_du, axis=0)
+    colnorm = np.linalg.norm(np.asarray(J_xi, np.float64) @ spec.jacobian_u(u), axis=0)
     scale = np.where(colnorm > 0, colnorm, 1.0)
     return np.where(np.isfinite(scale), scale, 1.0)
