@@ -9,6 +9,7 @@ fixed XLA needs one change here.
 from __future__ import annotations
 
 import os
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -153,7 +154,12 @@ def enable_compilation_cache() -> str | None:
     folder = choice or _default_cache_dir()
     try:
         os.makedirs(folder, exist_ok=True)
-    except OSError:  # a read-only home: compile as without a cache
+    except OSError as err:  # a read-only home, say: compile as without a cache, and say so
+        warnings.warn(
+            f"diffshade: cannot create the compilation cache folder {folder!r} ({err.strerror or err}); "
+            f"every process compiles again. Set {CACHE_ENV}=/a/writable/folder, or {CACHE_ENV}=0 to silence this.",
+            stacklevel=3,
+        )
         return None
     jax.config.update("jax_compilation_cache_dir", folder)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)

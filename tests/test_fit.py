@@ -99,15 +99,16 @@ def test_high_exponent_from_a_low_start(sharp_target):
 def test_high_exponent_from_a_low_start_scanning_a_subsample(sharp_target, monkeypatch):
     """The same fit when the scan sees only every k-th fitted pixel (``_start.SCAN_PIXELS``; here 256 of ~1500).
 
-    A large fit scans a subsample by the forward Jacobian; the solver then fits
-    every pixel, so the answer must be as exact, and the scan's start as close.
+    A large fit scans a subsample with the shading stage alone (the linear
+    coordinates' columns as differences); the solver then fits every pixel, so
+    the answer must be as exact, and the scan's start as close.
     """
     start_mod = importlib.import_module("diffshade.fit._start")
     loop_mod = importlib.import_module("diffshade.fit._loop")
     monkeypatch.setattr(start_mod, "SCAN_PIXELS", 256)
     used = []
-    real = loop_mod.Pieces.jacobian_on
-    monkeypatch.setattr(loop_mod.Pieces, "jacobian_on", lambda self, data: used.append(data.targets[0].shape[0]) or real(self, data))
+    real = loop_mod.Pieces.residuals_on
+    monkeypatch.setattr(loop_mod.Pieces, "residuals_on", lambda self, data, count: used.append(data.targets[0].shape[0]) or real(self, data, count))
     scene, target = sharp_target
     start = _with_material(scene, ka=0.5, kd=0.5, ks=0.1, n=5.0)
     r = fit(start, target, ["ka", "kd", "ks", "n"])
@@ -607,6 +608,22 @@ def test_compilation_cache_switch(tmp_path, monkeypatch):
     finally:
         for k, v in saved.items():
             jax.config.update(k, v)
+
+
+def test_compilation_cache_folder_that_cannot_be_made_warns(tmp_path, monkeypatch):
+    """A cache folder that cannot be created (under a file, here) is a warning naming it, and no cache; not silence."""
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    saved = jax.config.jax_compilation_cache_dir
+    try:
+        jax.config.update("jax_compilation_cache_dir", None)
+        monkeypatch.setenv("DIFFSHADE_JAX_CACHE", str(blocker / "jax"))
+        monkeypatch.setattr(_xla, "_cache", {"checked": False, "dir": None})
+        with pytest.warns(UserWarning, match="cannot create the compilation cache folder .*a_file"):
+            assert _xla.enable_compilation_cache() is None
+        assert jax.config.jax_compilation_cache_dir is None
+    finally:
+        jax.config.update("jax_compilation_cache_dir", saved)
 
 
 def test_exported_pieces_are_read_back_and_agree(tmp_path, monkeypatch):

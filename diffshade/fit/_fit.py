@@ -61,7 +61,7 @@ Two programs are compiled per problem structure (``_loop.Pieces``): the
 solver's first state and its step, which reuses one forward Jacobian for its
 normal equations (``_problem.residuals_y``); the Jacobian its state holds
 serves the start's loss and scale, a small fit's scan and the uncertainty.
-A large fit's scan adds the forward Jacobian on a subsample of its pixels
+A large fit's scan adds the shading stage alone on a subsample of its pixels
 (``_start.SCAN_PIXELS``). The first ``fit`` or ``prepare``
 of a process switches on JAX's persistent compilation cache
 (``diffshade._xla.enable_compilation_cache``; opt out with
@@ -113,7 +113,7 @@ from ._diagnostics import diagnostics
 from ._loop import Pieces, Solver, Solve, solve, solver_from
 from ._problem import Data, Spec, fitted_values, pixel_data
 from ._result import FitResult
-from ._start import column_scale, scan_pixels, scan_start
+from ._start import column_scale, linear_columns, linear_coordinates, scan_pixels, scan_start
 from ._uncertainty import uncertainty
 
 __all__ = ["fit"]
@@ -202,18 +202,25 @@ class _Start(NamedTuple):
     seconds: float
 
 
+def _columns(evaluated, lin) -> tuple:
+    """``(r, J[:, lin])`` of an evaluation ``(r, J)``: what the scan reads."""
+    r, J = evaluated
+    return r, J[:, lin]
+
+
 def _start(spec: Spec, xi0, data: Data, pieces: Pieces, use_scan: bool, m_res: int) -> tuple:
     """``(start, data with the solver's scale)``: the scan (if asked), then the column scale at its result."""
     t0, compiling = time.perf_counter(), pieces.compile_seconds
-    r, J = at_xi0 = pieces.evaluate(xi0)
+    r, J = pieces.evaluate(xi0)
     start_loss = float(r @ r)
     xi = np.asarray(xi0, np.float64)
     if use_scan:
+        lin = linear_coordinates(spec)
         few = scan_pixels(data)  # a large fit scans a subsample of its pixels (``_start``)
-        if few is None:
-            xi = scan_start(spec, xi0, pieces.evaluate, at_xi0)
-        else:
-            xi = scan_start(spec, xi0, pieces.jacobian_on(few))
+        if few is None:  # the solver's step, and its values at xi0 for the first grid point
+            xi = scan_start(spec, xi0, lambda x: _columns(pieces.evaluate(x), lin), _columns((r, J), lin))
+        else:  # the shading stage alone at xi and one step along each linear coordinate
+            xi = scan_start(spec, xi0, linear_columns(spec, pieces.residuals_on(few, 1 + lin.size)))
         r, J = pieces.evaluate(xi)
     u0 = spec.u_from_xi(xi)
     scale = column_scale(spec, u0, J)

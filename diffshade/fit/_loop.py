@@ -40,7 +40,7 @@ import numpy as np
 import optimistix as optx
 
 from ._compile import compiled
-from ._problem import Data, Spec, jacobian_xi, objective
+from ._problem import Data, Spec, jacobian_xi, objective, residuals_at
 
 __all__ = ["SOLVERS", "MAX_RESTARTS", "Solver", "solver_from", "Pieces", "Solve", "solve"]
 
@@ -235,7 +235,8 @@ class Pieces:
     residuals and the Jacobian at that point in the state (``_step``). So the
     scan, the start's scale and the uncertainty need no program of their own;
     a minimiser (BFGS), whose state holds no Jacobian, compiles the forward
-    Jacobian (``_problem.jacobian_xi``) on first use instead.
+    Jacobian (``_problem.jacobian_xi``) on first use instead. ``residuals_on``
+    compiles the shading stage alone at a batch of points, for a large fit's scan.
     """
 
     def __init__(self, spec: Spec, solver: Solver, data: Data, y_example, dtype):
@@ -275,6 +276,13 @@ class Pieces:
             return np.asarray(r, np.float64), np.asarray(J, np.float64)
 
         return evaluate
+
+    def residuals_on(self, data: Data, count: int):
+        """``points (count, p) -> (count, m)`` residuals on ``data`` (``_problem.residuals_at``), compiled now."""
+        example = (jnp.asarray(np.zeros((count, sum(self.spec.sizes))), self.dtype), data)
+        fn, c = compiled("residuals", functools.partial(residuals_at, spec=self.spec), self.spec, *example)
+        self.compile_seconds += c
+        return lambda points: np.asarray(fn(jnp.asarray(points, self.dtype), data), np.float64)
 
 
 class Solve(NamedTuple):

@@ -34,7 +34,7 @@ from .._numerics import safe_sqrt
 from ._maps import AbstractMap, ScaledSimplex, Sigmoid, Softplus
 from ._names import RGB_FIELDS, Loc, bounds_for, replace, resolve, start_value
 
-__all__ = ["Value", "Spec", "Data", "fitted_values", "pixel_data", "residuals_xi", "residuals_y", "jacobian_xi", "huber_residual"]
+__all__ = ["Value", "Spec", "Data", "fitted_values", "pixel_data", "residuals_xi", "residuals_at", "residuals_y", "jacobian_xi", "huber_residual"]
 
 
 class Value(NamedTuple):
@@ -306,6 +306,11 @@ def residuals_xi(xi, data: Data, spec: Spec):
     if spec.huber:
         r = huber_residual(r, data.huber_delta)
     return r
+
+
+def residuals_at(points, data: Data, spec: Spec):
+    """(B, m) residuals at each row of ``points`` (B, p): the shading stage alone, no derivatives."""
+    return jax.vmap(lambda xi: residuals_xi(xi, data, spec))(points)
 
 
 def jacobian_xi(xi, data: Data, spec: Spec):

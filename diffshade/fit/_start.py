@@ -10,14 +10,19 @@ squares; the best point is kept. Exponents: ``SCAN_EXPONENTS`` (log-spaced 1 to
 simplex ``c + l + q = S`` (``SIMPLEX_STEPS``), since from the inverse-square
 default a joint fit with kd otherwise slides into a corner.
 
-Each grid point costs one evaluation of the residuals and their Jacobian,
-``evaluate(xi) -> (r, J)``; the linear least squares are a few-by-few problem
-solved here in numpy. The scan needs to find the right region, not the
-optimum, so it looks at no more than ``SCAN_PIXELS`` of the fitted pixels of
-each target: every k-th in raster order, an even spread over the image, by the
-forward Jacobian on those (``scan_pixels``, ``_loop.Pieces.jacobian``). A
-smaller fit scans all its pixels with the solver's own step
-(``_loop.Pieces.evaluate``), which compiles nothing more.
+Each grid point needs the residuals and their derivatives in the linear
+coordinates, ``evaluate(xi) -> (r, J_lin)``; the linear least squares are a
+few-by-few problem solved here in numpy. A small fit takes them from the
+solver's own step (``_loop.Pieces.evaluate``), which compiles nothing more.
+The scan needs to find the right region, not the optimum, so a larger one
+looks at no more than ``SCAN_PIXELS`` of the fitted pixels of each target
+(``scan_pixels``: every k-th in raster order, an even spread over the image),
+and takes ``J_lin``'s columns as differences of the residuals at ``xi`` and at
+``xi`` plus one in each linear coordinate, all in one call of the shading
+stage alone (``linear_columns``, ``_loop.Pieces.residuals_on``): the residuals
+are affine in those coordinates, so the differences are their derivatives
+exactly (a secant under Huber's loss, as good for a start), and the shading
+stage without derivatives compiles in a fraction of the time a Jacobian does.
 
 ``column_scale`` then sets the solver's coordinates ``y = u * scale`` from the
 Jacobian's column norms at the start, so that Levenberg-Marquardt's damping
@@ -35,7 +40,17 @@ from ._maps import ScaledSimplex
 from ._names import LINEAR_FIELDS
 from ._problem import Data, Spec
 
-__all__ = ["SCAN_EXPONENTS", "SIMPLEX_STEPS", "SCAN_PIXELS", "scan_start", "scan_pixels", "column_scale", "simplex_grid"]
+__all__ = [
+    "SCAN_EXPONENTS",
+    "SIMPLEX_STEPS",
+    "SCAN_PIXELS",
+    "scan_start",
+    "scan_pixels",
+    "linear_columns",
+    "linear_coordinates",
+    "column_scale",
+    "simplex_grid",
+]
 
 #: Exponents tried by the ``"scan"`` start (log-spaced, ratio sqrt 2).
 SCAN_EXPONENTS = tuple(float(x) for x in np.geomspace(1.0, 1024.0, 21))
@@ -45,8 +60,8 @@ SCAN_EXPONENTS = tuple(float(x) for x in np.geomspace(1.0, 1024.0, 21))
 SIMPLEX_STEPS = 10
 
 #: At most this many fitted pixels per target take part in the scan (module docstring): each
-#: grid point costs a Jacobian, and 22 of them on a 128 x 128 fit were most of its start.
-SCAN_PIXELS = 2048
+#: grid point costs ten evaluations of the shading stage, and 22 of them on a 128 x 128 fit were most of its start.
+SCAN_PIXELS = 1024
 
 
 def scan_pixels(data: Data, limit: int | None = None) -> Data | None:
@@ -86,6 +101,11 @@ def _candidates(value, current: np.ndarray) -> np.ndarray | None:
     return None
 
 
+def linear_coordinates(spec: Spec) -> np.ndarray:
+    """Indices of the linear coordinates (ka, kd, ks): the columns ``scan_start``'s ``evaluate`` gives."""
+    return _linear_coordinates(spec)[0]
+
+
 def _linear_coordinates(spec: Spec) -> tuple:
     """Indices of the linear coordinates (ka, kd, ks) and their clip bounds."""
     offsets = np.cumsum((0,) + spec.sizes)
@@ -99,8 +119,22 @@ def _linear_coordinates(spec: Spec) -> tuple:
     return np.array(lin, dtype=np.int64), np.array(lo, dtype=np.float64), np.array(hi, dtype=np.float64)
 
 
-def _linear_solve(trial, r, J, lin, lo, hi) -> tuple:
-    """``(trial, loss)`` with the linear coordinates at their least-squares values (clipped), from ``r``, ``J`` at ``trial``.
+def linear_columns(spec: Spec, residuals_at):
+    """``xi -> (r, J_lin)`` from ``residuals_at(points (1 + L, p)) -> (1 + L, m)``: residuals at ``xi`` and ``xi + e_j`` (module docstring)."""
+    lin = linear_coordinates(spec)
+
+    def evaluate(xi):
+        xi = np.asarray(xi, np.float64)
+        points = np.repeat(xi[None, :], 1 + lin.size, axis=0)
+        points[1 + np.arange(lin.size), lin] += 1.0
+        R = residuals_at(points)
+        return R[0], (R[1:] - R[0]).T
+
+    return evaluate
+
+
+def _linear_solve(trial, r, Jl, lin, lo, hi) -> tuple:
+    """``(trial, loss)`` with the linear coordinates at their least-squares values (clipped), from ``r``, ``Jl = dr/dxi[lin]`` at ``trial``.
 
     The image is jointly linear in the material coefficients (ka, kd, ks) at fixed
     exponent and lights, so one Gauss-Newton step from anywhere is their exact
@@ -108,7 +142,7 @@ def _linear_solve(trial, r, J, lin, lo, hi) -> tuple:
     minimum-norm one when the pixels do not determine them all.
     """
     if lin.size:
-        x, Jl = trial[lin], J[:, lin]
+        x = trial[lin]
         step = -np.linalg.pinv(Jl.T @ Jl, hermitian=True) @ (Jl.T @ r)
         new = np.clip(x + step, lo, hi)
         trial = trial.copy()
@@ -121,9 +155,10 @@ def _linear_solve(trial, r, J, lin, lo, hi) -> tuple:
 def scan_start(spec: Spec, xi, evaluate, at_xi=None) -> np.ndarray:
     """The start ``xi`` improved by the scans (module docstring); unchanged when no value is scanned.
 
-    ``evaluate(xi) -> (r, J)`` gives the residuals and their Jacobian in ``xi``;
-    ``at_xi``, if given, is its value at ``xi`` itself (the first candidate of
-    the first scan), so that it is not evaluated twice.
+    ``evaluate(xi) -> (r, J_lin)`` gives the residuals and their derivatives in
+    the linear coordinates (``linear_coordinates``); ``at_xi``, if given, is its
+    value at ``xi`` itself (the first candidate of the first scan), so that it
+    is not evaluated twice.
     """
     offsets = np.cumsum((0,) + spec.sizes)
     lin, lo, hi = _linear_coordinates(spec)
