@@ -253,17 +253,14 @@ class Pieces:
         xi = np.asarray(xi, np.float64)
         u = self.spec.u_from_xi(xi)
         if not self.solver.minimiser and np.all(np.isfinite(u)):
-            leaves = self.first(jnp.asarray(u, dtype=self._unit.scale.dtype), self._unit)[0]
-            _, _, _, _, r, J = self.step(leaves, self._unit)
-            if J is not None:
+            y = jnp.asarray(u, dtype=self._unit.scale.dtype)
+            leaves, _, _, _, r, J = self.step(self.first(y, self._unit)[0], self._unit)
+            # a solver whose first step moved (not optimistix's Gauss-Newton family) holds them elsewhere
+            if J is not None and np.array_equal(np.asarray(leaves[0]), np.asarray(y)):
                 J_xi = self.spec.jacobian_in_xi(u, np.asarray(J, np.float64))
                 if J_xi is not None:
                     return np.asarray(r, np.float64), J_xi
-        return self.jacobian(xi)
-
-    def jacobian(self, xi, data: Data | None = None) -> tuple:
-        """``(r, dr/dxi)`` by the forward Jacobian on ``data`` (default the fit's)."""
-        return self.jacobian_on(self._unit if data is None else data)(xi)
+        return self.jacobian_on(self._unit)(xi)
 
     def jacobian_on(self, data: Data):
         """``xi -> (r, dr/dxi)`` by the forward Jacobian on ``data``, compiled now (once per shape)."""
