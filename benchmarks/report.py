@@ -1374,6 +1374,11 @@ VALUES = {
     # material fitting
     "cold.first_fit": lambda R: f"{R['cold']['median']['first']['fit_s']:.2f}",
     "cold.second_fit": lambda R: f"{R['cold']['median']['second']['fit_s']:.2f}",
+    "cold.first_compile": lambda R: f"{R['cold']['median']['first']['seconds']['compile']:.2f}",
+    "cold.second_compile": lambda R: f"{R['cold']['median']['second']['seconds']['compile']:.2f}",
+    "cold.second_init": lambda R: f"{R['cold']['median']['second']['seconds']['init']:.2f}",
+    "cold.second_solve": lambda R: f"{R['cold']['median']['second']['seconds']['solve']:.2f}",
+    "cold.iterations": lambda R: _range([r["iterations"] for r in R["cold"]["runs"]["second"]], 0),
     "cold.repeats": lambda R: str(R["cold"]["repeats"]),
     "cold.loadavg": lambda R: f"{R['cold']['machine']['loadavg_at_start'][0]:.1f}",
     "fvm.size": lambda R: str(R["fvm"]["config"]["size"]),

@@ -69,7 +69,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=os.path.join("out", "fits", NAME), metavar="DIR", help="output folder (default: %(default)s)")
     p.add_argument("--quick", action="store_true", help="32 x 32, 512 spp (for tests)")
     p.add_argument("--size", type=_positive_int, default=None, help="film N x N (default 64; 32 with --quick)")
-    p.add_argument("--spp", type=_positive_int, default=None, help="Mitsuba samples per pixel (default 1024; 256 with --quick)")
+    p.add_argument("--spp", type=_positive_int, default=None, help="Mitsuba samples per pixel (default 1024; 512 with --quick)")
     p.add_argument("--count", type=_positive_int, default=4000, help="radiosity patches (default 4000)")
     p.add_argument("--shading", choices=("flat", "gouraud"), default="flat", help="radiosity display (default flat)")
     p.add_argument("--seed", type=int, default=0, help="Mitsuba's seed (default 0)")
