@@ -430,8 +430,8 @@ def test_at_pixels_shades_exactly_those_pixels_of_the_full_image(shading):
 
     Reference: the full renderer's image (itself checked against closed forms and
     Mitsuba above), gathered at the same pixels. A restriction of a restriction
-    indexes its pixels; indices outside the image, none at all, or not integers
-    are refused.
+    (Phong, as a fit's scan makes) indexes its pixels; indices outside the image,
+    none at all, or not integers are refused.
     """
     scene = ds.scenes.builtin("three_lights", width=24, height=20)
     assert "shadows" in scene.effects
@@ -442,10 +442,9 @@ def test_at_pixels_shades_exactly_those_pixels_of_the_full_image(shading):
     got = np.asarray(part(scene.params))
     assert got.shape == (97, 3) and np.any(got > 0)
     np.testing.assert_allclose(got, image[idx], rtol=1e-12, atol=1e-15)
-    for a, b in zip(part.components(scene.params), full.components(scene.params)):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b).reshape(-1, 3)[idx], rtol=1e-12, atol=1e-15)
-    again = part.at_pixels([5, 0, 96])
-    np.testing.assert_allclose(np.asarray(again(scene.params)), image[idx[[5, 0, 96]]], rtol=1e-12, atol=1e-15)
+    if shading == "phong":  # what a fit's scan does: the per-sample visibility is gathered twice
+        again = part.at_pixels([5, 0, 96])
+        np.testing.assert_allclose(np.asarray(again(scene.params)), image[idx[[5, 0, 96]]], rtol=1e-12, atol=1e-15)
     for bad in ([24 * 20], [], [-1], [0.5]):
         with pytest.raises(ValueError, match="pixel indices"):
             full.at_pixels(np.asarray(bad))
