@@ -1176,6 +1176,16 @@ for _name in ("count", "samples", "method", "solvers", "solver-detail", "growth"
     TABLES[f"radiosity-{_name}"] = lambda R, _n=_name: _radiosity_tables(R)[f"radiosity-{_n}"].strip("\n")
 
 
+def _cold_seconds(process: str, phase: str | None = None):
+    """The value of a cold-start median: a process's fitting seconds, or one phase of them."""
+
+    def value(R):
+        m = R["cold"]["median"][process]
+        return f"{m['fit_s'] if phase is None else m['seconds'][phase]:.2f}"
+
+    return value
+
+
 # ----------------------------------------------------------------------------------
 # Single numbers quoted in the prose
 # ----------------------------------------------------------------------------------
@@ -1372,12 +1382,12 @@ VALUES = {
     "area.reference_noise": lambda R: sci(R["spp"]["area"]["reference_noise_rel_rmse"]),
     "area.reference_spp": lambda R: R["spp"]["area"]["reference"].split("x ")[-1].split(" spp")[0],
     # material fitting
-    "cold.first_fit": lambda R: f"{R['cold']['median']['first']['fit_s']:.2f}",
-    "cold.second_fit": lambda R: f"{R['cold']['median']['second']['fit_s']:.2f}",
-    "cold.first_compile": lambda R: f"{R['cold']['median']['first']['seconds']['compile']:.2f}",
-    "cold.second_compile": lambda R: f"{R['cold']['median']['second']['seconds']['compile']:.2f}",
-    "cold.second_init": lambda R: f"{R['cold']['median']['second']['seconds']['init']:.2f}",
-    "cold.second_solve": lambda R: f"{R['cold']['median']['second']['seconds']['solve']:.2f}",
+    "cold.first_fit": _cold_seconds("first"),
+    "cold.second_fit": _cold_seconds("second"),
+    "cold.first_compile": _cold_seconds("first", "compile"),
+    "cold.second_compile": _cold_seconds("second", "compile"),
+    "cold.second_init": _cold_seconds("second", "init"),
+    "cold.second_solve": _cold_seconds("second", "solve"),
     "cold.iterations": lambda R: _range([r["iterations"] for r in R["cold"]["runs"]["second"]], 0),
     "cold.repeats": lambda R: str(R["cold"]["repeats"]),
     "cold.loadavg": lambda R: f"{R['cold']['machine']['loadavg_at_start'][0]:.1f}",
