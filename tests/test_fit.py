@@ -152,6 +152,30 @@ def test_solver_step_evaluates_residuals_and_jacobian(sphere_target):
         assert np.abs(J[:, k] - fd).max() <= 1e-6 * scale, k
 
 
+def test_jacobian_in_xi_inverts_the_maps_and_refuses_a_flat_one():
+    """``Spec.jacobian_in_xi``: ``J_u (d xi/d u)^-1`` against a Jacobian built in ``xi`` (float64), None where a map is flat.
+
+    Reference: J_xi chosen at random, J_u = J_xi D from each map's own ``jacobian``
+    (a sigmoid, a softplus and a held simplex, whose 2 x 2 block is not diagonal);
+    converting back must give J_xi to rounding, also for a sigmoid at u = 30
+    (derivative 1e-13). At u = 800 the sigmoid's derivative is 0 in float64: the
+    conversion must refuse (the fit then evaluates in xi) rather than return inf.
+    """
+    problem = importlib.import_module("diffshade.fit._problem")
+    values = (
+        problem.Value("kd", "kd", (), False, Sigmoid(0.0, 1.0), 3, 3),
+        problem.Value("n", "n", (), False, Softplus(1.0), 1, 1),
+        problem.Value("attenuation", "attenuation", (), False, ScaledSimplex(1.0), 3, 2),
+    )
+    spec = problem.Spec(values, False, False)
+    J_xi = np.random.default_rng(3).normal(size=(40, 6))
+    for u in (np.array([0.3, -1.0, 30.0, 2.0, 0.5, -0.7]), np.array([-30.0, 4.0, 0.1, -3.0, 1.5, 1.5])):
+        J_u = J_xi @ spec.jacobian_u(u)
+        np.testing.assert_allclose(spec.jacobian_in_xi(u, J_u), J_xi, rtol=1e-9, atol=1e-12)
+    flat = np.array([800.0, 0.0, 0.0, 1.0, 0.0, 0.0])
+    assert spec.jacobian_in_xi(flat, J_xi @ spec.jacobian_u(flat)) is None
+
+
 def test_stall_rule_ends_a_fit_stuck_behind_rejected_steps():
     """``_loop._stalled``: three rejected steps after an accepted gain below ``STALL_GAIN`` end the fit; a larger gain does not."""
     loop_mod = importlib.import_module("diffshade.fit._loop")
