@@ -164,6 +164,7 @@ def main(argv=None) -> dict:
         "largest_error": worst,
         "seconds": result.seconds,
         "converged": result.converged,
+        "result": result,  # the FitResult: its renderer (result.renderers) renders other values of this scene
     }
 
 

@@ -7,6 +7,7 @@ central differences; the reflectances a target was rendered with.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import pathlib
 
@@ -76,18 +77,40 @@ def _wall_errors(scene, image, refs):
     return errors, noise
 
 
-def test_cornell_box_walls_match_mitsuba_and_converge(cornell, cornell_500):
-    """Each wall's mean radiance within 3% of Mitsuba's path tracer, and closer with more patches."""
+@pytest.fixture(scope="module")
+def cornell_script(tmp_path_factory):
+    """fits/fit_cornell_walls.py run once (``--quick``: 32 x 32, 512 spp; its 4000 patches, flat display).
+
+    Its output holds the ``FitResult``, whose renderer (the 4000-patch form
+    factors, the costly part) also serves the forward check against Mitsuba.
+    """
+    path = pathlib.Path(__file__).resolve().parents[1] / "fits" / "fit_cornell_walls.py"
+    spec = importlib.util.spec_from_file_location("fit_cornell_walls", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.main(["--quick", "--out", str(tmp_path_factory.mktemp("fit_cornell_walls"))])
+
+
+def test_cornell_box_walls_match_mitsuba_and_converge(cornell, cornell_500, cornell_script):
+    """Each wall's mean radiance within 3% of Mitsuba's path tracer at 4000 patches, and closer than at 500.
+
+    Both displays are flat (one radiosity per patch), the fit script's default;
+    the 4000-patch renderer is the one the script's fit prepared (its form
+    factors do not depend on the reflectances it was made with).
+    """
     scene, refs = cornell
-    coarse = np.asarray(cornell_500(scene.params))  # what render(scene, method="radiosity", count=500) shows
-    fine = np.asarray(ds.render(scene, method="radiosity", count=4000))
+    fine_renderer = cornell_script["result"].renderers[0]
+    assert fine_renderer.count > 3500 and not fine_renderer.interpolate
+    coarse = np.asarray(dataclasses.replace(cornell_500, interpolate=False)(scene.params))
+    fine = np.asarray(fine_renderer(scene.params))
     e_coarse, noise = _wall_errors(scene, coarse, refs)
     e_fine, _ = _wall_errors(scene, fine, refs)
     assert max(noise.values()) < 1e-2  # the reference's own noise (measured <= 0.8%, the dim ceiling) is below the bound
     for w in WALLS:
         assert e_fine[w] < 0.03, (w, e_fine[w])
-    # discretisation error falls with patch size (measured: ~8% at 500, ~1.5% at 4000)
-    assert max(e_fine.values()) < 0.5 * max(e_coarse.values())
+    # discretisation error falls with patch size (measured, flat: worst wall 4.6% at 500, 0.91% at 4000;
+    # the reference's noise 0.6%)
+    assert max(e_fine.values()) < 0.5 * max(e_coarse.values()), (e_fine, e_coarse)
 
 
 def test_image_gradient_matches_finite_differences(cornell, cornell_500):
@@ -124,13 +147,9 @@ def test_fit_recovers_wall_reflectances_from_its_own_render(cornell, cornell_500
         np.testing.assert_allclose(r.params[f"{w}.kd"], truth, rtol=1e-6)
 
 
-def test_fit_cornell_walls_script_within_two_percent(tmp_path):
+def test_fit_cornell_walls_script_within_two_percent(cornell_script):
     """fits/fit_cornell_walls.py: the 15 reflectances from Mitsuba's path-traced image within 2%."""
-    path = pathlib.Path(__file__).resolve().parents[1] / "fits" / "fit_cornell_walls.py"
-    spec = importlib.util.spec_from_file_location("fit_cornell_walls", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    out = module.main(["--quick", "--out", str(tmp_path)])
+    out = cornell_script
     assert out["converged"]
     assert out["largest_error"] < 0.02, out["errors"]
 
