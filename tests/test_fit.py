@@ -176,6 +176,36 @@ def test_jacobian_in_xi_inverts_the_maps_and_refuses_a_flat_one():
     assert spec.jacobian_in_xi(flat, J_xi @ spec.jacobian_u(flat)) is None
 
 
+def test_with_values_on_the_host_matches_the_traced_path():
+    """``Spec.with_values(..., np)`` (the fit's result, on the host) sets the same values as the ``jnp`` path, as JAX arrays.
+
+    Reference: the ``jnp`` path, which the compiled pieces trace. Covered: an
+    RGB value, a grey one (one coordinate broadcast to R, G and B), the exponent
+    (a scalar) and attenuation under a held sum (two coordinates expanded to c, l, q).
+    """
+    problem = importlib.import_module("diffshade.fit._problem")
+    scene = _sphere(16)
+    values, xi0, _ = problem.fitted_values([scene], ["kd", "ks", "n", "attenuation"], ["ks"], {})
+    spec = problem.Spec(values, False, False)
+    assert [v.size for v in values] == [3, 1, 1, 2]  # the held simplex: two free coordinates
+    xi = xi0 + np.random.default_rng(5).uniform(0.01, 0.05, xi0.shape)
+    traced = spec.with_values(scene.params, jax.numpy.asarray(xi), 0)
+    host = spec.with_values(scene.params, xi, 0, np)
+    t_leaves, t_def = jax.tree_util.tree_flatten(traced)
+    h_leaves, h_def = jax.tree_util.tree_flatten(host)
+    assert t_def == h_def
+    for a, b in zip(t_leaves, h_leaves):
+        assert isinstance(b, jax.Array) and b.dtype == a.dtype and b.shape == a.shape
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-15, atol=0)
+    m, light = host.materials[0], host.lights[0]
+    np.testing.assert_allclose(np.asarray(m.ks), np.full(3, xi[3]), rtol=1e-15)
+    assert float(m.n) == xi[4]
+    def total(a):  # c + l + q, which the held simplex keeps at the start's
+        return float(a.c + a.l + a.q)
+
+    assert total(light.attenuation) == pytest.approx(total(scene.params.lights[0].attenuation), rel=1e-12)
+
+
 def test_stall_rule_ends_a_fit_stuck_behind_rejected_steps():
     """``_loop._stalled``: three rejected steps after an accepted gain below ``STALL_GAIN`` end the fit; a larger gain does not."""
     loop_mod = importlib.import_module("diffshade.fit._loop")

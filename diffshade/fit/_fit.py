@@ -105,7 +105,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._xla import enable_compilation_cache
+from .._xla import device_array, enable_compilation_cache
 from ..radiosity import prepare as prepare_radiosity
 from ..render import cast_floats, prepare
 from ..scene import Scene
@@ -228,9 +228,9 @@ def _start(spec: Spec, xi0, data: Data, pieces: Pieces, use_scan: bool, m_res: i
     # damping terms are default-float Python scalars, and a float64 y keeps its operator's
     # structure consistent (the residuals, the costly part, stay in ``dtype``).
     ydtype = jnp.result_type(float)
-    data = data._replace(scale=jnp.asarray(scale, dtype=ydtype))
+    data = data._replace(scale=device_array(scale, ydtype))
     seconds = time.perf_counter() - t0 - (pieces.compile_seconds - compiling)
-    return _Start(jnp.asarray(u0 * scale, dtype=ydtype), u0, scale, float(r @ r), start_loss / m_res, seconds), data
+    return _Start(device_array(u0 * scale, ydtype), u0, scale, float(r @ r), start_loss / m_res, seconds), data
 
 
 def _history(spec: Spec, run: Solve, scale: np.ndarray, m_res: int) -> list:
@@ -252,8 +252,8 @@ def _data(opts: _Options, spec: Spec, renderers, mask, weights, supersample, all
         base=tuple(cast_floats(s.params, opts.dtype) for s in opts.scenes),
         targets=tgts,
         sqrtw=sqrtws,
-        huber_delta=jnp.asarray(float(huber_delta), dtype=opts.dtype),
-        scale=jnp.ones((sum(spec.sizes),), dtype=jnp.result_type(float)),
+        huber_delta=device_array(float(huber_delta), opts.dtype),
+        scale=device_array(np.ones(sum(spec.sizes)), jnp.result_type(float)),
     )
 
 
@@ -278,7 +278,7 @@ def _result(spec: Spec, opts: _Options, run: Solve, start: _Start, found, xi_opt
         solver=opts.solver.name,
         residuals=m_res,
         start_loss=start.start_loss,
-        scenes=tuple(s.with_params(spec.with_values(s.params, jnp.asarray(xi_opt), k)) for k, s in enumerate(opts.scenes)),
+        scenes=tuple(s.with_params(spec.with_values(s.params, xi_opt, k, np)) for k, s in enumerate(opts.scenes)),
         renderers=tuple(renderers),
     )
 
@@ -372,7 +372,7 @@ def fit(
     t_geometry = time.perf_counter() - t0
     data = _data(opts, spec, renderers, mask, weights, supersample, allow_negative, huber_delta)
     m_res = sum(int(t.size) for t in data.targets)
-    pieces = Pieces(spec, opts.solver, data, jnp.asarray(spec.u_from_xi(xi0), jnp.result_type(float)), opts.dtype)
+    pieces = Pieces(spec, opts.solver, data, device_array(spec.u_from_xi(xi0), jnp.result_type(float)), opts.dtype)
     use_scan = opts.init == "scan" or (opts.init == "auto" and any(v.field in ("n", "attenuation") for v in values))
     start, data = _start(spec, xi0, data, pieces, use_scan, m_res)
     scale = start.scale

@@ -39,6 +39,7 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
+from .._xla import device_array
 from ._compile import compiled
 from ._problem import Data, Spec, jacobian_xi, objective, residuals_at
 
@@ -246,14 +247,14 @@ class Pieces:
         leaves = self.first(y_example, data)[0]
         self.step, c2 = compiled("step", functools.partial(_step, spec=spec, solver=solver.solver), key, leaves, data)
         self.compile_seconds = c1 + c2
-        self._unit = data._replace(scale=jnp.ones_like(data.scale))
+        self._unit = data._replace(scale=device_array(np.ones(data.scale.shape), data.scale.dtype))
 
     def evaluate(self, xi) -> tuple:
         """``(r, J)`` as float64 numpy arrays: the residuals at ``xi`` and ``dr/dxi``."""
         xi = np.asarray(xi, np.float64)
         u = self.spec.u_from_xi(xi)
         if not self.solver.minimiser and np.all(np.isfinite(u)):
-            y = jnp.asarray(u, dtype=self._unit.scale.dtype)
+            y = device_array(u, self._unit.scale.dtype)
             leaves, _, _, _, r, J = self.step(self.first(y, self._unit)[0], self._unit)
             # a solver whose first step moved (not optimistix's Gauss-Newton family) holds them elsewhere
             if J is not None and np.array_equal(np.asarray(leaves[0]), np.asarray(y)):
@@ -264,22 +265,22 @@ class Pieces:
 
     def jacobian_on(self, data: Data):
         """``xi -> (r, dr/dxi)`` by the forward Jacobian on ``data``, compiled now (once per shape)."""
-        example = (jnp.asarray(np.zeros(sum(self.spec.sizes)), self.dtype), data)
+        example = (device_array(np.zeros(sum(self.spec.sizes)), self.dtype), data)
         fn, c = compiled("jac", functools.partial(jacobian_xi, spec=self.spec), self.spec, *example)
         self.compile_seconds += c
 
         def evaluate(xi):
-            r, J = fn(jnp.asarray(xi, self.dtype), data)
+            r, J = fn(device_array(xi, self.dtype), data)
             return np.asarray(r, np.float64), np.asarray(J, np.float64)
 
         return evaluate
 
     def residuals_on(self, data: Data, count: int):
         """``points (count, p) -> (count, m)`` residuals on ``data`` (``_problem.residuals_at``), compiled now."""
-        example = (jnp.asarray(np.zeros((count, sum(self.spec.sizes))), self.dtype), data)
+        example = (device_array(np.zeros((count, sum(self.spec.sizes))), self.dtype), data)
         fn, c = compiled("residuals", functools.partial(residuals_at, spec=self.spec), self.spec, *example)
         self.compile_seconds += c
-        return lambda points: np.asarray(fn(jnp.asarray(points, self.dtype), data), np.float64)
+        return lambda points: np.asarray(fn(device_array(points, self.dtype), data), np.float64)
 
 
 class Solve(NamedTuple):
@@ -331,7 +332,7 @@ def solve(spec: Spec, pieces: Pieces, data: Data, y0, start_loss: float, u0: np.
         if not stuck.any():
             break
         offset[0] = run.steps
-        y_try = jnp.asarray(np.where(stuck, u0, u_now) * scale, y0.dtype)
+        y_try = device_array(np.where(stuck, u0, u_now) * scale, y0.dtype)
         # the restart's own start loss is never reported: its history continues the first run's
         again = _iterate(pieces.first(y_try, data), pieces.step, np.nan, data, max_steps, report, rtol)
         if not (again.steps and again.losses[-1] < run.losses[-1] * (1.0 - 1e-9)):

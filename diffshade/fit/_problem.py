@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._numerics import safe_sqrt
+from .._xla import device_array
 from ._maps import AbstractMap, ScaledSimplex, Sigmoid, Softplus
 from ._names import RGB_FIELDS, Loc, bounds_for, replace, resolve, start_value
 
@@ -55,15 +56,15 @@ class Value(NamedTuple):
             return [f"{self.name}.{c}" for c in "clq"[: self.size]]
         return [f"{self.name}[{c}]" for c in "rgb"]
 
-    def physical(self, xi):
-        """The renderer's value (shape (3,), () or the tuple (c, l, q)) from the coordinates ``xi``."""
-        full = self.map.expand(xi)
+    def physical(self, xi, xp=jnp):
+        """The renderer's value (shape (3,), () or the tuple (c, l, q)) from the coordinates ``xi`` (``xp``: jnp or numpy)."""
+        full = self.map.expand(xi, xp)
         if self.field == "n":
             return full[0]
         if self.field == "attenuation":
             return full[0], full[1], full[2]
         if self.grey:
-            return jnp.broadcast_to(full[0], (3,))
+            return xp.broadcast_to(full[0], (3,))
         return full
 
 
@@ -126,10 +127,21 @@ class Spec(NamedTuple):
             out[v.name] = float(r[0]) if r.size == 1 else r
         return out
 
-    def with_values(self, params, xi, scene_index: int):
-        """``params`` of scene ``scene_index`` with every fitted value set from ``xi``."""
+    def with_values(self, params, xi, scene_index: int, xp=jnp):
+        """``params`` of scene ``scene_index`` with every fitted value set from ``xi``.
+
+        ``xp=numpy`` computes the values on the host from a host ``xi`` and puts
+        them on the device as JAX arrays of the default float, as ``jnp.asarray``
+        of ``xi`` would: outside compiled code, eager ``jnp`` operations would
+        each compile a small program (``_xla.device_array``).
+        """
+        if xp is np:
+            xi = np.asarray(xi, dtype=jnp.result_type(float))
         for v, x in zip(self.values, self.split(xi)):
-            params = replace(params, v.locs[scene_index], v.physical(x))
+            value = v.physical(x, xp)
+            if xp is np:
+                value = jax.tree_util.tree_map(device_array, value)
+            params = replace(params, v.locs[scene_index], value)
         return params
 
 
@@ -275,8 +287,8 @@ def pixel_data(scenes, renderers, targets, mask, weights, *, supersample, allow_
         if not np.any(tt.reshape(-1, 3)[idx] > 0):
             raise ValueError(f"{where} is zero on every fitted pixel: there is nothing to fit")
         idxs.append(idx)
-        tgts.append(jnp.asarray(tt.reshape(-1, 3)[idx], dtype=dtype))
-        sqrtws.append(jnp.asarray(np.sqrt(w.reshape(-1, 3)[idx]), dtype=dtype))
+        tgts.append(device_array(tt.reshape(-1, 3)[idx], dtype))
+        sqrtws.append(device_array(np.sqrt(w.reshape(-1, 3)[idx]), dtype))
     return tuple(tgts), tuple(idxs), tuple(sqrtws)
 
 
