@@ -279,7 +279,10 @@ def test_noisy_targets_have_calibrated_standard_errors():
     Z, sigmas = [], []
     for _ in range(100):
         noisy = clean + rng.normal(0.0, sigma, clean.shape) * covered[..., None]
-        r = fit(start, noisy, names, mask=covered, allow_negative=True)
+        # the error bars at the optimum are the subject, not the start: from this near start LM
+        # needs no exponent scan (the scan's own tests: fifty random starts, a high exponent from a low start)
+        r = fit(start, noisy, names, mask=covered, allow_negative=True, init="start")
+        assert r.converged
         sigmas.append(r.sigma)
         Z.append(np.concatenate([np.atleast_1d((r.params[k] - TRUTH[k]) / r.stderr[k]) for k in names]))
     Z = np.array(Z)  # (draws, 10 coordinates): ka rgb, kd rgb, ks rgb, n
