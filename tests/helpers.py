@@ -1,4 +1,4 @@
-"""Shared test helpers: float64 central differences, tree comparison, and Monte Carlo agreement of two images.
+"""Shared test helpers: float64 central differences, tree comparison, Monte Carlo agreement of two images, and the fits/ scripts as modules.
 
 ``mc_agreement`` is the statistics of every comparison with a Monte Carlo
 reference (tests/test_mitsuba.py, tests/test_export.py): each side is one image or the mean of
@@ -7,11 +7,25 @@ two independent renders, and the two renders' difference measures the noise.
 
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+
+#: The fitting scripts' folder (not a package: ``fits_script`` loads them by path).
+FITS = Path(__file__).resolve().parent.parent / "fits"
+
+
+def fits_script(name: str):
+    """The script ``fits/<name>.py`` as a module (``fits/`` is not a package)."""
+    spec = importlib.util.spec_from_file_location(f"fits_{name}", FITS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def central_difference(f, x, h=1e-6):

@@ -23,7 +23,6 @@ exits before JAX is imported).
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import subprocess
@@ -32,23 +31,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import FITS, fits_script
 
 ROOT = Path(__file__).resolve().parent.parent
-FITS = ROOT / "fits"
 SCRIPTS = ("fit_phong_sphere", "fit_attenuation_floor", "fit_two_lights", "fit_noisy")
 
 #: Issue 4: Mitsuba-rendered targets recovered within 3 %.
 MITSUBA_TOLERANCE = 0.03
 #: Issue 4: noise-free synthetic targets recovered to 1e-6 relative in float64.
 SYNTHETIC_TOLERANCE = 1e-6
-
-
-def _script(name: str):
-    """The script ``fits/<name>.py`` as a module (``fits/`` is not a package)."""
-    spec = importlib.util.spec_from_file_location(f"fits_{name}", FITS / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _max_rel(values, truth) -> float:
@@ -115,7 +106,7 @@ def test_help_exits_zero(name, help_outputs):
 
 @pytest.mark.slow
 def test_phong_sphere_mitsuba(tmp_path):
-    out = _script("fit_phong_sphere").main(["--quick", "--out", str(tmp_path)])
+    out = fits_script("fit_phong_sphere").main(["--quick", "--out", str(tmp_path)])
     assert out["converged"]
     for name in ("ka", "kd", "ks", "n"):
         # measured at 64^2, 256 spp, seed 0: ka 0.07 %, kd 0.02 %, ks 0.79 %, n 0.79 %; over 6 seeds
@@ -133,14 +124,14 @@ def test_phong_sphere_mitsuba(tmp_path):
 
 
 def test_phong_sphere_synthetic(tmp_path):
-    out = _script("fit_phong_sphere").main(["--quick", "--target", "diffshade", "--out", str(tmp_path)])
+    out = fits_script("fit_phong_sphere").main(["--quick", "--target", "diffshade", "--out", str(tmp_path)])
     for name in ("ka", "kd", "ks", "n"):
         assert _max_rel(out["fitted"][name], out["truth"][name]) <= SYNTHETIC_TOLERANCE, name
 
 
 @pytest.mark.slow
 def test_attenuation_floor_mitsuba(tmp_path):
-    out = _script("fit_attenuation_floor").main(["--quick", "--out", str(tmp_path)])
+    out = fits_script("fit_attenuation_floor").main(["--quick", "--out", str(tmp_path)])
     assert out["converged"]["alone"] and out["converged"]["with_kd"]
     truth = out["truth"]
     # c, l, q alone: measured at 64^2, 4 x 4 samples: c 0.8 %, l 0.4 %, q 0.2 %
@@ -156,7 +147,7 @@ def test_attenuation_floor_mitsuba(tmp_path):
 
 
 def test_attenuation_floor_synthetic(tmp_path):
-    out = _script("fit_attenuation_floor").main(["--quick", "--target", "diffshade", "--out", str(tmp_path)])
+    out = fits_script("fit_attenuation_floor").main(["--quick", "--target", "diffshade", "--out", str(tmp_path)])
     truth = out["truth"]
     assert _max_rel(out["fitted"]["alone"]["attenuation"], truth["attenuation"]) <= SYNTHETIC_TOLERANCE
     assert _max_rel(out["fitted"]["shape"], truth["shape"]) <= SYNTHETIC_TOLERANCE
@@ -167,7 +158,7 @@ def test_attenuation_floor_synthetic(tmp_path):
 
 @pytest.mark.slow
 def test_two_lights(tmp_path):
-    out = _script("fit_two_lights").main(["--quick", "--out", str(tmp_path)])
+    out = fits_script("fit_two_lights").main(["--quick", "--out", str(tmp_path)])
     assert all(out["converged"].values())
     se = out["stderr"]
     # the claim: the joint fit is tighter than either image alone, in every coordinate
@@ -184,13 +175,13 @@ def test_two_lights(tmp_path):
 
 
 def test_two_lights_synthetic(tmp_path):
-    out = _script("fit_two_lights").main(["--quick", "--sigma", "0", "--out", str(tmp_path)])
+    out = fits_script("fit_two_lights").main(["--quick", "--sigma", "0", "--out", str(tmp_path)])
     assert np.max(out["errors"]["relative"]) <= SYNTHETIC_TOLERANCE
 
 
 @pytest.mark.slow
 def test_noisy_calibration(tmp_path):
-    out = _script("fit_noisy").main(["--quick", "--out", str(tmp_path)])
+    out = fits_script("fit_noisy").main(["--quick", "--out", str(tmp_path)])
     draws, labels = out["draws"], out["labels"]
     assert draws >= 40 and out["converged"] == draws
     # Coverage of +-2 stderr: for calibrated errors the count of covered draws is Binomial(draws,

@@ -8,8 +8,6 @@ central differences; the reflectances a target was rendered with.
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
-import pathlib
 
 import equinox as eqx
 import jax
@@ -21,6 +19,7 @@ import pytest
 import diffshade as ds
 from diffshade import radiosity as rad
 from diffshade.scene.mesh import box, scale
+from helpers import fits_script
 
 WALLS = ("floor", "ceiling", "back", "green-wall", "red-wall")
 
@@ -84,11 +83,7 @@ def cornell_script(tmp_path_factory):
     Its output holds the ``FitResult``, whose renderer (the 4000-patch form
     factors, the costly part) also serves the forward check against Mitsuba.
     """
-    path = pathlib.Path(__file__).resolve().parents[1] / "fits" / "fit_cornell_walls.py"
-    spec = importlib.util.spec_from_file_location("fit_cornell_walls", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.main(["--quick", "--out", str(tmp_path_factory.mktemp("fit_cornell_walls"))])
+    return fits_script("fit_cornell_walls").main(["--quick", "--out", str(tmp_path_factory.mktemp("fit_cornell_walls"))])
 
 
 def test_cornell_box_walls_match_mitsuba_and_converge(cornell, cornell_500, cornell_script):
