@@ -10,14 +10,16 @@ LLVM   := $(VENV)/llvm-path
 # Dr.Jit finds libLLVM by itself; naming it keeps it off the older system LLVM 15.
 RUN = DRJIT_LIBLLVM_PATH="$${DRJIT_LIBLLVM_PATH:-$$(cat $(LLVM))}"
 
-.PHONY: demo test setup bench clean
+.PHONY: demo test setup bench notebooks clean
 
 setup: $(STAMP) $(LLVM)
 
+# --no-compile: pip byte-compiles nothing at install (half of the install's time, for
+# modules that are never imported); Python compiles each module at its first import.
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q --no-compile -e '.[dev]'
 	$(PY) -m ipykernel install --sys-prefix --name python3 >/dev/null
 	touch $(STAMP)
 
@@ -28,11 +30,12 @@ demo: setup
 	$(RUN) $(PY) -m diffshade.cli demo --out out/demo
 
 # Two pytest workers, whole files to each (module fixtures stay shared): most of the
-# suite's time is single-threaded compilation, which two processes overlap.
+# suite's time is single-threaded compilation, which two processes overlap. The files
+# go out longest first (tests/conftest.py, LONGEST_FIRST), not in xdist's order.
 TEST_WORKERS ?= 2
 
 test: setup
-	$(RUN) $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
+	$(RUN) $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
 
 # Every benchmark, one after another (their timings must not disturb each other), then
 # the docs regenerated from the results and checked against the code they measured.
@@ -43,6 +46,11 @@ bench: setup
 	set -e; for b in $(BENCHMARKS); do echo "== benchmarks/$$b.py"; $(RUN) $(PY) benchmarks/$$b.py; done
 	$(PY) benchmarks/report.py
 	$(PY) benchmarks/report.py --check
+
+# Every tutorial built and executed again (after a change to diffshade/ or a builder:
+# tests/test_notebooks.py fails on a notebook whose sources changed since its run).
+notebooks: setup
+	set -e; for b in notebooks/make_*.py; do echo "== $$b"; $(RUN) $(PY) $$b; done
 
 clean:
 	rm -rf $(VENV) out

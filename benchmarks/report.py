@@ -117,15 +117,17 @@ def _git(root: Path, *args) -> str | None:
     return proc.stdout
 
 
-def provenance(root: Path, script, measures) -> dict:
+def provenance(root: Path, script, measures, common=COMMON_SOURCES) -> dict:
     """The ``provenance`` record of a result: commit, measured sources and their content hashes.
 
     ``script`` is the benchmark's own file and ``measures`` what it declares; both,
-    with ``COMMON_SOURCES``, are hashed. ``uncommitted`` lists the measured files that
-    differ from the commit (the hashes, not the commit, are what ``--check`` compares).
+    with ``common`` (a benchmark's: ``COMMON_SOURCES``; a notebook's: its builders'
+    harness, ``notebooks/_nbbuild.py``), are hashed. ``uncommitted`` lists the
+    measured files that differ from the commit (the hashes, not the commit, are
+    what ``--check`` and the notebooks' test compare).
     """
     script = Path(script).resolve().relative_to(root.resolve()).as_posix()
-    declared = sorted({script, *COMMON_SOURCES, *(Path(m).as_posix() for m in measures)})
+    declared = sorted({script, *common, *(Path(m).as_posix() for m in measures)})
     hashes = source_hashes(root, declared)
     status = _git(root, "status", "--porcelain", "--untracked-files=all", "--", *declared)
     commit = _git(root, "rev-parse", "HEAD")

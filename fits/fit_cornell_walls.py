@@ -8,8 +8,8 @@ walls' reflectances (``floor.kd``, ``ceiling.kd``, ``back.kd``,
 ``green-wall.kd``, ``red-wall.kd``: 15 values) from a grey 0.5 start with
 ``diffshade.fit(..., method="radiosity")``: the form factors (with visibility)
 are computed once, and each Gauss-Newton step solves the radiosity
-system and its forward-mode derivatives (implicit differentiation through the
-LU solve). The boxes and the light keep their true values. The fit uses the
+system by conjugate gradients and its forward-mode derivatives (implicit
+differentiation: more solves with the same operator). The boxes and the light keep their true values. The fit uses the
 interior pixels (``metrics.scene_interior_mask``): edges, where the two
 renderers' pixel filtering differs, are left out.
 
@@ -59,6 +59,11 @@ ATOL = 1e-6
 #: damping took 27 to the same loss and values (each step is one radiosity solve and its
 #: forward-mode derivatives at 4000 patches).
 SOLVER = "gauss_newton"
+#: The radiosity solve inside the fit: conjugate gradients on the symmetrised system. In the
+#: Cornell box rho F is far from 1, so CG converges in a few dozen O(N^2) sweeps where LU
+#: costs O(N^3) a factorisation (measured with --quick, 4000 patches: the fit's solve phase
+#: 2.9 s against LU's 25.9 s, the same largest error 1.71%).
+RADIOSITY_SOLVER = "cg"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -125,7 +130,7 @@ def main(argv=None) -> dict:
             target,
             list(truth),
             method="radiosity",
-            method_options={"count": count},
+            method_options={"count": count, "solver": RADIOSITY_SOLVER},
             shading=args.shading,
             mask=mask,
             rtol=RTOL,

@@ -8,19 +8,29 @@ and end with ``nb.main()``:
 
 Notebooks are executed with nbclient in this interpreter's own kernel (the
 kernelspec under ``sys.prefix``), working directory ``notebooks/``, so the saved
-copy shows its figures when browsed. ``execute`` is also what
-``tests/test_notebooks.py`` runs: it starts one kernel per notebook and shuts it
-down afterwards, checking that its process is gone (nbclient leaves running a
-kernel that it was handed rather than started, and each one holds 1 to 1.5 GB
-of JAX and Mitsuba state).
+copy shows its figures when browsed. ``execute`` starts one kernel per notebook
+and shuts it down afterwards, checking that its process is gone (nbclient leaves
+running a kernel that it was handed rather than started, and each one holds 1 to
+1.5 GB of JAX and Mitsuba state).
+
+An executed notebook carries, in its metadata under ``"diffshade"``, the
+provenance of its run (``benchmarks/report.py``'s record, as every benchmark
+result has): the commit, and a hash of each source its outputs depend on
+(``MEASURES``: the ``diffshade`` package, with its builder and this harness).
+``tests/test_notebooks.py`` checks that record against the checkout: a notebook
+whose sources changed since its run is stale, and the test names the files and
+the command that runs it again.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import platform
 import sys
 import time
 from contextlib import contextmanager
+from importlib import metadata
 from pathlib import Path
 
 import nbformat
@@ -31,9 +41,51 @@ from nbclient import NotebookClient
 from nbformat.v4 import new_code_cell, new_markdown_cell, new_notebook
 
 HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
 KERNEL_NAME = "python3"
 #: Per cell; the tutorials are sized to run in well under a minute in total.
 CELL_TIMEOUT_S = 300
+#: What a notebook's outputs depend on besides its builder: the notebooks use only
+#: diffshade's public API (and JAX, Mitsuba, matplotlib, whose versions are recorded).
+MEASURES = ("diffshade",)
+#: Hashed with every notebook, as ``benchmarks/common.py`` is with every benchmark.
+HARNESS = ("notebooks/_nbbuild.py",)
+#: The packages whose versions a run records (for the reader; not part of the check).
+VERSIONED = ("jax", "jaxlib", "mitsuba", "drjit", "numpy", "optimistix", "lineax", "equinox", "matplotlib")
+
+
+def _report():
+    """``benchmarks/report.py`` (standard library only): the provenance records and their check."""
+    spec = importlib.util.spec_from_file_location("_diffshade_report", ROOT / "benchmarks" / "report.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+report = _report()
+
+
+def provenance(builder: Path) -> dict:
+    """The record an executed notebook carries: ``report.provenance`` of its builder, ``MEASURES`` and ``HARNESS``."""
+    return report.provenance(ROOT, builder, MEASURES, common=HARNESS)
+
+
+def stale(nb: nbformat.NotebookNode) -> list[str]:
+    """Why ``nb``'s outputs no longer describe the checkout (``[]`` when they do): no record, or changed sources."""
+    record = nb.metadata.get("diffshade", {}).get("provenance")
+    if not isinstance(record, dict) or not {"measures", "sources"} <= set(record):
+        return ["no provenance record: it was never executed by its builder"]
+    return report.stale_sources(ROOT, record)
+
+
+def _versions() -> dict:
+    out = {"python": platform.python_version()}
+    for name in VERSIONED:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
 
 
 def kernel_manager() -> AsyncKernelManager:
@@ -80,9 +132,10 @@ def execute(nb: nbformat.NotebookNode) -> nbformat.NotebookNode:
 class Notebook:
     """Cells of one tutorial notebook, written to ``notebooks/<name>``."""
 
-    def __init__(self, name: str, description: str):
+    def __init__(self, name: str, description: str, builder: str):
         self.out = HERE / name
         self.description = description
+        self.builder = Path(builder).resolve()  # the make_NN.py that builds it: hashed into the provenance
         self.cells: list[tuple[str, str]] = []
 
     def md(self, text: str) -> None:
@@ -106,7 +159,10 @@ class Notebook:
         if not args.no_run:
             t0 = time.perf_counter()
             execute(nb)
-            print(f"executed in {time.perf_counter() - t0:.1f} s")
+            seconds = time.perf_counter() - t0
+            nb.metadata["diffshade"] = {"provenance": provenance(self.builder), "seconds": round(seconds, 1),
+                                        "versions": _versions()}
+            print(f"executed in {seconds:.1f} s")
         nbformat.validate(nb)
         nbformat.write(nb, self.out)
         print(f"wrote {self.out}")

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from _nbbuild import Notebook
 
-NB = Notebook("01_local_illumination.ipynb", "Build and execute the local-illumination tutorial.")
+NB = Notebook("01_local_illumination.ipynb", "Build and execute the local-illumination tutorial.", __file__)
 md, code = NB.md, NB.code
 
 

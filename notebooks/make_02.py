@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from _nbbuild import Notebook
 
-NB = Notebook("02_mitsuba_cross_validation.ipynb", "Build and execute the Mitsuba cross-validation gallery.")
+NB = Notebook("02_mitsuba_cross_validation.ipynb", "Build and execute the Mitsuba cross-validation gallery.", __file__)
 md, code = NB.md, NB.code
 
 # ------------------------------------------------------------------------------------

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from _nbbuild import Notebook
 
-NB = Notebook("03_material_fitting.ipynb", "Build and execute the material-fitting tutorial.")
+NB = Notebook("03_material_fitting.ipynb", "Build and execute the material-fitting tutorial.", __file__)
 md, code = NB.md, NB.code
 
 # ------------------------------------------------------------------------------------

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from _nbbuild import Notebook
 
-NB = Notebook("04_radiosity.ipynb", "Build and execute the radiosity tutorial.")
+NB = Notebook("04_radiosity.ipynb", "Build and execute the radiosity tutorial.", __file__)
 md, code = NB.md, NB.code
 
 # ------------------------------------------------------------------------------------

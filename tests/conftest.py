@@ -97,6 +97,30 @@ def pytest_terminal_summary(terminalreporter, config):
             terminalreporter.write_line(f"  {nodeid}", red=True)
 
 
+# --------------------------------------------------------------------------- the longest files first
+
+#: The files that take longest (the file-time table at the end of ``make test``), longest
+#: first. They run first and every other file after them, in collection order: the two
+#: workers of ``make test`` (``--dist loadfile --no-loadscope-reorder``) take files in this
+#: order as they fall free, so that no long file starts last and keeps one worker busy
+#: while the other idles (xdist's own order is by the number of tests in a file).
+LONGEST_FIRST = (
+    "tests/test_fit.py",
+    "tests/test_radiosity_render.py",
+    "tests/test_radiosity_solve.py",
+    "tests/test_area_light.py",
+    "tests/test_fits.py",
+    "tests/test_render.py",
+    "tests/test_mitsuba.py",
+    "tests/test_geometry.py",
+)
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {path: k for k, path in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))  # stable: the rest keep their order
+
+
 # --------------------------------------------------------------------------- per-file release and accounting
 
 _file_seconds: dict = defaultdict(float)

@@ -1,21 +1,35 @@
-"""The tutorials in ``notebooks/`` run from top to bottom without an error.
+"""The tutorials in ``notebooks/`` are their builders' output, executed on the code as it is now.
 
-Every ``notebooks/*.ipynb`` is executed with nbclient in a fresh kernel (working
-directory ``notebooks/``, as a reader opening it in Jupyter gets), and any cell
-error fails the test. A missing notebook directory or an empty one fails too, so
-a deleted tutorial cannot pass silently.
+Each ``notebooks/NN_*.ipynb`` is written by ``notebooks/make_NN.py`` (through the
+builders' harness, ``notebooks/_nbbuild.py``), which executes it in a fresh
+kernel and fails on any cell error. Like a benchmark result, an executed notebook
+carries the provenance of its run (``benchmarks/report.py``'s record: the commit
+and a hash of each source its outputs depend on: the ``diffshade`` package, its
+builder and the harness). The tests check that:
+
+- every builder has its notebook and every notebook its builder, and a missing or
+  empty ``notebooks/`` fails, so a deleted tutorial cannot pass silently;
+- the committed notebook's cells are exactly what its builder makes now;
+- every code cell ran (an execution count, no error output);
+- none of the hashed sources changed since that run: an edit to ``diffshade/``
+  or to a builder makes the notebook stale, and the test names the changed files
+  and the command that executes it again.
+
+So a green suite means that the outputs a reader sees are those of the code they
+read, which running the notebooks here would not show (it discards the outputs),
+at none of the two to three minutes of compilation and Mitsuba renders that
+running them costs in every suite. What running them in the suite checked
+besides, that a notebook kernel on a fresh install is this interpreter's and
+imports this checkout's diffshade, ``test_kernel_is_this_python`` checks in a
+kernel of its own.
 
 The kernel is this interpreter's: the kernelspec is looked up only in
 ``sys.prefix`` (where ``make`` installs the venv's ``python3`` kernel; ipykernel's
 built-in spec, which also runs ``sys.executable``, is the fallback), never in the
 user's or the system's Jupyter directories, where a ``python3`` kernel may point
-at another Python without diffshade. ``test_kernel_is_this_python`` checks it.
-
-Notebooks run through the builders' own harness (``notebooks/_nbbuild.py``,
-``execute``): each gets a kernel of its own, shut down and checked gone before
-the next starts (a finished notebook's kernel still holds 1 to 1.5 GB of JAX and
-Mitsuba state). The tests run one after another, so at most one kernel is alive
-at a time; ``test_the_kernel_is_gone_after_a_notebook`` checks the shutdown.
+at another Python without diffshade. Each kernel is shut down and checked gone
+(``test_the_kernel_is_gone_after_a_notebook``): a finished notebook's kernel
+still holds 1 to 1.5 GB of JAX and Mitsuba state.
 """
 
 from __future__ import annotations
@@ -29,40 +43,81 @@ import pytest
 from nbformat.v4 import new_code_cell, new_notebook
 
 NOTEBOOK_DIR = Path(__file__).resolve().parent.parent / "notebooks"
-NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("*.ipynb"))
+NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("[0-9]*.ipynb"))
+BUILDERS = sorted(NOTEBOOK_DIR.glob("make_*.py"))
 
 
-def _harness():
-    """``notebooks/_nbbuild.py``, the builders' harness: the tests execute notebooks exactly as it does."""
-    spec = importlib.util.spec_from_file_location("_nbbuild", NOTEBOOK_DIR / "_nbbuild.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+def _load(path: Path, name: str):
+    """A module of ``notebooks/`` by its path (the builders import the harness as ``_nbbuild``)."""
+    sys.path.insert(0, str(NOTEBOOK_DIR))
+    try:
+        spec = importlib.util.spec_from_file_location(name, path)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(str(NOTEBOOK_DIR))
     return module
 
 
-nbbuild = _harness()
+nbbuild = _load(NOTEBOOK_DIR / "_nbbuild.py", "_nbbuild")
+
+
+def _builder_of(path: Path) -> Path:
+    return NOTEBOOK_DIR / f"make_{path.name.split('_', 1)[0]}.py"
 
 
 def test_notebooks_exist():
     assert NOTEBOOK_DIR.is_dir(), f"{NOTEBOOK_DIR} is missing"
     assert NOTEBOOKS, f"no *.ipynb in {NOTEBOOK_DIR}: the tutorials are part of the test suite"
+    assert sorted(map(_builder_of, NOTEBOOKS)) == BUILDERS, (
+        f"each notebook NN_*.ipynb needs notebooks/make_NN.py and each builder its notebook: "
+        f"notebooks {[p.name for p in NOTEBOOKS]}, builders {[p.name for p in BUILDERS]}")
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+def test_notebook_is_its_builders_output_executed_on_the_current_sources(path: Path):
+    rerun = f"run `python notebooks/{_builder_of(path).name}`"
+    nb = nbformat.read(path, as_version=4)
+    builder = _load(_builder_of(path), f"_builder_{path.stem}").NB
+    assert builder.out == path
+    built = builder.build()
+    got = [(c.cell_type, c.source) for c in nb.cells]
+    want = [(c.cell_type, c.source) for c in built.cells]
+    assert got == want, f"{path.name}: its cells are not what {_builder_of(path).name} builds now: {rerun}"
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    assert code, f"{path.name} has no code cells"
+    not_run = [i for i, c in enumerate(nb.cells) if c.cell_type == "code" and c.execution_count is None]
+    assert not not_run, f"{path.name}: cells {not_run} were never executed: {rerun}"
+    errors = [o.get("ename") for c in code for o in c.outputs if o.get("output_type") == "error"]
+    assert not errors, f"{path.name} shows errors {errors}: {rerun}"
+    stale = nbbuild.stale(nb)
+    assert not stale, f"{path.name} is stale, {'; '.join(stale)}: {rerun}"
+
+
+def test_a_changed_source_makes_a_notebook_stale(tmp_path):
+    """The check can fail: the record of a run names the measured files, and an edit to one is seen."""
+    record = nbbuild.provenance(BUILDERS[0])
+    assert "notebooks/_nbbuild.py" in record["sources"] and record["script"] == f"notebooks/{BUILDERS[0].name}"
+    assert any(f.startswith("diffshade/") for f in record["sources"])
+    nb = new_notebook(cells=[new_code_cell("1")])
+    nb.metadata["diffshade"] = {"provenance": record}
+    assert nbbuild.stale(nb) == []
+    edited = dict(record, sources=dict(record["sources"], **{"diffshade/__init__.py": "0" * 16}))
+    nb.metadata["diffshade"] = {"provenance": edited}
+    assert nbbuild.stale(nb) == ["changed diffshade/__init__.py"]
+    assert nbbuild.stale(new_notebook()) == ["no provenance record: it was never executed by its builder"]
 
 
 def test_kernel_is_this_python():
-    """The notebooks run in the interpreter that runs the tests (the venv), in notebooks/."""
-    nb = new_notebook(cells=[new_code_cell("import os, sys\nprint(sys.prefix)\nprint(os.getcwd())")])
-    out = nbbuild.execute(nb).cells[0].outputs
+    """A notebook kernel runs the interpreter that runs the tests (the venv), in notebooks/, with this checkout's diffshade."""
+    import diffshade
+
+    source = "import os, sys\nprint(sys.prefix)\nprint(os.getcwd())\nimport diffshade\nprint(diffshade.__file__)"
+    out = nbbuild.execute(new_notebook(cells=[new_code_cell(source)])).cells[0].outputs
     lines = "".join(o.get("text", "") for o in out if o.get("output_type") == "stream").splitlines()
     assert lines[0] == sys.prefix, f"kernel runs {lines[0]!r}, not this interpreter's prefix {sys.prefix!r}"
     assert Path(lines[1]).resolve() == NOTEBOOK_DIR
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
-def test_notebook_runs(path: Path):
-    nb = nbformat.read(path, as_version=4)
-    assert any(c.cell_type == "code" for c in nb.cells), f"{path.name} has no code cells"
-    nbbuild.execute(nb)
+    assert Path(lines[2]).resolve() == Path(diffshade.__file__).resolve()
 
 
 def test_the_kernel_is_gone_after_a_notebook():
