@@ -99,8 +99,8 @@ def pytest_terminal_summary(terminalreporter, config):
 
 # --------------------------------------------------------------------------- the longest files first
 
-#: The files that take longest (the file-time table at the end of ``make test``), longest
-#: first. They run first and every other file after them, in collection order: the two
+#: Every test file, longest first (the file-time table at the end of ``make test``, at 41671f6);
+#: a file not listed runs after them, in collection order. The two
 #: workers of ``make test`` (``--dist loadfile --no-loadscope-reorder``) take files in this
 #: order as they fall free, so that no long file starts last and keeps one worker busy
 #: while the other idles (xdist's own order is by the number of tests in a file).
@@ -113,6 +113,27 @@ LONGEST_FIRST = (
     "tests/test_render.py",
     "tests/test_mitsuba.py",
     "tests/test_geometry.py",
+    "tests/test_cli_fit.py",
+    "tests/test_form_factors.py",
+    "tests/test_cli.py",
+    "tests/test_shadows.py",
+    "tests/test_docs.py",
+    "tests/test_mitsuba_plugins.py",
+    "tests/test_color.py",
+    "tests/test_load.py",
+    "tests/test_backends.py",
+    "tests/test_illumination.py",
+    "tests/test_notebooks.py",
+    "tests/test_camera.py",
+    "tests/test_radiosity_patches.py",
+    "tests/test_raster.py",
+    "tests/test_report.py",
+    "tests/test_metrics.py",
+    "tests/test_numerics.py",
+    "tests/test_drjit_backend.py",
+    "tests/test_export.py",
+    "tests/test_architecture.py",
+    "tests/test_validate.py",
 )
 
 

@@ -1,5 +1,6 @@
 """The documentation tells the truth about the measured results."""
 
+import json
 import re
 import subprocess
 import sys
@@ -28,11 +29,23 @@ def test_readme_picture_and_links_exist():
                 assert (doc.parent / target).exists(), f"{doc.relative_to(ROOT)} links to {target}, which does not exist"
 
 
+#: Runs README blocks one after another in one fresh interpreter, each in a namespace of its own
+#: (a block that leans on another's imports or names fails), and names the block that failed.
+_RUN_BLOCKS = """
+import json, sys, traceback
+for k, block in enumerate(json.loads(sys.stdin.read())):
+    try:
+        exec(compile(block, f"<README block {k + 1}>", "exec"), {"__name__": "__main__"})
+    except BaseException:
+        traceback.print_exc()
+        sys.exit(f"README block {k + 1} failed")
+"""
+
+
 def test_readme_python_examples_run():
-    # every ```python block of the README runs as written, from the repository root
+    # every ```python block of the README runs as written, from the repository root, in a fresh interpreter
     readme = (ROOT / "README.md").read_text()
     blocks = re.findall(r"```python\n(.*?)```", readme, flags=re.S)
     assert len(blocks) >= 2
-    for block in blocks:
-        proc = subprocess.run([sys.executable, "-c", block], cwd=ROOT, capture_output=True, text=True)
-        assert proc.returncode == 0, block + proc.stdout + proc.stderr
+    proc = subprocess.run([sys.executable, "-c", _RUN_BLOCKS], cwd=ROOT, input=json.dumps(blocks), capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr

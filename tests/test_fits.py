@@ -17,15 +17,15 @@ are known (the built-in scenes), fits them from a wrong start with
 
 The scripts' compiled fits are cached by problem structure inside
 ``diffshade.fit``, so the second run of a script (another target, same
-structure) costs no compilation. ``--help`` runs as a subprocess (argparse
-exits before JAX is imported).
+structure) costs no compilation. ``--help`` runs each script as ``__main__``
+in this process (``runpy``): its argument parser and its entry point.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import subprocess
+import runpy
 import sys
 from pathlib import Path
 
@@ -69,37 +69,16 @@ def _binomial_cdf(k: int, n: int, p: float) -> float:
     return sum(math.comb(n, j) * p**j * (1.0 - p) ** (n - j) for j in range(k + 1))
 
 
-@pytest.fixture(scope="module")
-def help_outputs():
-    """``fits/<name>.py --help`` of every script, as (return code, stdout, stderr).
-
-    The processes are independent, so they run side by side: the wall time of one
-    interpreter start instead of four.
-    """
-    procs = {
-        name: subprocess.Popen(
-            [sys.executable, str(FITS / f"{name}.py"), "--help"],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-        )
-        for name in SCRIPTS
-    }
-    out = {}
-    try:
-        for name, proc in procs.items():
-            stdout, stderr = proc.communicate(timeout=120)
-            out[name] = (proc.returncode, stdout, stderr)
-    finally:
-        for proc in procs.values():
-            if proc.poll() is None:  # only after a timeout: none is left running
-                proc.kill()
-                proc.wait()
-    return out
-
-
 @pytest.mark.parametrize("name", SCRIPTS)
-def test_help_exits_zero(name, help_outputs):
-    returncode, stdout, stderr = help_outputs[name]
-    assert returncode == 0, stderr
+def test_help_exits_zero(name, monkeypatch, capsys):
+    """``python fits/<name>.py --help`` prints the options and exits 0 (run as ``__main__``, in this process)."""
+    path = FITS / f"{name}.py"
+    monkeypatch.setattr(sys, "argv", [str(path), "--help"])
+    monkeypatch.chdir(ROOT)
+    with pytest.raises(SystemExit) as exit_:
+        runpy.run_path(str(path), run_name="__main__")
+    assert exit_.value.code in (0, None), capsys.readouterr().err
+    stdout = capsys.readouterr().out
     for option in ("--out", "--quick"):
         assert option in stdout
 
