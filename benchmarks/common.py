@@ -34,11 +34,12 @@ __all__ = ["time_call", "time_interleaved", "time_once", "machine_info", "load_a
            "GEOMETRY_STAGE", "RENDER_PIPELINE"]
 
 #: What a geometry-stage figure measures: scene data, the ray back-ends and the G-buffer,
-#: and the root modules they use (singular maths, the XLA CPU workarounds).
-GEOMETRY_STAGE = ("diffshade/__init__.py", "diffshade/_numerics.py", "diffshade/_xla.py", "diffshade/scene",
-                  "diffshade/visibility")
-#: What any render measures: the geometry stage, the shading stage and the renderer.
-RENDER_PIPELINE = (*GEOMETRY_STAGE, "diffshade/shading", "diffshade/render")
+#: and the root modules they use (singular maths, the XLA CPU workarounds, mesh validation).
+GEOMETRY_STAGE = ("diffshade/__init__.py", "diffshade/_numerics.py", "diffshade/_xla.py", "diffshade/_validate.py",
+                  "diffshade/scene", "diffshade/visibility")
+#: What any render measures: the geometry stage, the shading stage (with Lambert's contour
+#: formula, which radiosity's form factors share) and the renderer.
+RENDER_PIPELINE = (*GEOMETRY_STAGE, "diffshade/_lambert.py", "diffshade/shading", "diffshade/render")
 
 # The scripts import this module first, so this is (near enough) when the run began.
 _STARTED = time.perf_counter()

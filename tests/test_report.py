@@ -6,6 +6,7 @@ same records in a temporary copy of the checkout with ``report.provenance``
 (standard library only, so no benchmark has to run), then edit the copy.
 """
 
+import ast
 import hashlib
 import importlib.util
 import json
@@ -30,9 +31,11 @@ def _report_module():
 report = _report_module()
 
 # What a shading figure and a rasterizer figure measure, as the scripts declare them
-# (benchmarks/common.py's RENDER_PIPELINE and GEOMETRY_STAGE).
-GEOMETRY = ["diffshade/__init__.py", "diffshade/_numerics.py", "diffshade/_xla.py", "diffshade/scene", "diffshade/visibility"]
-SHADING = [*GEOMETRY, "diffshade/shading", "diffshade/render"]
+# (benchmarks/common.py's RENDER_PIPELINE and GEOMETRY_STAGE; test_the_stage_lists_cover_their_imports
+# checks that these copies are those lists).
+GEOMETRY = ["diffshade/__init__.py", "diffshade/_numerics.py", "diffshade/_xla.py", "diffshade/_validate.py",
+            "diffshade/scene", "diffshade/visibility"]
+SHADING = [*GEOMETRY, "diffshade/_lambert.py", "diffshade/shading", "diffshade/render"]
 
 
 def check(root, *args):
@@ -127,3 +130,35 @@ def test_every_result_is_current_and_every_doc_up_to_date():
     # Fails, listing each stale JSON and its changed files, until the benchmarks named are rerun.
     proc = subprocess.run([sys.executable, str(REPORT), "--check"], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr + proc.stdout[-4000:]
+
+
+def _root_modules_imported(folder: Path) -> set[str]:
+    """The ``diffshade/<name>.py`` root modules that the files under ``folder`` import (relative imports, by AST)."""
+    out = set()
+    for path in folder.rglob("*.py"):
+        depth = len(path.relative_to(ROOT / "diffshade").parts) - 1  # 0 for a root module
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.level == depth + 1 and node.module:
+                root_file = ROOT / "diffshade" / f"{node.module.split('.')[0]}.py"
+                if root_file.is_file():
+                    out.add(root_file.relative_to(ROOT).as_posix())
+    return out
+
+
+def test_the_stage_lists_cover_their_imports(monkeypatch):
+    """Every root module that a measured stage's packages import is measured with them.
+
+    A figure of the shading stage depends on Lambert's contour (``_lambert.py``) and the
+    mesh checks (``_validate.py``) as much as on ``shading/``: an edit to either must make
+    it stale. ``benchmarks/common.py``'s lists are also the ones this file's checkout uses.
+    """
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    spec = importlib.util.spec_from_file_location("_bench_common", ROOT / "benchmarks" / "common.py")
+    common = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(common)
+    assert list(common.GEOMETRY_STAGE) == GEOMETRY and list(common.RENDER_PIPELINE) == SHADING
+    for stage in (common.GEOMETRY_STAGE, common.RENDER_PIPELINE):
+        measured = set(report.source_files(ROOT, stage))
+        for folder in (ROOT / name for name in stage if (ROOT / name).is_dir()):
+            missing = _root_modules_imported(folder) - measured
+            assert not missing, f"{folder.relative_to(ROOT)} imports {sorted(missing)}, which {stage} does not measure"
