@@ -100,7 +100,7 @@ def pytest_terminal_summary(terminalreporter, config):
 # --------------------------------------------------------------------------- the longest files first
 
 #: Every test file, longest first (the file-time table at the end of ``make test``, at 41671f6);
-#: a file not listed runs after them, in collection order. The two
+#: a file not listed runs after them, in collection order (test_architecture.py fails on one). The two
 #: workers of ``make test`` (``--dist loadfile --no-loadscope-reorder``) take files in this
 #: order as they fall free, so that no long file starts last and keeps one worker busy
 #: while the other idles (xdist's own order is by the number of tests in a file).

@@ -80,3 +80,13 @@ def test_no_private_name_crosses_a_package():
 def test_each_package_says_what_it_is_for(name):
     doc = ast.get_docstring(ast.parse((PACKAGE / name / "__init__.py").read_text(encoding="utf-8")))
     assert doc and len(doc.split()) >= 5, name
+
+
+def test_every_test_file_is_ranked_for_the_workers():
+    """``conftest.LONGEST_FIRST`` names every test file once: an unranked file would run last, however long it is."""
+    from conftest import LONGEST_FIRST
+
+    files = sorted(p.relative_to(ROOT).as_posix() for p in (ROOT / "tests").glob("test_*.py"))
+    assert sorted(LONGEST_FIRST) == files, (
+        f"rank these in tests/conftest.py LONGEST_FIRST by their time in make test's file table: "
+        f"missing {sorted(set(files) - set(LONGEST_FIRST))}, not a test file {sorted(set(LONGEST_FIRST) - set(files))}")
