@@ -14,12 +14,15 @@ RUN = DRJIT_LIBLLVM_PATH="$${DRJIT_LIBLLVM_PATH:-$$(cat $(LLVM))}"
 
 setup: $(STAMP) $(LLVM)
 
-# --no-compile: pip byte-compiles nothing at install (half of the install's time, for
-# modules that are never imported); Python compiles each module at its first import.
+# pip byte-compiles what it installs, and diffshade's own sources are compiled here too:
+# where PYTHONDONTWRITEBYTECODE is set (as on this project's machines) Python writes no .pyc of its
+# own, and every process (each test worker, command-line run and notebook kernel) would
+# compile JAX, Mitsuba and diffshade from source again (measured: `import jax` 3 to 7 s).
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q --no-compile -e '.[dev]'
+	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m compileall -q diffshade
 	$(PY) -m ipykernel install --sys-prefix --name python3 >/dev/null
 	touch $(STAMP)
 
