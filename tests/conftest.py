@@ -47,16 +47,29 @@ def pytest_unconfigure(config):
         shutil.rmtree(_session_cache, ignore_errors=True)
 
 
-@pytest.fixture
-def mitsuba_scalar():
-    """Mitsuba in ``scalar_rgb`` for the test, restoring whatever variant was set before."""
+@pytest.fixture(scope="module")
+def _variant_before_the_module():
+    """Mitsuba, and after the module the variant that was set before it (``mitsuba_scalar``)."""
     import mitsuba as mi
 
     previous = mi.variant()
-    mi.set_variant("scalar_rgb")
     yield mi
-    if previous is not None and previous != "scalar_rgb":
+    if previous is not None and mi.variant() != previous:
         mi.set_variant(previous)
+
+
+@pytest.fixture
+def mitsuba_scalar(_variant_before_the_module):
+    """Mitsuba in ``scalar_rgb`` for the test; the variant set before the module is restored after it.
+
+    Restored per module, not per test: a switch of variant costs 0.08 s (Mitsuba
+    imports its Python integrators again), and switching back and forth around
+    every test was 20 s of the suite (test_load alone 124 switches).
+    """
+    mi = _variant_before_the_module
+    if mi.variant() != "scalar_rgb":
+        mi.set_variant("scalar_rgb")
+    return mi
 
 
 # A skipped test is a hole in the cross-validation, not a pass (Mitsuba and the
