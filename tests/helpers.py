@@ -1,4 +1,4 @@
-"""Shared test helpers: float64 central differences, tree comparison, Monte Carlo agreement of two images, and the fits/ scripts as modules.
+"""Shared test helpers: float64 central differences, tree comparison, Monte Carlo agreement of two images, and scripts of fits/, benchmarks/ and notebooks/ as modules.
 
 ``mc_agreement`` is the statistics of every comparison with a Monte Carlo
 reference (tests/test_mitsuba.py, tests/test_export.py): each side is one image or the mean of
@@ -8,6 +8,7 @@ two independent renders, and the two renders' difference measures the noise.
 from __future__ import annotations
 
 import importlib.util
+import sys
 from pathlib import Path
 from typing import NamedTuple
 
@@ -20,12 +21,27 @@ import numpy as np
 FITS = Path(__file__).resolve().parent.parent / "fits"
 
 
+def module_from_path(path, name: str, search=None):
+    """The Python file ``path`` as a module called ``name``, with folder ``search`` on ``sys.path`` while it runs.
+
+    For the scripts of folders that are not packages (``fits/``, ``benchmarks/``,
+    ``notebooks/``); ``search`` is the folder whose siblings the file imports.
+    """
+    if search is not None:
+        sys.path.insert(0, str(search))
+    try:
+        spec = importlib.util.spec_from_file_location(name, path)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        if search is not None:
+            sys.path.remove(str(search))
+    return module
+
+
 def fits_script(name: str):
     """The script ``fits/<name>.py`` as a module (``fits/`` is not a package)."""
-    spec = importlib.util.spec_from_file_location(f"fits_{name}", FITS / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return module_from_path(FITS / f"{name}.py", f"fits_{name}")
 
 
 def central_difference(f, x, h=1e-6):

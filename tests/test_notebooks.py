@@ -34,12 +34,12 @@ still holds 1 to 1.5 GB of JAX and Mitsuba state.
 
 from __future__ import annotations
 
-import importlib.util
 import sys
 from pathlib import Path
 
 import nbformat
 import pytest
+from helpers import module_from_path
 from nbformat.v4 import new_code_cell, new_notebook
 
 NOTEBOOK_DIR = Path(__file__).resolve().parent.parent / "notebooks"
@@ -47,19 +47,9 @@ NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("[0-9]*.ipynb"))
 BUILDERS = sorted(NOTEBOOK_DIR.glob("make_*.py"))
 
 
-def _load(path: Path, name: str):
-    """A module of ``notebooks/`` by its path (the builders import the harness as ``_nbbuild``)."""
-    sys.path.insert(0, str(NOTEBOOK_DIR))
-    try:
-        spec = importlib.util.spec_from_file_location(name, path)
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-    finally:
-        sys.path.remove(str(NOTEBOOK_DIR))
-    return module
-
-
-nbbuild = _load(NOTEBOOK_DIR / "_nbbuild.py", "_nbbuild")
+# The builders' harness, registered under the name the builders import it by, so that
+# loading a builder (``module_from_path``, notebooks/ on the path) reuses it.
+nbbuild = sys.modules.setdefault("_nbbuild", module_from_path(NOTEBOOK_DIR / "_nbbuild.py", "_nbbuild"))
 
 
 def _builder_of(path: Path) -> Path:
@@ -78,7 +68,7 @@ def test_notebooks_exist():
 def test_notebook_is_its_builders_output_executed_on_the_current_sources(path: Path):
     rerun = f"run `python notebooks/{_builder_of(path).name}`"
     nb = nbformat.read(path, as_version=4)
-    builder = _load(_builder_of(path), f"_builder_{path.stem}").NB
+    builder = module_from_path(_builder_of(path), f"_builder_{path.stem}", NOTEBOOK_DIR).NB
     assert builder.out == path
     built = builder.build()
     got = [(c.cell_type, c.source) for c in nb.cells]

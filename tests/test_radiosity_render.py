@@ -91,7 +91,8 @@ def test_cornell_box_walls_match_mitsuba_and_converge(cornell, cornell_500, corn
 
     Both displays are flat (one radiosity per patch), the fit script's default;
     the 4000-patch renderer is the one the script's fit prepared (its form
-    factors do not depend on the reflectances it was made with).
+    factors do not depend on the reflectances it was made with; it solves by
+    conjugate gradients to 1e-6, far below the 3% bound).
     """
     scene, refs = cornell
     fine_renderer = cornell_script["result"].renderers[0]

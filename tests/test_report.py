@@ -8,7 +8,6 @@ same records in a temporary copy of the checkout with ``report.provenance``
 
 import ast
 import hashlib
-import importlib.util
 import json
 import shutil
 import subprocess
@@ -16,26 +15,18 @@ import sys
 from pathlib import Path
 
 import pytest
+from helpers import module_from_path
 
 ROOT = Path(__file__).resolve().parents[1]
 REPORT = ROOT / "benchmarks" / "report.py"
 
 
-def _report_module():
-    spec = importlib.util.spec_from_file_location("report", REPORT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+report = module_from_path(REPORT, "report")
+common = module_from_path(ROOT / "benchmarks" / "common.py", "_bench_common", ROOT / "benchmarks")
 
-
-report = _report_module()
-
-# What a shading figure and a rasterizer figure measure, as the scripts declare them
-# (benchmarks/common.py's RENDER_PIPELINE and GEOMETRY_STAGE; test_the_stage_lists_cover_their_imports
-# checks that these copies are those lists).
-GEOMETRY = ["diffshade/__init__.py", "diffshade/_numerics.py", "diffshade/_xla.py", "diffshade/_validate.py",
-            "diffshade/scene", "diffshade/visibility"]
-SHADING = [*GEOMETRY, "diffshade/_lambert.py", "diffshade/shading", "diffshade/render"]
+# What a shading figure and a rasterizer figure measure, as the scripts declare them.
+GEOMETRY = list(common.GEOMETRY_STAGE)
+SHADING = list(common.RENDER_PIPELINE)
 
 
 def check(root, *args):
@@ -145,19 +136,14 @@ def _root_modules_imported(folder: Path) -> set[str]:
     return out
 
 
-def test_the_stage_lists_cover_their_imports(monkeypatch):
+def test_the_stage_lists_cover_their_imports():
     """Every root module that a measured stage's packages import is measured with them.
 
     A figure of the shading stage depends on Lambert's contour (``_lambert.py``) and the
     mesh checks (``_validate.py``) as much as on ``shading/``: an edit to either must make
-    it stale. ``benchmarks/common.py``'s lists are also the ones this file's checkout uses.
+    it stale.
     """
-    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
-    spec = importlib.util.spec_from_file_location("_bench_common", ROOT / "benchmarks" / "common.py")
-    common = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(common)
-    assert list(common.GEOMETRY_STAGE) == GEOMETRY and list(common.RENDER_PIPELINE) == SHADING
-    for stage in (common.GEOMETRY_STAGE, common.RENDER_PIPELINE):
+    for stage in (GEOMETRY, SHADING):
         measured = set(report.source_files(ROOT, stage))
         for folder in (ROOT / name for name in stage if (ROOT / name).is_dir()):
             missing = _root_modules_imported(folder) - measured
