@@ -22,8 +22,12 @@ timed process is exactly the command a user types::
 
 Per repeat, with a new empty cache folder (``XDG_CACHE_HOME``): the first
 process (``first``: compiles and fills the cache), the second
-(``second``: reads it), and one with the cache off (``DIFFSHADE_JAX_CACHE=0``,
-``uncached``). Reported, as medians over the repeats: the fitting part (the
+(``second``: reads it), one with the cache off (``DIFFSHADE_JAX_CACHE=0``,
+``uncached``), and one with the cache off and XLA's default CPU emitters
+(``uncached_xla_defaults``: ``diffshade.fit._compile.COMPILER_OPTIONS``
+emptied), the knob's other side: its compile and solve seconds against
+``uncached``'s show what the classic emitters save in compiling and cost in
+running. Reported, as medians over the repeats: the fitting part (the
 fit's own ``seconds``: geometry, start scan, compile, solve, uncertainty;
 ``fit_s``) and the whole process's wall time (``process_s``: Python start,
 imports, scene loading, the fit, writing the JSON).
@@ -119,7 +123,12 @@ def make_problem(folder: Path) -> dict:
     return {"size": SIZE, "spp": f"2 x {SPP}", "supersample": SUPERSAMPLE, "start": START, "params": PARAMS}
 
 
-def run_fit(folder: Path, cache_home: Path, cache: bool) -> dict:
+#: ``diffshade fit`` with XLA's default compiler options for the fit's pieces (the ``uncached_xla_defaults`` runs).
+XLA_DEFAULTS = ("import importlib, sys; importlib.import_module('diffshade.fit._compile').COMPILER_OPTIONS = {}; "
+                "from diffshade.cli import main; sys.argv[0] = 'diffshade'; sys.exit(main())")
+
+
+def run_fit(folder: Path, cache_home: Path, cache: bool, xla_defaults: bool = False) -> dict:
     """One fresh ``diffshade fit`` process: its wall time and the fit's own seconds."""
     env = dict(os.environ, XDG_CACHE_HOME=str(cache_home))
     env.pop("JAX_COMPILATION_CACHE_DIR", None)  # the cache must be diffshade's, in the fresh folder
@@ -129,6 +138,8 @@ def run_fit(folder: Path, cache_home: Path, cache: bool) -> dict:
     # the installed command where there is one (what a user runs), else the module
     script = Path(sys.executable).with_name("diffshade")
     cmd = [str(script)] if script.exists() else [sys.executable, "-m", "diffshade.cli"]
+    if xla_defaults:
+        cmd = [sys.executable, "-c", XLA_DEFAULTS]
     cmd += ["fit", "start.xml", "target.npy", "--params", PARAMS,
            "--mask", "interior", "--supersample", str(SUPERSAMPLE), "--out", str(out), "--quiet"]
     t0 = time.perf_counter()
@@ -162,7 +173,7 @@ def main(argv=None):
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     args = ap.parse_args(argv)
     t_start, machine = time.perf_counter(), machine_info()  # the load average before the runs
-    runs = {"first": [], "second": [], "uncached": []}
+    runs = {"first": [], "second": [], "uncached": [], "uncached_xla_defaults": []}
     with tempfile.TemporaryDirectory(prefix="diffshade-cold-") as tmp:
         folder = Path(tmp)
         problem = make_problem(folder)
@@ -172,6 +183,7 @@ def main(argv=None):
             runs["first"].append(run_fit(folder, home, cache=True))
             runs["second"].append(run_fit(folder, home, cache=True))
             runs["uncached"].append(run_fit(folder, home, cache=False))
+            runs["uncached_xla_defaults"].append(run_fit(folder, home, cache=False, xla_defaults=True))
             print(" | ".join(f"{n} fit {r[-1]['fit_s']:.2f} s, process {r[-1]['process_s']:.2f} s" for n, r in runs.items()), flush=True)
     results = {
         "machine": machine,
@@ -185,7 +197,8 @@ def main(argv=None):
     }
     path = write_json(Path(args.out) / "cold_start.json", results, script=__file__, measures=MEASURES)
     for name, m in results["median"].items():
-        print(f"{name:>8}: fit {m['fit_s']:.2f} s (compile {m['seconds']['compile']:.2f} s), process {m['process_s']:.2f} s")
+        print(f"{name:>21}: fit {m['fit_s']:.2f} s (compile {m['seconds']['compile']:.2f} s, solve {m['seconds']['solve']:.3f} s), "
+              f"process {m['process_s']:.2f} s")
     print(f"wrote {path}")
 
 

@@ -1119,7 +1119,9 @@ def t_cold_start(R):
     goals = {"first": 2.5, "second": 1.0}
     rows = []
     for kind, label in (("first", "first process (empty cache)"), ("second", "second process (warm cache)"),
-                        ("uncached", "cache off")):
+                        ("uncached", "cache off"), ("uncached_xla_defaults", "cache off, XLA's default CPU emitters")):
+        if kind not in c["median"]:
+            continue
         m = c["median"][kind]
         sd = m["seconds"]
         goal = goals.get(kind)
@@ -1390,6 +1392,10 @@ VALUES = {
     "cold.second_compile": _cold_seconds("second", "compile"),
     "cold.second_init": _cold_seconds("second", "init"),
     "cold.second_solve": _cold_seconds("second", "solve"),
+    "cold.uncached_compile": _cold_seconds("uncached", "compile"),
+    "cold.defaults_compile": _cold_seconds("uncached_xla_defaults", "compile"),
+    "cold.uncached_solve": _cold_seconds("uncached", "solve"),
+    "cold.defaults_solve": _cold_seconds("uncached_xla_defaults", "solve"),
     "cold.iterations": lambda R: _range([r["iterations"] for r in R["cold"]["runs"]["second"]], 0),
     "cold.repeats": lambda R: str(R["cold"]["repeats"]),
     "cold.loadavg": lambda R: f"{R['cold']['machine']['loadavg_at_start'][0]:.1f}",

@@ -152,6 +152,47 @@ def test_solver_step_evaluates_residuals_and_jacobian(sphere_target):
         assert np.abs(J[:, k] - fd).max() <= 1e-6 * scale, k
 
 
+@pytest.mark.parametrize("solver", ["lm", "bfgs"])
+def test_the_first_state_traces_no_shading_and_the_step_traces_it_once(sphere_target, monkeypatch, solver):
+    """``_loop._state``: the Gauss-Newton family's ``init`` sees a shaped stand-in, so tracing the pieces shades once in all.
+
+    Counted: the shading stage's traces (``_problem.residuals_xi``) while the
+    first state and one step are traced. Before the stand-in, Levenberg-Marquardt
+    traced it once for the first state and twice in the step (its ``init`` again,
+    then the step's own evaluation). BFGS keeps the real objective in ``init``,
+    which only reads ``f_struct``. And the stand-in must not change the step: from
+    the same start, the first step's residuals and Jacobian equal the forward
+    Jacobian's (``Pieces.jacobian_on``).
+    """
+    fit_mod = importlib.import_module("diffshade.fit._fit")
+    loop_mod = importlib.import_module("diffshade.fit._loop")
+    problem = importlib.import_module("diffshade.fit._problem")
+    scene, target = sphere_target
+    start = _with_material(scene, ka=0.5, kd=0.4, ks=0.2, n=20.0)
+    opts = fit_mod._options(start, target, ["ka", "kd", "ks", "n"], (), "l2", "start", None, solver, None, None, None)
+    values, xi0, _ = problem.fitted_values(opts.scenes, opts.params, (), {})
+    spec = problem.Spec(values, False, opts.solver.minimiser)
+    renderers = fit_mod._renderers(opts, "raster", None, 1, "auto", None)
+    data = fit_mod._data(opts, spec, renderers, None, None, 1, False, None)
+    y0 = jax.numpy.asarray(spec.u_from_xi(xi0))
+    traced = []
+    real = problem.residuals_xi
+    monkeypatch.setattr(problem, "residuals_xi", lambda *a, **k: traced.append(1) or real(*a, **k))
+    first = lambda y, d: loop_mod._first(y, d, spec=spec, solver=opts.solver.solver)  # noqa: E731
+    leaves = jax.jit(first)(y0, data)[0]
+    assert len(traced) == 0
+    step = lambda lv, d: loop_mod._step(lv, d, spec=spec, solver=opts.solver.solver)  # noqa: E731
+    out = jax.jit(step)(leaves, data)
+    assert len(traced) == 1
+    if opts.solver.minimiser:
+        return
+    _, _, _, loss, r, J = out
+    r_ref, J_ref = jax.jit(lambda y, d: problem.jacobian_xi_y(y, d, spec))(y0, data)
+    np.testing.assert_allclose(np.asarray(r), np.asarray(r_ref), rtol=0, atol=1e-13)
+    np.testing.assert_allclose(np.asarray(J), np.asarray(J_ref), rtol=0, atol=1e-12 * float(np.abs(J_ref).max()))
+    assert float(loss) == pytest.approx(float(np.sum(np.asarray(r_ref) ** 2)), rel=1e-12)
+
+
 def test_jacobian_in_xi_inverts_the_maps_and_refuses_a_flat_one():
     """``Spec.jacobian_in_xi``: ``J_u (d xi/d u)^-1`` against a Jacobian built in ``xi`` (float64), None where a map is flat.
 
@@ -742,3 +783,43 @@ def test_exported_pieces_are_read_back_and_agree(tmp_path, monkeypatch):
     lm = optx.LevenbergMarquardt(rtol=1e-8, atol=1e-8)
     assert pieces._disk_key("step", lm, treedef, leaves) is not None
     assert pieces._disk_key("step", optx.LevenbergMarquardt(rtol=1e-8, atol=1e-8, norm=lambda x: 0.0), treedef, leaves) is None
+
+
+def test_compiler_options_reach_the_pieces_and_an_unknown_one_falls_back(monkeypatch):
+    """``_compile.COMPILER_OPTIONS`` (XLA's classic CPU emitters) on every piece; a JAX that lacks an option compiles with its defaults.
+
+    Reference: the same fit with the options emptied (XLA's defaults); the two
+    compilers are to agree to rounding (1e-9 relative, the fit itself being
+    1e-6 from the truth), in the same number of steps. The options are seen by
+    ``Lowered.compile``; an option this XLA does not know is dropped once, and
+    every later piece compiles without it.
+    """
+    pieces = importlib.import_module("diffshade.fit._compile")
+    monkeypatch.setattr(pieces, "enable_compilation_cache", lambda: None)  # trace and compile every piece here
+    scene = _sphere(32)
+    target = _render(scene)
+    start = _with_material(scene, ka=0.5, kd=0.5, ks=0.1, n=5.0)
+    seen = []
+    real = jax.stages.Lowered.compile
+    monkeypatch.setattr(jax.stages.Lowered, "compile", lambda self, options=None, **k: seen.append(options) or real(self, options, **k))
+
+    def run(options):
+        monkeypatch.setattr(pieces, "_CACHE", {})
+        monkeypatch.setattr(pieces, "COMPILER_OPTIONS", options)
+        seen.clear()
+        return fit(start, target, ["ka", "kd", "ks", "n"])
+
+    classic = run({"xla_cpu_use_fusion_emitters": False})
+    assert seen and all(o == {"xla_cpu_use_fusion_emitters": False} for o in seen)
+    defaults = run({})
+    assert seen and all(not o for o in seen)
+    monkeypatch.setitem(pieces._state, "options_known", True)
+    unknown = run({"xla_an_option_no_xla_has": True})
+    assert seen[0] == {"xla_an_option_no_xla_has": True} and all(not o for o in seen[1:]) and len(seen) >= 3
+    assert pieces._state["options_known"] is False
+    for r in (classic, unknown):
+        assert r.converged and r.iterations == defaults.iterations
+        for k, v in defaults.params.items():
+            assert _rel(r.params[k], v) < 1e-9, k
+    for k, v in TRUTH.items():
+        assert _rel(classic.params[k], v) < EXACT, k

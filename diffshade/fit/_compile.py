@@ -25,6 +25,12 @@ that cannot be exported leaves an empty ``.none`` file under its key, so that
 later processes do not try again. The pieces return plain arrays and tuples
 for that (``_loop``: the solver's result as a code).
 
+Every piece is compiled with ``COMPILER_OPTIONS``: XLA's classic CPU
+emitters instead of its MLIR fusion emitters. On the demo fit they compile the
+solver's step in half the time and run it as fast
+(``benchmarks/cold_start.py``'s ``emitters`` rows); a JAX that does not know
+the option compiles with its defaults.
+
 Neighbours: _start.py (the scan), _loop.py (the step), _fit.py (the Jacobian).
 """
 
@@ -50,6 +56,11 @@ __all__ = ["compiled"]
 _CACHE: dict = {}
 _CACHE_LIMIT = 32
 
+#: XLA options for the fit's pieces (module docstring): the CPU's classic emitters compile faster.
+COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+_state: dict = {"source": None}
+
 
 def _shape_key(tree):
     leaves, treedef = jax.tree_util.tree_flatten(tree)
@@ -68,13 +79,27 @@ def compiled(kind: str, fn, static, *example):
     t0 = time.perf_counter()
     out = _exported(kind, fn, static, example) if key is not None else None
     if out is None:
-        out = jax.jit(fn).lower(*example).compile()
+        out = _compile(jax.jit(fn).lower(*example))
     seconds = time.perf_counter() - t0
     if key is not None:
         if len(_CACHE) >= _CACHE_LIMIT:
             _CACHE.pop(next(iter(_CACHE)))
         _CACHE[key] = out
     return out, seconds
+
+
+def _compile(lowered):
+    """``lowered.compile()`` with ``COMPILER_OPTIONS`` where this XLA knows them (else, once known, without)."""
+    options = COMPILER_OPTIONS if _state.get("options_known", True) else None
+    if not options or jax.devices()[0].platform != "cpu":
+        return lowered.compile()
+    try:
+        return lowered.compile(options)
+    except Exception as err:  # noqa: BLE001 (jax raises its runtime error class: match its message)
+        if "No such compile option" not in str(err):
+            raise
+        _state["options_known"] = False
+        return lowered.compile()
 
 
 # --------------------------------------------------------------------------- the exported programs on disk
@@ -87,8 +112,6 @@ _FLAGS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_dtype_pro
 
 #: Angle-bracket reprs (functions) that name one fixed function of optimistix: safe in a key.
 _SAFE_REPRS = frozenset({"<function max_norm>", "<function rms_norm>", "<function two_norm>", "<function _default_no_verbose>"})
-
-_state: dict = {"source": None}
 
 
 def _source_hash() -> str:
@@ -161,7 +184,7 @@ def _exported(kind: str, fn, static, example):
         if program is None:
             program = jax.export.export(jax.jit(lambda *xs: fn(*jax.tree_util.tree_unflatten(treedef, xs))))(*leaves)
             _write(path, program.serialize())
-        run = jax.jit(program.call).lower(*leaves).compile()
+        run = _compile(jax.jit(program.call).lower(*leaves))
     except Exception:  # noqa: BLE001 (anything export cannot carry, e.g. host callbacks: trace as usual)
         _write(refused, b"")
         return None

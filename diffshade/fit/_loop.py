@@ -88,10 +88,38 @@ def solver_from(solver, rtol: float, atol: float) -> Solver:
 
 
 def _state(y, data: Data, spec: Spec, solver):
+    """``(fn, solver.init(...))``: the objective and the solver's first state at ``y``.
+
+    optimistix's Gauss-Newton family traces its function in ``init`` only for
+    the structure of what it holds (the residuals and the Jacobian operator), and
+    fills that with zeros. So that family is given ``_shaped_objective``, which
+    has the objective's structure without the shading stage: the first state
+    traces no shading, and the step traces it once, not twice
+    (``benchmarks/cold_start.py``). Other solvers get the objective itself.
+    """
     fn = functools.partial(objective, spec=spec)
     # the objective's output structure, known without tracing the shading stage for it
-    f_struct = jax.ShapeDtypeStruct(() if spec.minimiser else (sum(int(t.size) for t in data.targets),), y.dtype)
-    return fn, solver.init(fn, y, data, {}, f_struct, None, frozenset())
+    m = sum(int(t.size) for t in data.targets)
+    f_struct = jax.ShapeDtypeStruct(() if spec.minimiser else (m,), y.dtype)
+    shaped = functools.partial(_shaped_objective, m=m) if isinstance(solver, optx.AbstractGaussNewton) else fn
+    return fn, solver.init(shaped, y, data, {}, f_struct, None, frozenset())
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
+def _shaped_residuals(y, m: int):
+    """Zeros shaped as the residuals, whose JVP has ``_problem.residuals_y``'s form ``J t`` (a zero ``J``)."""
+    return jnp.zeros((m,), y.dtype)
+
+
+@_shaped_residuals.defjvp
+def _shaped_residuals_jvp(m, primals, tangents):
+    (y,), (ty,) = primals, tangents
+    return jnp.zeros((m,), y.dtype), jnp.zeros((m, y.shape[0]), y.dtype) @ ty
+
+
+def _shaped_objective(y, data, m: int):
+    """The least-squares ``objective``'s structure, for ``solver.init`` alone (``_state``): its linearisation is the same program."""
+    return _shaped_residuals(y, m), None
 
 
 def _leaves(y, state) -> tuple:
@@ -185,9 +213,9 @@ class _Run(NamedTuple):
 def _first(y0, data: Data, *, spec: Spec, solver) -> tuple:
     """``(leaves, done, result code)`` of the solver's first state at ``y0``.
 
-    ``solver.init`` only traces shapes and fills zeros, but that trace goes
-    through the shading stage; compiled once per problem structure, a refit
-    skips it.
+    ``solver.init`` only traces shapes and fills zeros; for the Gauss-Newton
+    family that trace skips the shading stage (``_state``), and for the others
+    it is compiled once per problem structure, so a refit skips it.
     """
     fn, state = _state(y0, data, spec, solver)
     done, result = solver.terminate(fn, y0, data, {}, state, frozenset())
