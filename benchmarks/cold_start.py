@@ -32,7 +32,7 @@ fit's own ``seconds``: geometry, start scan, compile, solve, uncertainty;
 ``fit_s``) and the whole process's wall time (``process_s``: Python start,
 imports, scene loading, the fit, writing the JSON).
 
-Usage: ``python benchmarks/cold_start.py [--repeats 3] [--out benchmarks/results]``.
+Usage: ``python benchmarks/cold_start.py [--repeats 5] [--out benchmarks/results]``.
 
 Neighbours: common.py (``write_json``), fit_vs_mitsuba.py (the fit against
 Mitsuba's inverse rendering), docs/benchmarks.md (the figures).
@@ -169,7 +169,7 @@ def _medians(runs: list) -> dict:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--repeats", type=int, default=3, help="fresh caches (each: first, second and uncached process)")
+    ap.add_argument("--repeats", type=int, default=5, help="fresh caches, 5 (each: a first, a second and two uncached processes)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     args = ap.parse_args(argv)
     t_start, machine = time.perf_counter(), machine_info()  # the load average before the runs

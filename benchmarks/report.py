@@ -1392,6 +1392,7 @@ VALUES = {
     "cold.second_compile": _cold_seconds("second", "compile"),
     "cold.second_init": _cold_seconds("second", "init"),
     "cold.second_solve": _cold_seconds("second", "solve"),
+    "cold.second_runs": lambda R: _range([r["fit_s"] for r in R["cold"]["runs"]["second"]], 2),
     "cold.uncached_compile": _cold_seconds("uncached", "compile"),
     "cold.defaults_compile": _cold_seconds("uncached_xla_defaults", "compile"),
     "cold.uncached_solve": _cold_seconds("uncached", "solve"),
