@@ -42,14 +42,18 @@ from .scene import (
 __version__ = "0.1.0"
 
 
-def load(source):
+def load(source, **options):
     """A Mitsuba scene (XML file path or scene dict) as a diffshade ``Scene``.
 
     A thin wrapper of ``diffshade.mitsuba.load`` (see there for the supported
     plugins, units and errors); Mitsuba is imported on first use only.
+    ``options`` are its keywords: the loader's own (``sphere_level``,
+    ``rectangle_resolution``, ``area_samples``) and the values of an XML file's
+    ``$name`` parameters, as ``mi.load_file(path, res=64)`` takes them:
+    ``ds.load("scene.xml", res=64, area_samples=64)``.
     """
     # Mitsuba on first use: importing it costs seconds and registers plugins, which
     # rendering and fitting a diffshade scene never need
     from .mitsuba import load as _load
 
-    return _load(source)
+    return _load(source, **options)

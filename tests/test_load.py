@@ -223,6 +223,81 @@ def test_area_light_on_a_rectangle(variant):
     np.testing.assert_allclose(lamp.mesh.normals, np.broadcast_to(n, lamp.mesh.normals.shape), atol=ATOL)
 
 
+def _quad_obj(path, corners, faces, normals=None):
+    """A Wavefront OBJ of a quad: ``corners`` (4, 3), ``faces`` 1-based triangles, optional vertex normals."""
+    lines = [f"v {float(x)!r} {float(y)!r} {float(z)!r}" for x, y, z in corners]
+    if normals is not None:
+        lines += [f"vn {float(x)!r} {float(y)!r} {float(z)!r}" for x, y, z in normals]
+        lines += ["f " + " ".join(f"{i}//{i}" for i in face) for face in faces]
+    else:
+        lines += ["f " + " ".join(str(i) for i in face) for face in faces]
+    path.write_text("\n".join(lines) + "\n")
+    return str(path)
+
+
+@pytest.mark.parametrize("variant", ["plain", "reversed winding", "vertex normals", "normals against the winding",
+                                     "flip_normals", "six vertices"])
+def test_area_light_on_an_obj_quad(variant, tmp_path):
+    """An OBJ quad luminaire (mitsuba-tutorials' cbox.xml has one) is an AreaLight: Mitsuba's corners and emitting side.
+
+    References: the quad's corners as written (``RECT_TO_WORLD`` applied by
+    hand), the side Mitsuba's own emitter lights (``_emits_towards``), and the
+    rectangle of the same corners, whose AreaLight the conversion must equal
+    (checked against Mitsuba renders in tests/test_mitsuba.py). Faces turned the
+    other way emit to the other side; a quad's four corners listed once per
+    triangle (six vertices) are the same four. Vertex normals against the
+    winding turn the emitting side to theirs, as Mitsuba's shading normals do.
+    """
+    corners = _apply(RECT_TO_WORLD, np.array([(-1.0, -1.0, 0.0), (1.0, -1.0, 0.0), (1.0, 1.0, 0.0), (-1.0, 1.0, 0.0)]))
+    faces = [(1, 2, 3), (1, 3, 4)]
+    normals = None
+    if variant == "reversed winding":
+        faces = [(1, 3, 2), (1, 4, 3)]
+    if variant in ("vertex normals", "normals against the winding"):
+        n = np.cross(corners[1] - corners[0], corners[3] - corners[0])
+        normals = np.tile(n / np.linalg.norm(n), (4, 1))
+    if variant == "normals against the winding":  # Mitsuba emits on the shading normals' side
+        faces = [(1, 3, 2), (1, 4, 3)]
+    if variant == "six vertices":
+        corners, faces = corners[[0, 1, 2, 0, 2, 3]], [(1, 2, 3), (4, 5, 6)]
+    entry = {"type": "obj", "filename": _quad_obj(tmp_path / "quad.obj", corners, faces, normals),
+             "emitter": {"type": "area", "radiance": _rgb((5.0, 4.0, 3.0))}, "bsdf": {"type": "diffuse", "reflectance": _rgb(0.25)}}
+    if variant == "flip_normals":
+        entry["flip_normals"] = True
+    d = _scene(lamp=entry)
+    scene = _load(d)
+    (light,) = scene.lights
+    assert isinstance(light, ds.AreaLight) and light.shape == "lamp" and light.samples == 16
+    np.testing.assert_array_equal(light.intensity, (5.0, 4.0, 3.0))
+    v = np.asarray(light.vertices)
+    assert _same_points(v, np.unique(corners, axis=0))
+    np.testing.assert_allclose(v[0] + v[2], v[1] + v[3], rtol=0, atol=1e-12)  # an exact parallelogram
+    mi_scene = mi.load_dict(d)
+    emitter = mi_scene.emitters()[0]
+    centre, n = v.mean(axis=0), np.asarray(light.normal)
+    assert _emits_towards(emitter, centre + 0.7 * n)
+    assert not _emits_towards(emitter, centre - 0.7 * n)
+    # the rectangle of those corners facing the same way gives the same light (corner order aside)
+    rect = _load(_scene(lamp={"type": "rectangle", "to_world": _T(RECT_TO_WORLD), "flip_normals": bool(n @ np.asarray(
+        ds.AreaLight.from_to_world(RECT_TO_WORLD).normal) < 0), "emitter": {"type": "area", "radiance": _rgb((5.0, 4.0, 3.0))}})).lights[0]
+    assert _same_points(np.asarray(rect.vertices), v)
+    np.testing.assert_allclose(np.asarray(rect.normal), n, atol=ATOL)
+    np.testing.assert_allclose(float(rect.area), float(light.area), rtol=RTOL)
+
+
+def test_area_emitters_on_shapes_that_are_no_parallelogram_are_named(tmp_path):
+    """An obj that is not one flat quad (a folded pair of triangles, a triangle) keeps the area emitter an error naming it."""
+    folded = np.array([(0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (1.0, 1.0, 0.5), (0.0, 1.0, 0.0)])
+    cases = {
+        "folded": _quad_obj(tmp_path / "folded.obj", folded, [(1, 2, 3), (1, 3, 4)]),
+        "triangle": _quad_obj(tmp_path / "tri.obj", folded[:3] * (1, 1, 0), [(1, 2, 3)]),
+    }
+    for label, filename in cases.items():
+        d = _scene(lamp={"type": "obj", "filename": filename, "emitter": {"type": "area", "id": "glow"}})
+        with pytest.raises(ValueError, match=r"area emitter on shape type 'obj' \(id 'lamp'.*(not flat|3 distinct corners).*quad"):
+            ds.load(d)
+
+
 # --------------------------------------------------------------------------- shapes
 
 
@@ -585,6 +660,94 @@ def test_bad_sources():
         ds.load(42)
 
 
+PARAMETRISED = """<scene version="3.0.0">
+    <default name="res" value="32"/>
+    <default name="glow" value="2.0"/>
+    <sensor type="perspective">
+        <float name="fov" value="40"/>
+        <transform name="to_world"><lookat origin="0, 0, 5" target="0, 0, 0" up="0, 1, 0"/></transform>
+        <film type="hdrfilm"><integer name="width" value="$res"/><integer name="height" value="$res"/><rfilter type="box"/></film>
+    </sensor>
+    <shape type="sphere" id="ball"><float name="radius" value="0.5"/></shape>
+    <shape type="rectangle" id="lamp">
+        <transform name="to_world"><rotate x="1" angle="180"/><translate y="2"/></transform>
+        <emitter type="area"><rgb name="radiance" value="$glow"/></emitter>
+    </shape>
+</scene>
+"""
+
+
+def test_parameters_fill_the_files_defaults_as_mitsubas_load_file_does(tmp_path):
+    """``ds.load(path, res=48)``: the ``$name`` values, against ``mi.load_file`` of the same file and values.
+
+    The loader's own keywords reach it through ``ds.load`` too: ``area_samples``
+    (the area light's sample count) and ``sphere_level`` (an icosphere of level
+    L has 10 4^L + 2 vertices). A name the file does not declare and a value its
+    property cannot take are Mitsuba's errors, naming the file; a dict takes none.
+    """
+    xml = tmp_path / "param.xml"
+    xml.write_text(PARAMETRISED)
+    default, chosen = ds.load(xml), ds.load(xml, res=48, glow=5.0, area_samples=4, sphere_level=2)
+    reference = mi.load_file(str(xml), res=48, glow=5.0)
+    assert (default.camera.width, default.camera.height) == (32, 32)
+    assert (chosen.camera.width, chosen.camera.height) == tuple(int(x) for x in reference.sensors()[0].film().size()) == (48, 48)
+    lamp_ref = next(e for e in reference.emitters() if e.is_environment() is False)
+    radiance = np.asarray(mi.traverse(lamp_ref)["radiance.value"], np.float64)
+    np.testing.assert_allclose(np.asarray(chosen.lights[0].intensity), radiance, rtol=RTOL)
+    np.testing.assert_allclose(np.asarray(default.lights[0].intensity), 2.0, rtol=RTOL)
+    assert chosen.lights[0].samples == 4 and default.lights[0].samples == 16
+    assert _shape(chosen, "ball").mesh.vertices.shape[0] == 10 * 4**2 + 2
+    with pytest.raises(ValueError, match=r"(?s)param\.xml.*unused parameters.*\$resolution"):
+        ds.load(xml, resolution=48)
+    with pytest.raises(ValueError, match=r"(?s)param\.xml.*integer"):
+        ds.load(xml, res=2.5)
+    with pytest.raises(TypeError, match=r"\['res'\].*scene dict"):
+        ds.load(_scene(), res=48)
+
+
+DECLARED = """<scene version="3.0.0">
+    <bsdf type="diffuse" id="white"><rgb name="reflectance" value="0.8"/></bsdf>
+    {unused}
+    <sensor type="perspective">
+        <float name="fov" value="40"/>
+        <transform name="to_world"><lookat origin="0, 0, 5" target="0, 0, 0" up="0, 1, 0"/></transform>
+        <film type="hdrfilm"><integer name="width" value="16"/><integer name="height" value="16"/><rfilter type="box"/></film>
+    </sensor>
+    <emitter type="point"><point name="position" x="3" y="4" z="5"/><rgb name="intensity" value="10"/></emitter>
+    <shape type="sphere" id="ball"><ref id="{material}"/></shape>
+</scene>
+"""
+
+UNUSED = """<bsdf type="dielectric" id="glass"/>
+    <bsdf type="conductor" id="metal"/>
+    <bsdf type="twosided" id="both"><bsdf type="diffuse"/></bsdf>
+    <texture type="checkerboard" id="chk"/>"""
+
+
+def test_declarations_nothing_uses_are_ignored_with_a_warning(tmp_path):
+    """Top-level BSDFs and textures no shape references: one warning naming each, and the scene of the file without them.
+
+    Reference: the same file with the declarations deleted, which loads without
+    a warning. A declaration a shape does use is checked as before: an
+    unsupported one stays an error.
+    """
+    plain, declared, used = tmp_path / "plain.xml", tmp_path / "declared.xml", tmp_path / "used.xml"
+    plain.write_text(DECLARED.format(unused="", material="white"))
+    declared.write_text(DECLARED.format(unused=UNUSED, material="white"))
+    used.write_text(DECLARED.format(unused=UNUSED, material="glass"))
+    reference = _load(plain)
+    with pytest.warns(UserWarning, match=r"declared\.xml.*ignoring 4 declarations that no shape, emitter or sensor uses") as got:
+        scene = ds.load(declared)
+    message = str(got[0].message)
+    for kind, name in (("dielectric", "glass"), ("conductor", "metal"), ("twosided", "both"), ("checkerboard", "chk")):
+        assert f"type '{kind}' (id '{name}'" in message, name
+    assert "'white'" not in message
+    assert [s.name for s in scene.shapes] == [s.name for s in reference.shapes]
+    assert tree_allclose(scene.params, reference.params, rtol=0, atol=0)
+    with pytest.raises(ValueError, match=r"bsdf type 'dielectric' \(id 'glass'"):
+        ds.load(used)
+
+
 def test_a_dict_made_for_inverse_rendering_loads():
     """An integrator that only AD variants register (prb) is ignored, like any integrator."""
     import mitsuba as mi
@@ -598,3 +761,68 @@ def test_a_dict_made_for_inverse_rendering_loads():
     with_path = ds.load(d)
     assert [s.name for s in with_prb.shapes] == [s.name for s in with_path.shapes]
     np.testing.assert_array_equal(np.asarray(with_prb.shapes[1].mesh.vertices), np.asarray(with_path.shapes[1].mesh.vertices))
+
+
+def _obj_of(shape, path):
+    """Mitsuba's mesh buffers of an instantiated shape (world space), as an OBJ with its vertex normals."""
+    v = np.asarray(shape.vertex_positions_buffer(), np.float64).reshape(-1, 3)
+    n = np.asarray(shape.vertex_normals_buffer(), np.float64).reshape(-1, 3)
+    f = np.asarray(shape.faces_buffer(), np.int64).reshape(-1, 3) + 1
+    lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in v.tolist()] + [f"vn {x!r} {y!r} {z!r}" for x, y, z in n.tolist()]
+    lines += ["f " + " ".join(f"{i}//{i}" for i in face) for face in f.tolist()]
+    path.write_text("\n".join(lines) + "\n")
+    return path.name
+
+
+def test_a_cornell_box_of_obj_quads_loads_as_its_rectangles_do(tmp_path):
+    """Mitsuba's Cornell box written as mitsuba-tutorials' cbox.xml writes it, against the same box as ``mi.cornell_box()`` builds it.
+
+    The file: every wall and box an ``obj`` (Mitsuba's own buffers of
+    ``mi.cornell_box()``'s shapes), the luminaire an obj quad carrying the
+    ``area`` emitter, the BSDFs declared at the top level by id and referenced,
+    one declared and never used, and a ``tent`` film. Reference: the dict with
+    its rectangles and cubes. The two must give the same lights and the same
+    raster image (rounding of the written vertices aside), and radiosity
+    images within the two patch layouts' discretisation error.
+    """
+    d = mi.cornell_box()
+    d["sensor"]["film"].update(width=32, height=32, rfilter={"type": "box"})
+    reference = ds.load(d)
+    mi_scene = mi.load_dict(d, optimize=False)
+    names = {s.id(): _obj_of(s, tmp_path / f"{s.id()}.obj") for s in mi_scene.shapes()}
+    colours = {k: d[k]["reflectance"]["value"] for k in ("white", "green", "red")}
+    bsdf_of = {k: v["bsdf"]["id"] for k, v in d.items() if isinstance(v, dict) and "bsdf" in v}
+    to_world = np.asarray(d["sensor"]["to_world"].matrix, np.float64)
+    sensor = d["sensor"]
+    xml = ['<scene version="3.0.0">']
+    xml += [f'<bsdf type="diffuse" id="{k}"><rgb name="reflectance" value="{", ".join(map(repr, map(float, c)))}"/></bsdf>'
+            for k, c in colours.items()]
+    xml += ['<bsdf type="dielectric" id="glass"/>']
+    xml += [f'<sensor type="perspective"><string name="fov_axis" value="smaller"/><float name="fov" value="{sensor["fov"]!r}"/>',
+            f'<transform name="to_world"><matrix value="{" ".join(map(repr, to_world.ravel().tolist()))}"/></transform>',
+            '<film type="hdrfilm"><integer name="width" value="32"/><integer name="height" value="32"/><rfilter type="tent"/></film>',
+            '</sensor>']
+    radiance = ", ".join(map(repr, map(float, d["light"]["emitter"]["radiance"]["value"])))
+    for name, filename in names.items():
+        emitter = f'<emitter type="area"><rgb name="radiance" value="{radiance}"/></emitter>' if name == "light" else ""
+        xml.append(f'<shape type="obj" id="{name}"><string name="filename" value="{filename}"/><ref id="{bsdf_of[name]}"/>{emitter}</shape>')
+    xml.append("</scene>")
+    path = tmp_path / "cbox.xml"
+    path.write_text("\n".join(xml))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        scene = ds.load(path)
+    messages = " | ".join(str(w.message) for w in caught)
+    assert "TentFilter" in messages and "bsdf type 'dielectric' (id 'glass'" in messages
+    assert sorted(s.name for s in scene.shapes) == sorted(s.name for s in reference.shapes)
+    (light,), (ref_light,) = scene.lights, reference.lights
+    assert light.shape == ref_light.shape == "light"
+    assert _same_points(np.asarray(light.vertices), np.asarray(ref_light.vertices))
+    np.testing.assert_allclose(np.asarray(light.normal), np.asarray(ref_light.normal), atol=ATOL)
+    np.testing.assert_allclose(np.asarray(light.intensity), np.asarray(ref_light.intensity), rtol=RTOL)
+    image, ref_image = np.asarray(ds.render(scene)), np.asarray(ds.render(reference))
+    assert np.sqrt(np.mean((image - ref_image) ** 2)) <= 1e-5 * np.sqrt(np.mean(ref_image**2))
+    radiosity, ref_radiosity = (np.asarray(ds.render(s, method="radiosity", count=300)) for s in (scene, reference))
+    # a rectangle and a mesh are cut into patches differently, so the two agree to the discretisation
+    # error at 300 patches (0.8% measured), not to rounding; a luminaire that did not emit would be 100% off
+    assert np.sqrt(np.mean((radiosity - ref_radiosity) ** 2)) <= 0.02 * np.sqrt(np.mean(ref_radiosity**2))

@@ -27,10 +27,15 @@ Mitsuba                      diffshade
 ``constant`` (L)             ``AmbientLight(L)`` (Mitsuba allows one)
 ``area`` on a ``rectangle``  ``AreaLight`` (radiance L_e); the rectangle stays a
                              visible, reflecting ``Shape`` named by ``AreaLight.shape``
+``area`` on an obj/ply quad  the same (``AreaLight.from_mesh``): a mesh that is one
+                             planar parallelogram, as a luminaire made in a modeller is
 ``perspective``              ``Camera`` (fov, fov_axis, to_world, film size, clips)
 ==========================  =====================================================
 
-Anything else is a ``ValueError`` naming the plugin type and its id.
+Anything else that the scene uses is a ``ValueError`` naming the plugin type
+and its id. A plugin declared at the top level (a BSDF or texture by id) that
+no shape, emitter or sensor references is left out with one warning naming
+each, whatever its type: real scene files declare materials they never use.
 
 Neighbours: _export.py (the way back, and reference renders), _plugins.py (the
 ``phong`` and ``attenuated_point`` plugins), scene/mesh.py, scene/lights.py,
@@ -69,6 +74,12 @@ LOAD_VARIANT = "scalar_rgb"
 SHAPE_TYPES = ("sphere", "rectangle", "cube", "obj", "ply")
 BSDF_TYPES = ("diffuse", "phong")
 EMITTER_TYPES = ("point", "attenuated_point", "spot", "directional", "constant", "area")
+
+#: The shapes an ``area`` emitter may sit on: diffshade's ``AreaLight`` is a parallelogram, so a
+#: ``rectangle``, or an ``obj``/``ply`` mesh that is one (``AreaLight.from_mesh``: a quad luminaire).
+AREA_HOSTS = ("rectangle", "obj", "ply")
+_AREA_HOSTS_RULE = ("diffshade's AreaLight is a parallelogram, so area emitters must sit on a 'rectangle' "
+                    "or on an obj/ply mesh that is one planar parallelogram (a quad)")
 SENSOR_TYPES = ("perspective",)
 
 # Textures that are one colour everywhere (value read as ``<name>.value``).
@@ -110,7 +121,8 @@ _F32_RTOL = 1e-5
 
 
 def load(
-    source, *, sphere_level: int = DEFAULT_SPHERE_LEVEL, rectangle_resolution: int = 1, area_samples: int = 16
+    source, *, sphere_level: int = DEFAULT_SPHERE_LEVEL, rectangle_resolution: int = 1, area_samples: int = 16,
+    **params,
 ) -> Scene:
     """A Mitsuba scene (XML file or scene dict) as a diffshade ``Scene``.
 
@@ -140,10 +152,18 @@ def load(
       (diffshade renders the full film at pixel centres; references use
       ``box``).
     - Exactly one ``perspective`` sensor is required.
+    - A top-level declaration that no shape, emitter or sensor uses (a
+      ``dielectric`` declared by id and never referenced, say) is ignored with
+      a warning naming it, even where diffshade does not model its type.
 
     Args:
         source: path (str or ``os.PathLike``) of a Mitsuba XML file, or a
             Mitsuba scene dict (``{"type": "scene", ...}``).
+        **params: values of the file's ``$name`` parameters, as
+            ``mi.load_file(path, res=64)`` takes them (they replace its
+            ``<default name="res" .../>``). A name the file does not declare,
+            or a value its property cannot take, is Mitsuba's error, passed on;
+            a scene dict has no parameters.
         sphere_level: icosphere subdivision level of ``sphere`` shapes.
         rectangle_resolution: quads per side of ``rectangle`` shapes (1 is
             Mitsuba's two triangles; more give Gouraud and flat shading vertices
@@ -162,6 +182,8 @@ def load(
             (the message names the plugin type and its id).
     """
     if isinstance(source, dict):
+        if params:
+            raise TypeError(f"load: parameters {sorted(params)} fill an XML file's $name defaults; a scene dict has none")
         # the integrator is ignored; leaving it out lets a dict made for an AD variant
         # (an integrator "prb", registered only there) load in scalar_rgb too
         source = {k: v for k, v in source.items() if not (isinstance(v, dict) and v.get("type") in INTEGRATOR_TYPES)}
@@ -178,7 +200,7 @@ def load(
     register(variant)  # the phong / attenuated_point plugins, for the variant the scene loads in
     folder = None if isinstance(source, dict) else os.path.dirname(os.path.abspath(os.fspath(source)))
     with _mitsuba_variant(variant) as mi, _resolving(mi, folder):
-        graph = _Graph.parse(mi, source, variant, label)
+        graph = _Graph.parse(mi, source, variant, label, params)
         graph.check_supported()
         mi_scene = graph.instantiate()
         return _Converter(mi, graph, mi_scene, sphere_level, rectangle_resolution, area_samples).scene()
@@ -300,7 +322,7 @@ class _Graph:
         self.plugin = [node.props.plugin_name() for node in self.nodes]
 
     @classmethod
-    def parse(cls, mi, source, variant, label):
+    def parse(cls, mi, source, variant, label, params=None):
         config = parser.ParserConfig(variant)
         # Keep every shape its own object with its own id: Mitsuba's default
         # optimisations merge meshes that share a BSDF (ids lost) and equal objects.
@@ -312,7 +334,7 @@ class _Graph:
             if isinstance(source, dict):
                 state = parser.parse_dict(config, source)
             else:
-                state = parser.parse_file(config, os.fspath(source))
+                state = parser.parse_file(config, os.fspath(source), **(params or {}))
             parser.transform_all(config, state)
         except (RuntimeError, TypeError, ValueError) as e:  # Mitsuba's parser errors, bad dict values
             raise ValueError(f"cannot read {label}: Mitsuba says: {e}") from e
@@ -383,11 +405,46 @@ class _Graph:
             O.Scene: "scene",
         }.get(self.nodes[k].type, "plugin")
 
+    def used(self) -> set:
+        """Indices of the nodes the scene uses: its shapes, emitters, sensors and whatever they reference, and the scene.
+
+        The roots are the scene's children other than declarations (BSDFs,
+        textures, media and the like, which only matter through a reference).
+        """
+        O = self.mi.ObjectType
+        declarations = (O.BSDF, O.Texture, O.Medium, O.Volume, O.PhaseFunction)
+        stack = [c for c in self.references(0) if self.nodes[c].type not in declarations]
+        seen = {0}
+        while stack:
+            k = stack.pop()
+            if k not in seen:
+                seen.add(k)
+                stack.extend(self.references(k))
+        return seen
+
+    def references(self, k) -> list:
+        """Indices of the nodes node ``k`` holds (its children and its ``ref``s), in order."""
+        T, props = self.mi.Properties.Type, self.nodes[k].props
+        return [props[name].index() for name in props.keys() if props.type(name) == T.ResolvedReference]
+
     def check_supported(self):
-        """Refuse, naming type and id, every node diffshade cannot represent (before instantiating)."""
+        """Refuse, naming type and id, every node diffshade cannot represent (before instantiating).
+
+        Top-level declarations nothing uses are not checked; one warning names them (module docstring).
+        """
         O = self.mi.ObjectType
         sensors = []
+        used = self.used()
+        unused = [k for k in self.references(0) if k not in used]
+        if unused:
+            warnings.warn(
+                f"{self.label}: ignoring {len(unused)} declaration{'s' if len(unused) > 1 else ''} that no shape, "
+                f"emitter or sensor uses: {'; '.join(self.describe(k) for k in unused)}",
+                stacklevel=4,
+            )
         for k, node in enumerate(self.nodes):
+            if k not in used:
+                continue
             t, plugin = node.type, self.plugin[k]
             parent = self.parent.get(k)
             if t == O.Scene:
@@ -411,11 +468,8 @@ class _Graph:
                     host = parent[0] if parent else None
                     if host is None or self.nodes[host].type != O.Shape:
                         raise ValueError(f"an area emitter must be attached to a shape: {self.describe(k)}")
-                    if self.plugin[host] != "rectangle":
-                        raise ValueError(
-                            f"unsupported {self.describe(k)} on {self.describe(host)}: diffshade's AreaLight "
-                            "is a parallelogram, so area emitters must sit on a 'rectangle'"
-                        )
+                    if self.plugin[host] not in AREA_HOSTS:
+                        raise ValueError(f"unsupported {self.describe(k)} on {self.describe(host)}: {_AREA_HOSTS_RULE}")
             elif t == O.Sensor:
                 if plugin not in SENSOR_TYPES:
                     raise ValueError(f"unsupported {self.describe(k)}; diffshade understands sensors {SENSOR_TYPES}")
@@ -524,8 +578,9 @@ class _Converter:
                 )
             return _flip(mesh) if flipped else mesh
         if kind in ("cube", "obj", "ply", "mesh"):
-            if obj.emitter() is not None:
-                raise ValueError(f"unsupported area emitter on {what}: area emitters must sit on a 'rectangle'")
+            emitter = obj.emitter()
+            if emitter is not None and kind == "cube":
+                raise ValueError(f"unsupported area emitter on {what}: {_AREA_HOSTS_RULE}")
             vertices = _floats(obj.vertex_positions_buffer()).reshape(-1, 3)
             faces = np.asarray(obj.faces_buffer(), dtype=np.int64).reshape(-1, 3)
             normals = None
@@ -536,6 +591,14 @@ class _Converter:
                 # every face its own corners, whose diffshade normals are then the face's.
                 vertices, faces = vertices[faces].reshape(-1, 3), np.arange(3 * len(faces)).reshape(-1, 3)
             mesh = Mesh(vertices, faces, normals)
+            if emitter is not None:
+                try:
+                    self.area_lights[emitter.ptr] = AreaLight.from_mesh(
+                        vertices, faces, normals, intensity=self.value(emitter, "radiance", "emitter"),
+                        samples=self.area_samples, shape=name, flip_normals=flipped,
+                    )
+                except ValueError as e:
+                    raise ValueError(f"unsupported area emitter on {what}: {e}; {_AREA_HOSTS_RULE}") from e
             return _flip(mesh) if flipped else mesh
         raise ValueError(f"unsupported {what}; diffshade understands shapes {SHAPE_TYPES}")
 
@@ -590,7 +653,7 @@ class _Converter:
                     if obj.ptr not in self.area_lights:
                         shape = obj.get_shape()
                         on = self.describe(shape, "shape") if shape is not None else "no shape"
-                        raise ValueError(f"unsupported area emitter on {on}: area emitters must sit on a 'rectangle'")
+                        raise ValueError(f"unsupported area emitter on {on}: {_AREA_HOSTS_RULE}")
                     lights.append(self.area_lights[obj.ptr])
                 elif kind == "constant":
                     if ambient is not None:  # Mitsuba refuses this already; kept for objects built by hand

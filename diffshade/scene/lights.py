@@ -434,6 +434,63 @@ class AreaLight(AbstractLight):
             corners = corners[[0, 3, 2, 1]]
         return cls(corners, intensity=intensity, samples=samples, shape=shape)
 
+    @classmethod
+    def from_mesh(cls, vertices, faces, normals=None, intensity=1.0, samples=16, shape="", *, flip_normals=False,
+                  rtol=1e-5):
+        """A mesh that is one planar parallelogram (an OBJ or PLY quad luminaire), as an area light.
+
+        The mesh's distinct corners (closer than ``rtol`` times its size are one)
+        must be four, on one plane, with every face turned the same way, and its
+        faces must cover the parallelogram of those corners once (their areas
+        sum to its area). Mitsuba's area emitter emits on the side of the shading
+        normal: the faces' normal, or, where ``normals`` (per vertex) point the
+        other way on average, theirs; ``flip_normals`` turns it. The corners are
+        taken counter-clockwise about that side, and the fourth is completed
+        from the other three (``v2 = v1 + v3 - v0``) once it is within ``rtol``
+        of it, so float32 vertices give an exact parallelogram.
+
+        Raises:
+            ValueError: the mesh is not one parallelogram (the message says how).
+        """
+        v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+        f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+        tri = v[f]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        twice_area = np.linalg.norm(n, axis=1)
+        size = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0))) if v.size else 0.0
+        if not (np.all(np.isfinite(v)) and size > 0 and np.any(twice_area > 0)):
+            raise ValueError("the mesh has no face of non-zero area")
+        tol = rtol * size
+        corners = []
+        for point in tri[twice_area > 0].reshape(-1, 3):
+            if not any(np.linalg.norm(point - c) <= tol for c in corners):
+                corners.append(point)
+                if len(corners) > 4:
+                    break
+        if len(corners) != 4:
+            raise ValueError(f"the mesh has {'more than 4' if len(corners) > 4 else len(corners)} distinct corners, not a parallelogram's 4")
+        normal = n.sum(axis=0)
+        normal /= np.linalg.norm(normal)
+        unit = n[twice_area > 0] / twice_area[twice_area > 0, None]
+        c = np.array(corners)
+        if np.any(unit @ normal < 1.0 - rtol) or np.any(np.abs((c - c[0]) @ normal) > tol):
+            raise ValueError("the mesh is not flat, or its faces do not all face the same way")
+        if normals is not None and np.mean(np.asarray(normals, np.float64).reshape(-1, 3)[f], axis=(0, 1)) @ normal < 0:
+            normal = -normal
+        if flip_normals:
+            normal = -normal
+        centre = c.mean(axis=0)
+        u = (c[0] - centre) / np.linalg.norm(c[0] - centre)
+        w = np.cross(normal, u)
+        c = c[np.argsort(np.arctan2((c - centre) @ w, (c - centre) @ u))]
+        e1, e2 = c[1] - c[0], c[3] - c[0]
+        gap = float(np.linalg.norm(c[0] + c[2] - c[1] - c[3]))
+        spanned = float(np.linalg.norm(np.cross(e1, e2)))
+        if gap > rtol * max(np.linalg.norm(e1), np.linalg.norm(e2)) or abs(0.5 * twice_area.sum() - spanned) > rtol * spanned:
+            raise ValueError("the mesh's 4 corners are not a parallelogram its faces cover once")
+        c[2] = c[1] + c[3] - c[0]
+        return cls(c, intensity=intensity, samples=samples, shape=shape)
+
     @property
     def num_samples(self) -> int:
         return self.samples
