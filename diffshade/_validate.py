@@ -11,10 +11,13 @@ from __future__ import annotations
 import argparse
 import math
 
+import jax.numpy as jnp
 import numpy as np
 
 __all__ = [
     "positive_int",
+    "positive_number",
+    "shading_dtype",
     "positive_int_arg",
     "number_arg",
     "check_mesh_shapes",
@@ -34,6 +37,31 @@ def positive_int(x, name: str, *, where: str | None = None, minimum: int = 1) ->
     if int(x) < minimum:
         raise ValueError(f"{prefix}{name} must be an integer >= {minimum}, got {x!r}")
     return int(x)
+
+
+def shading_dtype(dtype, where: str):
+    """``dtype`` as a ``jnp.dtype`` if it is float32 or float64 (None: JAX's default float), else a ``ValueError``.
+
+    The shading stage is real arithmetic: an integer dtype would round every
+    radiance to 0, a complex or half one is not what its tolerances assume.
+    """
+    if dtype is None:
+        return jnp.dtype(jnp.result_type(float))
+    try:
+        d = jnp.dtype(dtype)
+    except TypeError:
+        raise ValueError(f"{where}: dtype must be float32 or float64, got {dtype!r}") from None
+    if d not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.float64)):
+        raise ValueError(f"{where}: dtype must be float32 or float64, got {d}")
+    return d
+
+
+def positive_number(x, name: str, *, where: str | None = None) -> float:
+    """``x`` as a ``float`` if it is a finite real number > 0 (bools are not), else a ``ValueError``."""
+    prefix = f"{where}: " if where else ""
+    if isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)) or not math.isfinite(x) or x <= 0:
+        raise ValueError(f"{prefix}{name} must be a finite number > 0, got {x!r}")
+    return float(x)
 
 
 def positive_int_arg(text: str) -> int:

@@ -147,6 +147,7 @@ LONGEST_FIRST = (
     "tests/test_export.py",
     "tests/test_architecture.py",
     "tests/test_validate.py",
+    "tests/test_bad_input.py",
 )
 
 

@@ -187,6 +187,7 @@ def _write_npy(tmp_path, name, array):
         ("garbage_exr", "cannot read target"),
         ("unknown_extension", "unsupported image format '.tiff'"),
         ("missing", "does not exist"),
+        ("integer_npy", "holds uint8 values"),
     ],
 )
 def test_bad_targets_exit_2_naming_the_problem(tmp_path, capsys, targets, case, expected):
@@ -204,6 +205,9 @@ def test_bad_targets_exit_2_naming_the_problem(tmp_path, capsys, targets, case, 
     elif case == "garbage_exr":
         target = tmp_path / "garbage.exr"
         target.write_bytes(b"this is not an OpenEXR file")
+    elif case == "integer_npy":  # 8-bit counts are not radiance: refused, not fitted
+        target = tmp_path / "counts.npy"
+        np.save(target, np.round(np.clip(good, 0, 1) * 255).astype(np.uint8))
     elif case == "unknown_extension":
         target = tmp_path / "target.tiff"
         target.write_bytes(b"\x00")

@@ -850,6 +850,9 @@ def main(argv=None) -> int:
         where = f" {e.filename!r}" if getattr(e, "filename", None) else ""
         print(f"diffshade: error:{where} {e.strerror or e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C: outputs are written atomically, so nothing partial is left
+        print("diffshade: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -105,6 +105,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._validate import positive_int, positive_number, shading_dtype
 from .._xla import device_array, enable_compilation_cache
 from ..radiosity import prepare as prepare_radiosity
 from ..render import cast_floats, prepare
@@ -158,16 +159,15 @@ def _options(scene, target, params, grey, loss, init, dtype, solver, max_steps, 
         raise ValueError(f"loss must be 'l2' or 'huber', got {loss!r}")
     if init not in ("auto", "scan", "start"):
         raise ValueError(f"init must be 'auto', 'scan' or 'start', got {init!r}")
-    dtype = jnp.dtype(dtype) if dtype is not None else jnp.result_type(float)
+    dtype = shading_dtype(dtype, "fit")
     f64 = dtype == jnp.float64
-    rtol = (1e-10 if f64 else 1e-6) if rtol is None else float(rtol)
-    atol = (1e-12 if f64 else 1e-8) if atol is None else float(atol)
+    rtol = (1e-10 if f64 else 1e-6) if rtol is None else positive_number(rtol, "rtol", where="fit")
+    atol = (1e-12 if f64 else 1e-8) if atol is None else positive_number(atol, "atol", where="fit")
     chosen = solver_from(solver, rtol, atol)
     if max_steps is None:
         max_steps = 1000 if chosen.minimiser else 100
-    if int(max_steps) < 1:
-        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
-    return _Options(scenes, targets, params, grey, loss == "huber", init, dtype, f64, chosen, int(max_steps))
+    max_steps = positive_int(max_steps, "max_steps", where="fit")
+    return _Options(scenes, targets, params, grey, loss == "huber", init, dtype, f64, chosen, max_steps)
 
 
 def _renderers(opts: _Options, method, shading, supersample, backend, method_options) -> list:
@@ -365,6 +365,7 @@ def fit(
     t_start = time.perf_counter()
     enable_compilation_cache()
     opts = _options(scene, target, params, grey, loss, init, dtype, solver, max_steps, rtol, atol)
+    supersample = positive_int(supersample, "supersample", where="fit")
     values, xi0, conventions = fitted_values(opts.scenes, opts.params, opts.grey, dict(bounds or {}))
     spec = Spec(values, opts.huber, opts.solver.minimiser)
     t0 = time.perf_counter()

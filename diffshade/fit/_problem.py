@@ -180,6 +180,12 @@ def fitted_values(scenes, params, grey, bounds) -> tuple:
     a ``kd`` with a default range loses its upper bound, as it carries the scale.
     """
     locs = {name: tuple(resolve(s, name, f"scene {k}") for k, s in enumerate(scenes)) for name in params}
+    seen: dict = {}
+    for name in params:  # "kd" and "sphere.kd" are one value of a one-shape scene: one name for it
+        for k, loc in enumerate(locs[name]):
+            if seen.get((k, loc), name) != name:
+                raise ValueError(f"params {seen[k, loc]!r} and {name!r} name the same value; give it once")
+            seen[k, loc] = name
     fields = {name: name.rpartition(".")[2] for name in params}
     for name in grey:
         if fields[name] not in RGB_FIELDS:
@@ -218,8 +224,19 @@ def fitted_values(scenes, params, grey, bounds) -> tuple:
 
 
 def checked_target(target, shape, where, allow_negative=False) -> np.ndarray:
-    """``target`` as a float64 ``shape`` image, or a ValueError naming what is wrong with it."""
-    t = np.asarray(target, dtype=np.float64)
+    """``target`` as a float64 ``shape`` image, or a ValueError naming what is wrong with it.
+
+    A target is linear radiance, so it must be floating point: an integer
+    image (8- or 16-bit pixels) is refused with how to convert it, since its
+    counts taken as radiance fit nothing.
+    """
+    raw = np.asarray(target)
+    if not np.issubdtype(raw.dtype, np.floating):
+        hint = ("an 8- or 16-bit image: divide by 255 (or 65535) and undo the sRGB curve "
+                "(diffshade.io.srgb_decode), or read the file with diffshade.io.read_image")
+        raise ValueError(f"{where} has dtype {raw.dtype}; a target is linear radiance in floating point. "
+                         + (f"For {hint}" if np.issubdtype(raw.dtype, np.integer) or raw.dtype == bool else "Convert it to float"))
+    t = raw.astype(np.float64)
     if t.ndim != 3 or t.shape[-1] != 3:
         raise ValueError(f"{where} must be an (H, W, 3) image, got shape {t.shape}")
     if t.shape != shape:

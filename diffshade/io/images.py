@@ -198,7 +198,8 @@ def read_image(path) -> np.ndarray:
     PNG values are sRGB-decoded back to linear; they carry only 8 bits and were
     clipped to [0, 1] on writing, so a warning says so (use ``.exr`` or ``.npy``
     for fitting targets). EXR alpha channels are dropped, grey images replicated
-    to RGB.
+    to RGB. An ``.npy`` must hold floating-point values: integer pixel counts are
+    refused, not taken as radiance.
     """
     path = os.fspath(path)
     ext = check_extension(path)
@@ -229,4 +230,9 @@ def read_image(path) -> np.ndarray:
     arr = np.load(path, allow_pickle=False)
     if arr.ndim != 3 or arr.shape[-1] != 3:
         raise ValueError(f"{path!r} holds an array of shape {arr.shape}, not an (H, W, 3) image")
+    if not np.issubdtype(arr.dtype, np.floating):
+        raise ValueError(
+            f"{path!r} holds {arr.dtype} values; an .npy image is linear radiance in floating point. For 8- or "
+            "16-bit pixels divide by 255 (or 65535) and undo the sRGB curve (diffshade.io.srgb_decode), or save a PNG"
+        )
     return arr.astype(np.float32)

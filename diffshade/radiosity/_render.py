@@ -44,6 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._validate import positive_int, shading_dtype
 from ..render import box_filter, cast_floats
 from ..scene import AreaLight, Scene
 from ..visibility import GBuffer, gbuffer, pixel_samples, scene_geometry, take_samples
@@ -255,7 +256,8 @@ def prepare_with_timings(
     _check_scene(scene)
     method = as_form_factor_method(form_factors, samples=samples)
     solver = as_solver(solver, tol=tol, max_iterations=max_iterations)
-    dtype = jnp.dtype(dtype) if dtype is not None else jnp.result_type(float)
+    dtype = shading_dtype(dtype, "radiosity.prepare")
+    supersample = positive_int(supersample, "supersample", where="radiosity.prepare")
     t0 = time.perf_counter()
     patches = make_patches(scene, size=size, count=count)
     t1 = time.perf_counter()

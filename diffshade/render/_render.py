@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._validate import positive_int, shading_dtype
 from .._xla import device_array, enable_compilation_cache
 from ..scene import AreaLight
 from ..scene import EFFECTS, Scene, ShadingParams, effects as scene_effects
@@ -240,7 +241,8 @@ def prepare(
     for name, value in (("backend", backend), ("shadow_backend", shadow_backend)):
         if value not in GEOMETRY_BACKENDS:
             raise ValueError(f"unknown geometry back-end {name}={value!r}; choose one of {GEOMETRY_BACKENDS}")
-    dtype = jnp.dtype(dtype) if dtype is not None else jnp.result_type(float)
+    dtype = shading_dtype(dtype, "prepare")
+    supersample = positive_int(supersample, "supersample", where="prepare")
     geometry = scene_geometry(scene.shapes)
     gbuf = gbuffer(scene.camera, geometry, supersample=supersample, backend=backend, dtype=dtype)
     geometry_j = jax.tree_util.tree_map(lambda a: device_array(a, dtype if np.issubdtype(a.dtype, np.floating) else None), geometry)

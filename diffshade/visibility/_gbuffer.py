@@ -29,6 +29,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from .._validate import shading_dtype
 from .._xla import device_array
 from ..scene import concatenate, normalize_rows
 from ._backends import GEOMETRY_BACKENDS, ray_backend
@@ -161,7 +162,7 @@ def pixel_samples(idx, supersample: int, film) -> np.ndarray:
 
 
 def _float_dtype(dtype):
-    return jnp.dtype(dtype) if dtype is not None else jnp.result_type(float)
+    return shading_dtype(dtype, "gbuffer")
 
 
 def _as_gbuffer(face_id, bary, depth, position, n_geo, n_shade, view, eye, material, dtype) -> GBuffer:

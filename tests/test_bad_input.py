@@ -1,0 +1,96 @@
+"""Bad input, one case per line: the exception type and a phrase of its message (issue "nothing silent").
+
+Each case was once accepted silently or with a misleading answer (an integer
+image fitted as radiance, an integer dtype rendering zeros, a fractional
+supersample truncated, a negative tolerance, one value under two names); the
+reference is the message a user needs, checked by its phrase. The CLI's cases
+check the exit code, the one-line message and that no output file is left.
+"""
+
+from __future__ import annotations
+
+import io
+import re
+import warnings
+from contextlib import redirect_stderr
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import diffshade as ds
+from diffshade.cli import main
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    scene = ds.scenes.builtin("sphere", width=16, height=16)
+    return scene, np.asarray(ds.render(scene))
+
+
+def _counts(image, dtype):
+    return np.round(np.clip(image, 0, 1) * 255).astype(dtype)
+
+
+# (label, call(scene, target), exception type, message phrase)
+CASES = [
+    ("uint8 target", lambda s, t: ds.fit(s, _counts(t, np.uint8), ["kd"]), ValueError, r"dtype uint8.*floating point.*srgb_decode"),
+    ("int64 target", lambda s, t: ds.fit(s, _counts(t, np.int64), ["kd"]), ValueError, r"dtype int64.*floating point"),
+    ("bool target", lambda s, t: ds.fit(s, t > 0.1, ["kd"]), ValueError, r"dtype bool.*floating point"),
+    ("render dtype int32", lambda s, t: ds.render(s, dtype=jnp.int32), ValueError, r"dtype must be float32 or float64, got int32"),
+    ("render dtype uint8", lambda s, t: ds.render(s, dtype=np.uint8), ValueError, r"dtype must be float32 or float64, got uint8"),
+    ("render dtype complex64", lambda s, t: ds.render(s, dtype=jnp.complex64), ValueError, r"float32 or float64, got complex64"),
+    ("render dtype float16", lambda s, t: ds.render(s, dtype=jnp.float16), ValueError, r"float32 or float64, got float16"),
+    ("render dtype nonsense", lambda s, t: ds.render(s, dtype="nonsense"), ValueError, r"float32 or float64, got 'nonsense'"),
+    ("prepare dtype int32", lambda s, t: ds.prepare(s, dtype=jnp.int32), ValueError, r"prepare: dtype must be float32"),
+    ("fit dtype int32", lambda s, t: ds.fit(s, t, ["kd"], dtype=jnp.int32), ValueError, r"fit: dtype must be float32"),
+    ("render supersample 2.5", lambda s, t: ds.render(s, supersample=2.5), ValueError, r"supersample must be an integer >= 1, got 2.5"),
+    ("render supersample True", lambda s, t: ds.render(s, supersample=True), ValueError, r"supersample must be an integer >= 1, got True"),
+    ("render supersample 0", lambda s, t: ds.render(s, supersample=0), ValueError, r"supersample must be an integer >= 1, got 0"),
+    ("fit supersample 2.5", lambda s, t: ds.fit(s, t, ["kd"], supersample=2.5), ValueError, r"fit: supersample must be an integer"),
+    ("fit rtol -1", lambda s, t: ds.fit(s, t, ["kd"], rtol=-1), ValueError, r"fit: rtol must be a finite number > 0, got -1"),
+    ("fit rtol 0", lambda s, t: ds.fit(s, t, ["kd"], rtol=0), ValueError, r"rtol must be a finite number > 0, got 0"),
+    ("fit rtol nan", lambda s, t: ds.fit(s, t, ["kd"], rtol=float("nan")), ValueError, r"rtol must be a finite number > 0, got nan"),
+    ("fit atol -1", lambda s, t: ds.fit(s, t, ["kd"], atol=-1.0), ValueError, r"fit: atol must be a finite number > 0"),
+    ("fit max_steps 2.5", lambda s, t: ds.fit(s, t, ["kd"], max_steps=2.5), ValueError, r"max_steps must be an integer >= 1, got 2.5"),
+    ("aliased names", lambda s, t: ds.fit(s, t, ["kd", "sphere.kd"]), ValueError, r"params 'kd' and 'sphere.kd' name the same value"),
+    ("aliased light names", lambda s, t: ds.fit(s, t, ["intensity", "light0.intensity"]), ValueError, r"'intensity' and 'light0.intensity' name the same"),
+    ("load a dict with $params", lambda s, t: ds.load({"type": "scene"}, res=64), TypeError, r"\['res'\].*scene dict has none"),
+]
+
+
+@pytest.mark.parametrize("label, call, kind, phrase", CASES, ids=[c[0] for c in CASES])
+def test_bad_input_is_a_clear_error(sphere, label, call, kind, phrase):
+    scene, target = sphere
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a start moved inside its range, say: the error is what is tested
+        with pytest.raises(kind, match=phrase):
+            call(scene, target)
+
+
+def test_an_integer_npy_image_is_refused_not_read_as_radiance(tmp_path, sphere):
+    """``read_image`` of 8-bit counts saved as .npy: an error with how to convert, where it returned 0..255 as radiance."""
+    _, target = sphere
+    path = tmp_path / "counts.npy"
+    np.save(path, _counts(target, np.uint8))
+    with pytest.raises(ValueError, match=r"counts\.npy.*holds uint8 values.*srgb_decode"):
+        ds.imageio.read_image(path)
+    np.save(path, target.astype(np.float32))
+    np.testing.assert_array_equal(ds.imageio.read_image(path), target.astype(np.float32))
+
+
+def test_ctrl_c_in_the_cli_is_one_line_and_exit_130(monkeypatch, tmp_path):
+    """A KeyboardInterrupt during a command: "diffshade: interrupted", status 130, no traceback, no output file."""
+    cli = __import__("diffshade.cli._main", fromlist=["_main"])
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "_cmd_fit", interrupted)
+    out = tmp_path / "fit.json"
+    err = io.StringIO()
+    with redirect_stderr(err):
+        code = main(["fit", "start.xml", "target.npy", "--params", "kd", "--out", str(out)])
+    assert code == 130
+    assert err.getvalue().strip() == "diffshade: interrupted"
+    assert not re.search("Traceback", err.getvalue()) and not out.exists()
