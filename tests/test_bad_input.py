@@ -94,3 +94,61 @@ def test_ctrl_c_in_the_cli_is_one_line_and_exit_130(monkeypatch, tmp_path):
     assert code == 130
     assert err.getvalue().strip() == "diffshade: interrupted"
     assert not re.search("Traceback", err.getvalue()) and not out.exists()
+
+
+def test_replacing_an_output_keeps_its_mode_and_writes_through_a_symlink(tmp_path, sphere):
+    """``atomic_output`` (every image and JSON the package writes): a 0600 file stays 0600; a link keeps pointing at the new file."""
+    _, image = sphere
+    private = tmp_path / "private.npy"
+    np.save(private, image)
+    private.chmod(0o600)
+    ds.imageio.write_image(private, image * 0.5)
+    assert (private.stat().st_mode & 0o777) == 0o600
+    np.testing.assert_allclose(np.load(private), (image * 0.5).astype(np.float32))
+    target, link = tmp_path / "real.json", tmp_path / "link.json"
+    target.write_text("{}")
+    link.symlink_to(target)
+    ds.io.write_json(link, {"a": 1})
+    assert link.is_symlink() and link.resolve() == target.resolve()
+    assert target.read_text().strip().replace(" ", "").replace("\n", "") == '{"a":1}'
+
+
+@pytest.fixture(scope="module")
+def three_lights():
+    scene = ds.scenes.builtin("three_lights", width=24, height=24)
+    return scene, ds.prepare(scene)
+
+
+def test_a_renderer_refuses_what_it_was_not_prepared_for(three_lights):
+    """``Renderer.__call__`` checks its params: a moved shadowing light, a light of another kind, another scene's params, not params.
+
+    These rendered silently wrong (shadows of the old position 16% off, a point
+    light swapped for a directional one 26% off). What needs no new geometry
+    stage still renders, and equals a fresh ``render`` of the changed scene.
+    """
+    scene, renderer = three_lights
+    assert "shadows" in renderer.effects
+    point = scene.lights[0]
+    moved = scene.with_light(0, ds.PointLight(position=np.asarray(point.position) + 1.0, intensity=point.intensity))
+    with pytest.raises(ValueError, match=r"light 0's position is .* shadows were traced at prepare for .*prepare again"):
+        renderer(moved.params)
+    swapped = scene.with_light(0, ds.DirectionalLight(direction=(0.0, -1.0, 0.0)))
+    with pytest.raises(ValueError, match=r"prepared for lights \['PointLight', .*got \['DirectionalLight'"):
+        renderer(swapped.params)
+    other = ds.scenes.builtin("sphere", width=24, height=24)
+    with pytest.raises(ValueError, match=r"prepared for 2 shapes, got params with 1 materials"):
+        renderer(other.params)
+    with pytest.raises(TypeError, match=r"takes a ShadingParams \(scene.params\), got NoneType"):
+        renderer(None)
+    brighter = scene.with_light(0, ds.PointLight(position=point.position, intensity=2.0 * np.asarray(point.intensity)))
+    np.testing.assert_allclose(np.asarray(renderer(brighter.params)), np.asarray(ds.render(brighter)), rtol=1e-6, atol=1e-7)
+
+
+def test_without_shadows_a_moved_light_renders_right(three_lights):
+    """No shadow rays were traced, so nothing of the geometry stage depends on the light: a moved light is shaded where it is now."""
+    scene, _ = three_lights
+    renderer = ds.prepare(scene, effects=scene.effects - {"shadows"})
+    point = scene.lights[0]
+    moved = scene.with_light(0, ds.PointLight(position=np.asarray(point.position) + 1.0, intensity=point.intensity))
+    reference = ds.prepare(moved, effects=scene.effects - {"shadows"})(moved.params)
+    np.testing.assert_allclose(np.asarray(renderer(moved.params)), np.asarray(reference), rtol=1e-6, atol=1e-7)

@@ -117,17 +117,22 @@ def atomic_output(path):
 
     The temporary file lives in the destination folder so that ``os.replace`` is a
     rename on one file system (atomic on POSIX). On any error the temporary file is
-    removed and ``path`` is left as it was.
+    removed and ``path`` is left as it was. A ``path`` that is a symbolic link is
+    written through, to the file it points to (the link stays); a file that exists
+    keeps its permission bits, and a new one gets those a plain ``open()`` would.
     """
-    path = os.fspath(path)
-    folder, name = os.path.split(os.path.abspath(path))
+    path = os.path.realpath(os.fspath(path))  # through a symlink: replace its target, not the link
+    folder, name = os.path.split(path)
     ext = os.path.splitext(name)[1]
+    try:
+        mode = os.stat(path).st_mode & 0o7777
+    except FileNotFoundError:
+        mode = 0o666 & ~_umask()
     fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=f".tmp{ext}", dir=folder)
     os.close(fd)
     try:
         yield tmp
-        # mkstemp makes the file 0600; give the result the permissions a plain open() would.
-        os.chmod(tmp, 0o666 & ~_umask())
+        os.chmod(tmp, mode)  # mkstemp makes the file 0600
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):

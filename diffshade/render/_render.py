@@ -90,6 +90,17 @@ class Renderer(eqx.Module):
             visible shape.
         pixels: None for the whole image; else the number of pixels a renderer
             from ``at_pixels`` shades (its images are then ``(pixels, 3)``).
+        shape_count, light_kinds: what it was prepared for: the number of
+            shapes (one material each) and the class of each light.
+
+    Every call checks its ``params`` against what the renderer was prepared
+    for, outside the compiled function (``_checked``): a ``ShadingParams`` (a
+    ``Scene`` is taken as its ``params``) with one material per shape and the
+    same kinds of light, and, where shadows were traced, every light where its
+    shadow rays went (``AbstractLight.shadow_fields``: a moved light's shadows
+    would be the old ones). A mismatch is a ``ValueError`` saying what changed;
+    prepare again for the new scene. Values inside a traced function (a fit's)
+    are not compared: only their structure is known there.
     """
 
     gbuffer: GBuffer
@@ -103,6 +114,8 @@ class Renderer(eqx.Module):
     emitters: tuple = eqx.field(static=True, default=())
     shadow_backend: str = eqx.field(static=True, default="auto")
     pixels: int | None = eqx.field(static=True, default=None)
+    shape_count: int | None = eqx.field(static=True, default=None)
+    light_kinds: tuple | None = eqx.field(static=True, default=None)
 
     @property
     def dtype(self):
@@ -140,19 +153,53 @@ class Renderer(eqx.Module):
 
     def components(self, params: ShadingParams):
         """``(ambient, diffuse, specular)`` images; the fog colour and emission are in none of them."""
-        a, d, s, _, _ = _shade(self, cast_floats(params, self.dtype))
+        a, d, s, _, _ = _shade(self, _checked(self, params))
         return a, d, s
 
     def emission(self, params: ShadingParams):
         """The emitted radiance of visible area-light surfaces ``(H, W, 3)``."""
-        return _shade(self, cast_floats(params, self.dtype))[4]
+        return _shade(self, _checked(self, params))[4]
 
     def __call__(self, params: ShadingParams):
-        return _shade_total(self, cast_floats(params, self.dtype))
+        return _shade_total(self, _checked(self, params))
 
     def jaxpr(self, params: ShadingParams):
         """The traced shading stage (for inspecting what was compiled in)."""
-        return jax.make_jaxpr(lambda p: _shade_total_impl(self, p))(cast_floats(params, self.dtype))
+        return jax.make_jaxpr(lambda p: _shade_total_impl(self, p))(_checked(self, params))
+
+
+def _checked(renderer: Renderer, params) -> ShadingParams:
+    """``params`` in ``renderer``'s dtype, once they are what it was prepared for (``Renderer``'s docstring).
+
+    A function, not a method: an equinox module wraps a method on each attribute
+    access, which cost 60 us a call, more than the checks themselves (4 us).
+    """
+    if isinstance(params, Scene):
+        params = params.params
+    if not isinstance(params, ShadingParams):
+        raise TypeError(f"a Renderer takes a ShadingParams (scene.params), got {type(params).__name__}")
+    if renderer.shape_count is not None and len(params.materials) != renderer.shape_count:
+        raise ValueError(
+            f"this renderer was prepared for {renderer.shape_count} shapes, got params with {len(params.materials)} "
+            "materials (another scene's?): prepare the scene they belong to"
+        )
+    kinds = tuple(type(light).__name__ for light in params.lights)
+    if renderer.light_kinds is not None and kinds != renderer.light_kinds:
+        raise ValueError(
+            f"this renderer was prepared for lights {list(renderer.light_kinds)}, got {list(kinds)}: "
+            "prepare again for the new lights"
+        )
+    for k, (new, old) in enumerate(zip(params.lights, renderer.shadow_lights or ())):
+        for name in () if new is old else type(old).shadow_fields:
+            a, b = getattr(new, name), getattr(old, name)
+            if a is b or isinstance(a, jax.core.Tracer):
+                continue
+            if not np.array_equal(np.asarray(a), np.asarray(b)):
+                raise ValueError(
+                    f"light {k}'s {name} is {np.asarray(a).tolist()}, but its shadows were traced at prepare for "
+                    f"{np.asarray(b).tolist()}: prepare again for the moved light"
+                )
+    return cast_floats(params, renderer.dtype)
 
 
 def _trace_shadows(shading, gbuf, geometry, lights, backend, dtype):
@@ -267,6 +314,8 @@ def prepare(
         supersample=int(supersample),
         emitters=emitters,
         shadow_backend=shadow_backend,
+        shape_count=len(scene.shapes),
+        light_kinds=tuple(type(light).__name__ for light in scene.lights),
     )
 
 

@@ -28,7 +28,7 @@ visibility/_gbuffer.py (uses `shadow_targets`).
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -198,6 +198,9 @@ class AbstractLight(eqx.Module):
 
     intensity: eqx.AbstractVar[jnp.ndarray]
 
+    #: The fields ``shadow_targets`` reads: shadows traced at ``prepare`` hold for a light that keeps them.
+    shadow_fields: ClassVar[tuple] = ()
+
     def illuminate(self, p):
         raise NotImplementedError
 
@@ -230,6 +233,8 @@ class DirectionalLight(AbstractLight):
     def illuminate(self, p):
         return -safe_normalize(self.direction), self.intensity
 
+    shadow_fields: ClassVar[tuple] = ("direction",)
+
     def shadow_targets(self) -> ShadowTargets:
         d = np.asarray(self.direction, dtype=np.float64)
         return ShadowTargets((-d / np.linalg.norm(d)).reshape(1, 3), at_infinity=True)
@@ -250,6 +255,8 @@ class PointLight(AbstractLight):
     def illuminate(self, p):
         to_light = self.position - p
         return safe_normalize(to_light), self.attenuation(safe_norm(to_light)) * self.intensity
+
+    shadow_fields: ClassVar[tuple] = ("position",)
 
     def shadow_targets(self) -> ShadowTargets:
         return _point_targets(self.position)
@@ -335,6 +342,8 @@ class SpotLight(AbstractLight):
         cos_gamma = -dot3(l, safe_normalize(self.direction))
         f = self.attenuation(safe_norm(to_light)) * self.falloff(cos_gamma)
         return l, f * self.intensity
+
+    shadow_fields: ClassVar[tuple] = ("position",)
 
     def shadow_targets(self) -> ShadowTargets:
         return _point_targets(self.position)
@@ -521,6 +530,8 @@ class AreaLight(AbstractLight):
 
     def illuminate(self, p):
         raise TypeError("AreaLight has many samples: use illuminate_samples(p) (or the exact diffuse formula)")
+
+    shadow_fields: ClassVar[tuple] = ("vertices",)
 
     def shadow_targets(self) -> ShadowTargets:
         """Its sample points, per sample; one-sided: nothing arrives behind the emitter's plane."""
