@@ -152,3 +152,22 @@ def test_without_shadows_a_moved_light_renders_right(three_lights):
     moved = scene.with_light(0, ds.PointLight(position=np.asarray(point.position) + 1.0, intensity=point.intensity))
     reference = ds.prepare(moved, effects=scene.effects - {"shadows"})(moved.params)
     np.testing.assert_allclose(np.asarray(renderer(moved.params)), np.asarray(reference), rtol=1e-6, atol=1e-7)
+
+
+def test_a_value_that_ends_on_its_bound_is_named(sphere):
+    """A target three times too bright: kd's red channel cannot follow past its range's top (1), and a diagnostic says so.
+
+    Reference: the fit of the right target names no bound. The value is still
+    determined (``identifiable`` is not about bounds); the sentence is what a
+    user needs to see that the target's scale, not the material, is wrong.
+    """
+    scene, target = sphere
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        right = ds.fit(scene, target, ["kd"])
+        bright = ds.fit(scene, 3.0 * target, ["kd"])
+    assert not any("bound" in d for d in right.diagnostics)
+    # the truth is kd = (0.7, 0.25, 0.15): three times it leaves only the red channel above 1
+    said = [d for d in bright.diagnostics if "bound" in d]
+    assert len(said) == 1 and said[0].startswith("kd[r] ends at") and "upper bound of its range (0, 1)" in said[0], said
+    assert np.asarray(bright.params["kd"])[0] > 0.999 and np.all(np.asarray(bright.params["kd"])[1:] < 0.99)

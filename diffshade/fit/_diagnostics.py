@@ -11,17 +11,25 @@ One sentence per thing the images do not determine:
 * within one value: "only a combination of its channels is determined";
 * fewer residuals than coordinates: no uncertainty can be estimated.
 
+And one that is determined but constrained (``bound_sentences``, not counted
+against ``identifiable``): a value that ends within ``EDGE`` of its range of a
+bound, where the best fit lies at the bound or beyond it (a target in other
+units than radiance, a range too narrow).
+
 Neighbours: _uncertainty.py (the numbers), _fit.py (warns with these).
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from ._maps import EDGE, Sigmoid, Softplus
 from ._problem import Spec
 from ._uncertainty import NullDirection, Uncertainty
 
-__all__ = ["HINTS", "diagnostics"]
+__all__ = ["HINTS", "diagnostics", "bound_sentences"]
 
 HINTS = {
     "ka": "no ambient light reaches the fitted pixels, or it is zero",
@@ -72,4 +80,22 @@ def diagnostics(spec: Spec, labels: list, u: Uncertainty) -> list:
         out.append(f"{' and '.join(names)}: {kind} (coordinates {', '.join(dict.fromkeys(labs))})")
     if not np.isfinite(u.sigma):
         out.append(f"{u.residuals} residuals for {u.identified} coordinates: too few pixels to estimate the uncertainty")
+    return out
+
+
+def bound_sentences(spec: Spec, labels: list, xi) -> list:
+    """A sentence for each coordinate of an element-wise map (sigmoid, softplus) that ends within ``EDGE`` of a bound."""
+    out, offset = [], 0
+    for v, x in zip(spec.values, spec.split(np.asarray(xi, np.float64))):
+        if isinstance(v.map, (Sigmoid, Softplus)):
+            lo, hi = v.map.range
+            span = hi - lo if math.isfinite(hi) else max(1.0, float(np.max(np.abs(x))))
+            for j, value in enumerate(x):
+                side = "lower" if value - lo <= EDGE * span else "upper" if math.isfinite(hi) and hi - value <= EDGE * span else None
+                if side:
+                    out.append(
+                        f"{labels[offset + j]} ends at {value:.6g}, at the {side} bound of its range ({lo:g}, {hi:g}): "
+                        "the best fit lies there or beyond; check the target's scale, or widen the range with bounds="
+                    )
+        offset += v.size
     return out

@@ -110,7 +110,7 @@ from .._xla import device_array, enable_compilation_cache
 from ..radiosity import prepare as prepare_radiosity
 from ..render import cast_floats, prepare
 from ..scene import Scene
-from ._diagnostics import diagnostics
+from ._diagnostics import bound_sentences, diagnostics
 from ._loop import Pieces, Solver, Solve, solve, solver_from
 from ._problem import Data, Spec, fitted_values, pixel_data
 from ._result import FitResult
@@ -260,6 +260,7 @@ def _data(opts: _Options, spec: Spec, renderers, mask, weights, supersample, all
 def _result(spec: Spec, opts: _Options, run: Solve, start: _Start, found, xi_opt, loss, m_res, conventions, renderers) -> FitResult:
     labels = [lab for v in spec.values for lab in v.labels()]
     sentences = diagnostics(spec, labels, found)
+    constrained = bound_sentences(spec, labels, xi_opt)  # determined, but held by a bound: not against identifiable
     return FitResult(
         params=spec.reported(xi_opt),
         stderr=found.stderr,
@@ -271,7 +272,7 @@ def _result(spec: Spec, opts: _Options, run: Solve, start: _Start, found, xi_opt
         labels=labels,
         correlation=found.correlation,
         identifiable=not sentences,
-        diagnostics=sentences,
+        diagnostics=sentences + constrained,
         condition=found.condition,
         conventions=conventions,
         sigma=found.sigma,

@@ -27,6 +27,8 @@ import math
 import equinox as eqx
 import numpy as np
 
+from .._validate import positive_int
+
 __all__ = ["Camera", "look_at"]
 
 _FOV_AXES = ("x", "y", "smaller", "larger")
@@ -97,8 +99,8 @@ class Camera(eqx.Module):
             raise ValueError(f"Camera: fov_axis must be one of {_FOV_AXES}, got {fov_axis!r}")
         if not (0.0 < float(fov) < 180.0):
             raise ValueError(f"Camera: fov must be in (0, 180) degrees, got {fov}")
-        if int(width) < 1 or int(height) < 1:
-            raise ValueError(f"Camera: film must be at least 1 x 1, got {width} x {height}")
+        for name, value in (("width", width), ("height", height)):  # film must be at least 1 x 1 whole pixels
+            positive_int(value, f"the film's {name}", where="Camera")
         near, far = _clip_value(near_clip, "near_clip"), _clip_value(far_clip, "far_clip")
         if not (0.0 < near < far):
             raise ValueError(f"Camera: need 0 < near_clip < far_clip, got near_clip={near}, far_clip={far}")
