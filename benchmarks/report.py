@@ -60,6 +60,7 @@ FILES = {
     "rad": "radiosity.json",
     "agree": "mitsuba_agreement.json",
     "cold": "cold_start.json",
+    "film": "film.json",
 }
 
 
@@ -871,6 +872,26 @@ def t_area_samples(R):
 
 
 # ----------------------------------------------------------------------------------
+# film.json
+# ----------------------------------------------------------------------------------
+
+
+def t_film(R):
+    rows = [
+        [f"`{r['filter']}`", r["model"], r["supersample"], sci(r["rel_rmse"]), ms(r["render"]["median_ms"]),
+         f"{r['samples_per_fitted_pixel']:.1f}", ms(r["fitted_render"]["median_ms"])]
+        for r in R["film"]["rows"]
+    ]
+    return table(["Mitsuba's film", "diffshade", "supersample", "rel. RMSE", "render [ms]",
+                  "samples per fitted pixel", "fitted pixels' render [ms]"], rows)
+
+
+def _film(R, kind, model, s):
+    (row,) = [r for r in R["film"]["rows"] if (r["filter"], r["model"], r["supersample"]) == (kind, model, s)]
+    return row
+
+
+# ----------------------------------------------------------------------------------
 # backend_speed.json
 # ----------------------------------------------------------------------------------
 
@@ -1153,6 +1174,7 @@ TABLES = {
     "raster": t_raster,
     "mitsuba-spp": t_mitsuba_spp,
     "area-samples": t_area_samples,
+    "film": t_film,
     "backend-primary": t_backend_primary,
     "backend-shadow": t_backend_shadow,
     "fit-gradient": t_fit_gradient,
@@ -1400,6 +1422,12 @@ VALUES = {
     "cold.iterations": lambda R: _range([r["iterations"] for r in R["cold"]["runs"]["second"]], 0),
     "cold.repeats": lambda R: str(R["cold"]["repeats"]),
     "cold.loadavg": lambda R: f"{R['cold']['machine']['loadavg_at_start'][0]:.1f}",
+    "film.size": lambda R: str(R["film"]["config"]["size"]),
+    "film.spp": lambda R: str(R["film"]["config"]["spp"]),
+    "film.noise_max": lambda R: sci(max(r["noise_rel_rmse"] for r in R["film"]["rows"])),
+    "film.gaussian_box_over_modelled": lambda R: ratio(_film(R, "gaussian", "box model", 1)["rel_rmse"]
+                                                        / _film(R, "gaussian", "modelled", 1)["rel_rmse"], 1),
+    "film.gaussian_samples_s1": lambda R: f"{_film(R, 'gaussian', 'modelled', 1)['samples_per_fitted_pixel']:.1f}",
     "fvm.size": lambda R: str(R["fvm"]["config"]["size"]),
     "fvm.target_spp": lambda R: str(R["fvm"]["config"]["target_spp"]),
     "fvm.iterations": lambda R: str(R["fvm"]["config"]["iterations"]),

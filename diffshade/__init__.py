@@ -29,6 +29,7 @@ from .scene import (
     DirectionalLight as DirectionalLight,
     Phong as Phong,
     PointLight as PointLight,
+    ReconstructionFilter as ReconstructionFilter,
     Scene as Scene,
     ShadingParams as ShadingParams,
     Shape as Shape,

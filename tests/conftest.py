@@ -134,6 +134,7 @@ LONGEST_FIRST = (
     "tests/test_mitsuba_plugins.py",
     "tests/test_color.py",
     "tests/test_load.py",
+    "tests/test_film.py",
     "tests/test_backends.py",
     "tests/test_illumination.py",
     "tests/test_notebooks.py",

@@ -9,6 +9,8 @@ check the exit code, the one-line message and that no output file is left.
 
 from __future__ import annotations
 
+import dataclasses
+
 import io
 import re
 import warnings
@@ -152,6 +154,28 @@ def test_without_shadows_a_moved_light_renders_right(three_lights):
     moved = scene.with_light(0, ds.PointLight(position=np.asarray(point.position) + 1.0, intensity=point.intensity))
     reference = ds.prepare(moved, effects=scene.effects - {"shadows"})(moved.params)
     np.testing.assert_allclose(np.asarray(renderer(moved.params)), np.asarray(reference), rtol=1e-6, atol=1e-7)
+
+
+def test_a_term_the_renderer_was_compiled_without_is_an_error_not_dropped():
+    """ks raised from 0, an ambient light added: the renderer had left those terms out, and would have rendered without them.
+
+    Reference: a fresh render of the changed scene, which the renderer prepared
+    with ``fitted=("ks",)`` matches; the one prepared at ks = 0 refuses instead
+    of returning the image without the highlight.
+    """
+    scene = ds.scenes.builtin("diffuse", width=16, height=16)
+    assert "specular" not in scene.effects
+    shiny = scene.with_material(0, dataclasses.replace(scene.shapes[0].material, ks=(0.3, 0.3, 0.3), n=20.0))
+    with pytest.raises(ValueError, match=r"call for specular \(ks\), which this renderer was compiled without"):
+        ds.prepare(scene)(shiny.params)
+    kept = ds.prepare(scene, fitted=("ks",))
+    np.testing.assert_allclose(np.asarray(kept(shiny.params)), np.asarray(ds.render(shiny)), rtol=1e-6, atol=1e-7)
+    lit = shiny.with_params(shiny.params._replace(ambient=ds.AmbientLight(0.2)))
+    with pytest.raises(ValueError, match=r"ambient \(ka\)"):
+        kept(lit.params)
+    # a renderer given its effects explicitly is taken at its word: the term is left out, as asked
+    chosen = ds.prepare(scene, effects=scene.effects)
+    np.testing.assert_allclose(np.asarray(chosen(shiny.params)), np.asarray(ds.render(scene)), rtol=1e-6, atol=1e-7)
 
 
 def test_a_value_that_ends_on_its_bound_is_named(sphere):

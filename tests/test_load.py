@@ -469,14 +469,40 @@ def test_camera_rays_are_mitsubas(film, fov_axis):
     np.testing.assert_allclose(camera.origin, to_world[:3, 3], atol=ATOL)
 
 
-def test_film_crop_and_gaussian_filter_warn():
+def test_film_crop_warns_and_the_default_filter_is_mitsubas_gaussian():
     film = {"type": "hdrfilm", "width": 20, "height": 10, "crop_width": 10, "crop_offset_x": 5}
     d = {"type": "scene", "block": {"type": "cube"}, "cam": {"type": "perspective", "film": film}}
     with pytest.warns(UserWarning) as record:
         camera = ds.load(d).camera
     messages = " ".join(str(w.message) for w in record)
-    assert "crop window" in messages and "GaussianFilter" in messages
+    assert "crop window" in messages and "filter" not in messages
     assert (camera.width, camera.height) == (20, 10)
+    # a film without an rfilter has Mitsuba's default, gaussian of stddev 0.5 (radius 2)
+    assert camera.rfilter == ds.ReconstructionFilter("gaussian") and camera.rfilter.radius == 2.0
+
+
+@pytest.mark.parametrize(
+    "rfilter, expected",
+    [
+        ({"type": "box"}, ("box", 0.5, None)),
+        ({"type": "tent"}, ("tent", 1.0, None)),
+        ({"type": "tent", "radius": 1.5}, ("tent", 1.5, None)),
+        ({"type": "gaussian", "stddev": 0.3}, ("gaussian", 1.2, 0.3)),
+    ],
+)
+def test_the_films_filter_becomes_the_cameras(rfilter, expected):
+    film = {"type": "hdrfilm", "width": 8, "height": 8, "rfilter": rfilter}
+    camera = ds.load({"type": "scene", "block": {"type": "cube"}, "cam": {"type": "perspective", "film": film}}).camera
+    got = camera.rfilter
+    assert (got.kind, got.stddev) == (expected[0], expected[2])
+    assert got.radius == pytest.approx(expected[1], rel=1e-7)
+
+
+def test_a_filter_diffshade_does_not_model_warns_and_is_taken_as_gaussian():
+    film = {"type": "hdrfilm", "width": 8, "height": 8, "rfilter": {"type": "mitchell"}}
+    with pytest.warns(UserWarning, match="MitchellNetravaliFilter.*not modelled.*gaussian"):
+        camera = ds.load({"type": "scene", "block": {"type": "cube"}, "cam": {"type": "perspective", "film": film}}).camera
+    assert camera.rfilter == ds.ReconstructionFilter("gaussian")
 
 
 # --------------------------------------------------------------------------- XML
@@ -813,16 +839,17 @@ def test_a_cornell_box_of_obj_quads_loads_as_its_rectangles_do(tmp_path):
         warnings.simplefilter("always")
         scene = ds.load(path)
     messages = " | ".join(str(w.message) for w in caught)
-    assert "TentFilter" in messages and "bsdf type 'dielectric' (id 'glass'" in messages
+    assert "bsdf type 'dielectric' (id 'glass'" in messages
+    assert scene.camera.rfilter == ds.ReconstructionFilter("tent")
     assert sorted(s.name for s in scene.shapes) == sorted(s.name for s in reference.shapes)
     (light,), (ref_light,) = scene.lights, reference.lights
     assert light.shape == ref_light.shape == "light"
     assert _same_points(np.asarray(light.vertices), np.asarray(ref_light.vertices))
     np.testing.assert_allclose(np.asarray(light.normal), np.asarray(ref_light.normal), atol=ATOL)
     np.testing.assert_allclose(np.asarray(light.intensity), np.asarray(ref_light.intensity), rtol=RTOL)
-    image, ref_image = np.asarray(ds.render(scene)), np.asarray(ds.render(reference))
+    image, ref_image = np.asarray(ds.render(scene)), np.asarray(ds.render(reference, rfilter="tent"))
     assert np.sqrt(np.mean((image - ref_image) ** 2)) <= 1e-5 * np.sqrt(np.mean(ref_image**2))
-    radiosity, ref_radiosity = (np.asarray(ds.render(s, method="radiosity", count=300)) for s in (scene, reference))
+    radiosity, ref_radiosity = (np.asarray(ds.render(s, method="radiosity", count=300, rfilter="tent")) for s in (scene, reference))
     # a rectangle and a mesh are cut into patches differently, so the two agree to the discretisation
     # error at 300 patches (0.8% measured), not to rounding; a luminaire that did not emit would be 100% off
     assert np.sqrt(np.mean((radiosity - ref_radiosity) ** 2)) <= 0.02 * np.sqrt(np.mean(ref_radiosity**2))

@@ -18,6 +18,7 @@ import pytest
 
 import diffshade as ds
 from diffshade import radiosity as rad
+from diffshade.render import Film
 from diffshade.scene.mesh import box, scale
 from helpers import fits_script
 
@@ -201,3 +202,23 @@ def test_at_pixels_shows_exactly_those_pixels(cornell, cornell_500):
     got = np.asarray(cornell_500.at_pixels(idx)(scene.params))
     assert got.shape == (50, 3) and np.any(got > 0)
     np.testing.assert_allclose(got, image[idx], rtol=1e-10, atol=1e-14)
+
+
+def _with_rfilter(scene, rfilter, size=None):
+    camera = scene.camera if size is None else scene.camera.with_film(*size)
+    return dataclasses.replace(scene, camera=dataclasses.replace(camera, rfilter=rfilter))
+
+
+def test_radiosity_displays_through_the_cameras_film():
+    """A Gaussian film on the furnace: constant to the border, and the samples filtered as the raster film filters them."""
+    furnace = _with_rfilter(_furnace(0.5, width=20), ds.ReconstructionFilter("gaussian"))
+    image = np.asarray(ds.render(furnace, method="radiosity", supersample=2, count=54, dtype=np.float64))
+    np.testing.assert_allclose(image, 2.0 / 0.5, rtol=1e-4)  # L_e / (1 - rho) to the border: normalised
+    # the same samples, as the pixel centres of a 40 x 40 box film, filtered by hand
+    renderer = ds.radiosity.prepare(furnace, supersample=2, count=54, dtype=np.float64)
+    fine = ds.radiosity.prepare(_with_rfilter(furnace, ds.ReconstructionFilter("box"), (40, 40)), count=54, dtype=np.float64)
+    whole = np.asarray(renderer(furnace.params))
+    by_hand = np.asarray(Film.whole(ds.ReconstructionFilter("gaussian"), 2, 20, 20)(fine(furnace.params)))
+    np.testing.assert_allclose(whole, by_hand, rtol=1e-12)
+    idx = np.array([0, 19, 210, 399])
+    np.testing.assert_allclose(np.asarray(renderer.at_pixels(idx)(furnace.params)), whole.reshape(-1, 3)[idx], rtol=1e-12)

@@ -783,7 +783,7 @@ def _parser() -> argparse.ArgumentParser:
     size.add_argument("--width", type=positive_int_arg, default=None, help="film width in pixels (scene default: 256)")
     size.add_argument("--height", type=positive_int_arg, default=None, help="film height in pixels (scene default: 256)")
     size.add_argument(
-        "--supersample", type=positive_int_arg, default=1, metavar="S", help="S x S box-filtered samples per pixel"
+        "--supersample", type=positive_int_arg, default=1, metavar="S", help="S x S samples per pixel, combined by the film's reconstruction filter"
     )
 
     p = sub.add_parser("render", parents=[size], help="render a scene to .png, .exr or .npy")

@@ -170,9 +170,13 @@ def _options(scene, target, params, grey, loss, init, dtype, solver, max_steps, 
     return _Options(scenes, targets, params, grey, loss == "huber", init, dtype, f64, chosen, max_steps)
 
 
-def _renderers(opts: _Options, method, shading, supersample, backend, method_options) -> list:
+def _renderers(opts: _Options, method, shading, supersample, backend, method_options, rfilter=None) -> list:
     """The geometry stage of every scene: ``render.prepare`` or ``radiosity.prepare``."""
     options = dict(method_options or {})
+    if rfilter is not None:
+        if "rfilter" in options:
+            raise TypeError("fit got rfilter both as an argument and in method_options")
+        options["rfilter"] = rfilter
     if method == "raster":
         return [
             prepare(s, shading=shading or "phong", supersample=supersample, fitted=tuple(opts.params), dtype=opts.dtype, backend=backend, **options)
@@ -301,6 +305,7 @@ def fit(
     method: str = "raster",
     method_options=None,
     supersample: int = 1,
+    rfilter=None,
     dtype=None,
     backend: str = "auto",
     max_steps: int | None = None,
@@ -337,6 +342,10 @@ def fit(
         shading, supersample, backend: passed to ``prepare`` (use the
             supersampling the target was rendered with); ``shading`` defaults
             to ``"phong"`` (raster) or ``"gouraud"`` (radiosity).
+        rfilter: the film's reconstruction filter, passed to ``prepare``:
+            default the camera's, so a fit to a Mitsuba render of a loaded
+            scene models that render's film; ``"box"`` is the cheap mode (each
+            pixel its own samples only: fewer samples shaded per fitted pixel).
         method: ``"raster"`` (local illumination, ``render.prepare``) or
             ``"radiosity"`` (``radiosity.prepare``: fits reflectances ``kd`` and
             area-light ``intensity`` through the radiosity solve, differentiated
@@ -370,7 +379,7 @@ def fit(
     values, xi0, conventions = fitted_values(opts.scenes, opts.params, opts.grey, dict(bounds or {}))
     spec = Spec(values, opts.huber, opts.solver.minimiser)
     t0 = time.perf_counter()
-    renderers = jax.block_until_ready(_renderers(opts, method, shading, supersample, backend, method_options))
+    renderers = jax.block_until_ready(_renderers(opts, method, shading, supersample, backend, method_options, rfilter))
     t_geometry = time.perf_counter() - t0
     data = _data(opts, spec, renderers, mask, weights, supersample, allow_negative, huber_delta)
     m_res = sum(int(t.size) for t in data.targets)

@@ -4,8 +4,8 @@
 objects of diffshade's own vertices, faces and normals (so Mitsuba renders the
 same tessellation), materials ``diffuse`` or diffshade's ``phong``, lights the
 Mitsuba emitters of DESIGN.md's units (``I_m = pi I_p``, ``E = pi I_p``,
-``L = I_a``, ``L_e`` kept), the camera a ``perspective`` sensor with a box
-filter, and the integrator ``direct``.
+``L = I_a``, ``L_e`` kept), the camera a ``perspective`` sensor with the
+camera's reconstruction filter, and the integrator ``direct``.
 
 ``reference(scene, spp)`` renders it in diffshade's units. Light transport is
 linear in the emitters and Mitsuba's ``direct`` integrator picks one emitter per
@@ -70,7 +70,8 @@ def to_mitsuba(scene: Scene, variant: str = REFERENCE_VARIANT) -> dict:
       and a light without a shape gets a black rectangle of its own. The
       ambient light is a ``constant`` emitter (radiance I_a), keyed ``ambient``.
     - The camera: a ``perspective`` sensor (fov, fov_axis, clips, ``to_world``
-      from its frame), film ``hdrfilm`` of its size with a ``box`` filter.
+      from its frame), film ``hdrfilm`` of its size with the camera's
+      ``rfilter`` (``box`` unless the camera has another).
     - The integrator: ``direct``, with ``hide_emitters`` when there is an
       ambient light (diffshade's background is black; note that this also
       hides visible area-light surfaces, which ``reference`` handles per pass).
@@ -122,9 +123,10 @@ def reference(scene: Scene, spp: int = 64, *, variant: str = REFERENCE_VARIANT, 
     """Mitsuba's render of ``scene`` in the units of ``diffshade.render``: ``(H, W, 3)`` float64.
 
     The sum of ``reference_passes``: one ``direct``-integrator render per light
-    and one for the ambient term (see the module docstring), each with a box
-    filter and ``spp`` samples per pixel, so a pixel is the mean radiance over
-    its area (diffshade samples pixel centres: compare interior pixels).
+    and one for the ambient term (see the module docstring), each with the
+    camera's reconstruction filter and ``spp`` samples per pixel: with the
+    default box, a pixel is the mean radiance over its area (diffshade's
+    film is the midpoint rule of the same integrals: compare interior pixels).
 
     Where the two models differ by design, this is Mitsuba's answer: shadows
     (diffshade has them only where the scene calls for them), ambient occlusion
@@ -287,7 +289,7 @@ def _scene_dict(mi, scene, *, lights, ambient=False, ambient_pass=False, spp=64,
 
 
 def _sensor(mi, camera, spp):
-    """A ``perspective`` sensor of the camera: ``to_world`` columns (left, up, dir, origin), a box filter."""
+    """A ``perspective`` sensor of the camera: ``to_world`` columns (left, up, dir, origin), the camera's filter."""
     m = np.eye(4)
     m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = camera.left, camera.up, camera.direction, camera.origin
     return {
@@ -302,10 +304,21 @@ def _sensor(mi, camera, spp):
             "width": int(camera.width),
             "height": int(camera.height),
             "pixel_format": "rgb",
-            "rfilter": {"type": "box"},
+            "rfilter": _rfilter(camera.rfilter),
         },
         "sampler": {"type": "independent", "sample_count": int(spp)},
     }
+
+
+def _rfilter(rfilter):
+    """Mitsuba's ``rfilter`` dict of a ``ReconstructionFilter``."""
+    if rfilter.kind == "box":
+        if not rfilter.is_pixel_box:
+            raise ValueError(f"to_mitsuba: Mitsuba's box filter has radius 0.5 only, the camera's is {rfilter!r}")
+        return {"type": "box"}
+    if rfilter.kind == "tent":
+        return {"type": "tent", "radius": float(rfilter.radius)}
+    return {"type": "gaussian", "stddev": float(rfilter.stddev)}
 
 
 def _bsdf(material, k, ambient_pass):

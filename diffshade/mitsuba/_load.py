@@ -29,7 +29,7 @@ Mitsuba                      diffshade
                              visible, reflecting ``Shape`` named by ``AreaLight.shape``
 ``area`` on an obj/ply quad  the same (``AreaLight.from_mesh``): a mesh that is one
                              planar parallelogram, as a luminaire made in a modeller is
-``perspective``              ``Camera`` (fov, fov_axis, to_world, film size, clips)
+``perspective``              ``Camera`` (fov, fov_axis, to_world, film size and filter, clips)
 ==========================  =====================================================
 
 Anything else that the scene uses is a ``ValueError`` naming the plugin type
@@ -54,7 +54,7 @@ import mitsuba as mi
 import mitsuba.parser as parser
 import numpy as np
 
-from ..scene import Camera
+from ..scene import Camera, ReconstructionFilter
 from ..scene import Mesh, icosphere, rectangle
 from ..scene import AmbientLight, AreaLight, Attenuation, DirectionalLight, PointLight, SpotLight
 from ..scene import Phong, lambertian
@@ -147,10 +147,13 @@ def load(
     - Two ``constant`` emitters are an error: Mitsuba allows one environment
       emitter per scene, and its message is passed on.
     - The integrator is ignored (diffshade computes direct illumination);
-      so are the sampler and the film's pixel format. A film crop window and a
-      reconstruction filter other than ``box`` are ignored with a warning
-      (diffshade renders the full film at pixel centres; references use
-      ``box``).
+      so are the sampler and the film's pixel format. The film's
+      reconstruction filter (``box``, ``tent``, ``gaussian``; Mitsuba's
+      default is ``gaussian``) becomes the camera's ``rfilter``, which
+      ``render`` applies. Other filters (``mitchell``, ``catmullrom``,
+      ``lanczos``) are modelled as ``gaussian`` with a warning; so is a crop
+      window (the full film is rendered) and ``sample_border`` (border pixels
+      see only the samples inside the image).
     - Exactly one ``perspective`` sensor is required.
     - A top-level declaration that no shape, emitter or sensor uses (a
       ``dielectric`` declared by id and never referenced, say) is ignored with
@@ -723,12 +726,10 @@ class _Converter:
                 f"the camera renders the full {width} x {height} film",
                 stacklevel=4,
             )
-        rfilter = film.rfilter().class_name()
-        if rfilter != "BoxFilter":
+        if bool(film.sample_border()):
             warnings.warn(
-                f"{what}: the film's reconstruction filter is {rfilter}, not box; diffshade samples pixel "
-                "centres and its Mitsuba references use a box filter, so this scene's own Mitsuba render "
-                "will be blurrier than both",
+                f"{what}: the film samples beyond its border (sample_border=true); diffshade's border pixels "
+                "average the samples inside the image only, so they differ slightly from Mitsuba's",
                 stacklevel=4,
             )
         x_fov = float(_floats(p["x_fov"])[0])
@@ -741,7 +742,10 @@ class _Converter:
                 fov_axis = str(props["fov_axis"]) if "fov_axis" in props.keys() else "x"
                 if fov_axis == "diagonal":  # Camera has no such axis; Mitsuba's resolved x_fov is equivalent
                     fov, fov_axis = x_fov, "x"
-        kwargs = dict(width=width, height=height, near_clip=_f32(sensor.near_clip()), far_clip=_f32(sensor.far_clip()))
+        kwargs = dict(
+            width=width, height=height, near_clip=_f32(sensor.near_clip()), far_clip=_f32(sensor.far_clip()),
+            rfilter=self.rfilter(film.rfilter(), what),
+        )  # fmt: skip
         to_world = _orthonormal_frame(_matrix(p["to_world"]))
         try:
             camera = Camera.from_to_world(to_world, fov=fov, fov_axis=fov_axis, **kwargs)
@@ -751,6 +755,25 @@ class _Converter:
         except ValueError as e:
             raise ValueError(f"{what}: {e}") from e
         return camera
+
+
+    @staticmethod
+    def rfilter(rfilter, what) -> ReconstructionFilter:
+        """The film's reconstruction filter as a ``ReconstructionFilter`` (``load``'s docstring)."""
+        kind = rfilter.class_name()
+        radius = float(rfilter.radius())
+        if kind == "BoxFilter":  # Mitsuba 3's box has a fixed radius of 0.5
+            return ReconstructionFilter("box")
+        if kind == "TentFilter":
+            return ReconstructionFilter("tent", radius=_f32(radius))
+        if kind != "GaussianFilter":
+            warnings.warn(
+                f"{what}: the film's reconstruction filter {kind} (radius {radius:g}) is not modelled; "
+                "diffshade uses Mitsuba's default gaussian (stddev 0.5) instead, so edges differ slightly",
+                stacklevel=5,
+            )
+            return ReconstructionFilter("gaussian")
+        return ReconstructionFilter("gaussian", stddev=_f32(radius / 4.0))
 
 
 def _f32(x) -> float:

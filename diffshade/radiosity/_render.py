@@ -45,9 +45,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._validate import positive_int, shading_dtype
-from ..render import box_filter, cast_floats
+from ..render import Film, as_rfilter, cast_floats
 from ..scene import AreaLight, Scene
-from ..visibility import GBuffer, gbuffer, pixel_samples, scene_geometry, take_samples
+from ..visibility import GBuffer, gbuffer, scene_geometry, take_samples
 from ._form_factors import AbstractFormFactorMethod, as_form_factor_method, form_factor_matrix
 from ._patches import locate, make_patches
 from ._solve import AbstractSolver, as_solver, solve
@@ -87,9 +87,9 @@ class RadiosityRenderer(eqx.Module):
         pixel_bary: (Hs, Ws, 3) barycentrics inside that patch.
         vertex_index: (N, 3) patch corners (welded vertices), for interpolation.
         vertex_weight: (N, 3) ``A_p / sum of the areas at that vertex``.
+        film: the camera's film (``render.Film``): how the samples become pixels,
+            the whole image or, from ``at_pixels``, some pixels (images ``(pixels, 3)``).
         solver: the radiosity solver (an ``AbstractSolver``, static).
-        pixels: None for the whole image; else the number of pixels a renderer
-            from ``at_pixels`` shows (its images are then ``(pixels, 3)``).
     """
 
     gbuffer: GBuffer
@@ -103,9 +103,8 @@ class RadiosityRenderer(eqx.Module):
     vertex_weight: jnp.ndarray
     num_vertices: int = eqx.field(static=True)
     interpolate: bool = eqx.field(static=True)
+    film: Film
     solver: AbstractSolver = eqx.field(static=True)
-    supersample: int = eqx.field(static=True)
-    pixels: int | None = eqx.field(static=True, default=None)
 
     @property
     def dtype(self):
@@ -116,13 +115,13 @@ class RadiosityRenderer(eqx.Module):
 
         On a renderer from ``at_pixels``, ``idx`` index its ``pixels`` (a ``1 x pixels`` image).
         """
-        index = pixel_samples(idx, self.supersample, self.gbuffer.shape)
+        index, film = self.film.at_pixels(idx, self.dtype)
         return dataclasses.replace(
             self,
             gbuffer=self.gbuffer.at_samples(index),
             pixel_patch=take_samples(self.pixel_patch, index),
             pixel_bary=take_samples(self.pixel_bary, index),
-            pixels=index.size // self.supersample**2,
+            film=film,
         )
 
     @property
@@ -176,8 +175,7 @@ class RadiosityRenderer(eqx.Module):
             image = jnp.einsum("hwk,hwkc->hwc", self.pixel_bary, corners)
         else:
             image = L[patch]
-        image = box_filter(jnp.where(seen[..., None], image, 0.0), self.supersample)
-        return image if self.pixels is None else image.reshape(self.pixels, 3)
+        return self.film(jnp.where(seen[..., None], image, 0.0))
 
     def __call__(self, params):
         B, _ = self.radiosities(params)
@@ -226,6 +224,7 @@ def prepare_with_timings(
     max_iterations: int | None = None,
     interpolate: bool = True,
     supersample: int = 1,
+    rfilter=None,
     dtype=None,
     backend: str = "auto",
     progress=None,
@@ -245,7 +244,8 @@ def prepare_with_timings(
             ``GaussSeidel(...)``, ``Progressive(...)`` or ``CG(...)``, or a name.
         tol, max_iterations: with a solver name, its options (``_solve.as_solver``).
         interpolate: Gouraud-style vertex interpolation (True) or one value per patch.
-        supersample: ``s x s`` box-filtered samples per pixel.
+        supersample: ``s x s`` samples per pixel, made pixels by the film's filter.
+        rfilter: that filter (default the camera's; ``render.prepare``'s argument).
         dtype: the solve's float dtype (default JAX's default float).
         backend: ray back-end for visibility and the G-buffer (``"auto"``, ``"jax"``, ``"mitsuba"``).
         progress: optional ``callable(done, total)`` for the form factors.
@@ -258,6 +258,8 @@ def prepare_with_timings(
     solver = as_solver(solver, tol=tol, max_iterations=max_iterations)
     dtype = shading_dtype(dtype, "radiosity.prepare")
     supersample = positive_int(supersample, "supersample", where="radiosity.prepare")
+    rfilter = scene.camera.rfilter if rfilter is None else as_rfilter(rfilter, "radiosity.prepare")
+    film = Film.whole(rfilter, supersample, scene.camera.height, scene.camera.width)
     t0 = time.perf_counter()
     patches = make_patches(scene, size=size, count=count)
     t1 = time.perf_counter()
@@ -291,8 +293,8 @@ def prepare_with_timings(
         vertex_weight=f(vertex_weight),
         num_vertices=int(V),
         interpolate=bool(interpolate),
+        film=film,
         solver=solver,
-        supersample=int(supersample),
     )
     timings = RadiosityTimings(t1 - t0, float(info.seconds_unoccluded), float(info.seconds_visibility), t3 - t2)
     return renderer, timings

@@ -31,10 +31,11 @@ import numpy as np
 
 from .._validate import positive_int, shading_dtype
 from .._xla import device_array, enable_compilation_cache
-from ..scene import AreaLight
+from ..scene import AreaLight, ReconstructionFilter
 from ..scene import EFFECTS, Scene, ShadingParams, effects as scene_effects
 from ..shading import SHADING_ALGORITHMS, shade_components, shading_points
-from ..visibility import GEOMETRY_BACKENDS, GBuffer, SceneGeometry, gbuffer, pixel_samples, scene_geometry, shadow_visibility
+from ..visibility import GEOMETRY_BACKENDS, GBuffer, SceneGeometry, gbuffer, scene_geometry, shadow_visibility
+from ._film import Film, as_rfilter, box_filter
 
 __all__ = [
     "Renderer",
@@ -62,13 +63,6 @@ def cast_floats(tree, dtype):
     return jax.tree_util.tree_map(cast, tree)
 
 
-def box_filter(image, s):
-    if s == 1:
-        return image
-    H, W = image.shape[0] // s, image.shape[1] // s
-    return image.reshape(H, s, W, s, image.shape[-1]).mean(axis=(1, 3))
-
-
 class Renderer(eqx.Module):
     """The shading stage of one scene and camera, specialised and compiled.
 
@@ -88,6 +82,9 @@ class Renderer(eqx.Module):
             ``"shadows"``); their positions are fixed, read by ``with_shading``.
         emitters: static ``(light index, shape index)`` of area lights with a
             visible shape.
+        film: how the shaded samples become pixels (``render.Film``: the
+            camera's reconstruction filter over ``supersample x supersample``
+            samples per pixel). ``supersample`` and ``pixels`` are its.
         pixels: None for the whole image; else the number of pixels a renderer
             from ``at_pixels`` shades (its images are then ``(pixels, 3)``).
         shape_count, light_kinds: what it was prepared for: the number of
@@ -98,8 +95,11 @@ class Renderer(eqx.Module):
     ``Scene`` is taken as its ``params``) with one material per shape and the
     same kinds of light, and, where shadows were traced, every light where its
     shadow rays went (``AbstractLight.shadow_fields``: a moved light's shadows
-    would be the old ones). A mismatch is a ``ValueError`` saying what changed;
-    prepare again for the new scene. Values inside a traced function (a fit's)
+    would be the old ones), and no term the renderer was compiled without
+    (``ks > 0`` on a renderer prepared where every ``ks`` was 0 and not
+    ``fitted``, an ambient light added, ...: its term would be silently left
+    out; a renderer given ``effects=`` explicitly is taken at its word). A
+    mismatch is a ``ValueError`` saying what changed; prepare again for the new scene. Values inside a traced function (a fit's)
     are not compared: only their structure is known there.
     """
 
@@ -108,34 +108,43 @@ class Renderer(eqx.Module):
     eye: jnp.ndarray
     visibility: tuple | None
     shadow_lights: tuple | None
+    film: Film
     shading: str = eqx.field(static=True)
     effects: frozenset = eqx.field(static=True)
-    supersample: int = eqx.field(static=True)
     emitters: tuple = eqx.field(static=True, default=())
     shadow_backend: str = eqx.field(static=True, default="auto")
-    pixels: int | None = eqx.field(static=True, default=None)
     shape_count: int | None = eqx.field(static=True, default=None)
     light_kinds: tuple | None = eqx.field(static=True, default=None)
+    effects_given: bool = eqx.field(static=True, default=False)
 
     @property
     def dtype(self):
         return self.eye.dtype
 
+    @property
+    def supersample(self) -> int:
+        return self.film.supersample
+
+    @property
+    def pixels(self) -> int | None:
+        return self.film.pixels
+
     def at_pixels(self, idx) -> "Renderer":
         """The same shading stage run on the pixels ``idx`` alone: its images are ``(len(idx), 3)``.
 
         ``idx`` are flat indices into the ``(H, W)`` image (``np.flatnonzero(mask)``),
-        in the order the result takes. The G-buffer keeps only those pixels'
-        samples (``visibility.pixel_samples``), and per-sample shadow visibility
-        (Phong shading) with them; flat and Gouraud shading still evaluate
-        every face or vertex. A fit shades only its masked pixels so. On a
-        renderer from ``at_pixels``, ``idx`` index its ``pixels`` (a ``1 x pixels`` image).
+        in the order the result takes. The G-buffer keeps only the samples
+        those pixels read (their own under the pixel box, their neighbours' too
+        under a wider filter: ``Film.at_pixels``), and per-sample shadow
+        visibility (Phong shading) with them; flat and Gouraud shading still
+        evaluate every face or vertex. A fit shades only its masked pixels so.
+        On a renderer from ``at_pixels``, ``idx`` index its ``pixels``.
         """
-        index = pixel_samples(idx, self.supersample, self.gbuffer.shape)
+        index, film = self.film.at_pixels(idx, self.dtype)
         visibility = self.visibility
         if visibility is not None and self.shading == "phong":  # one entry per sample: keep the chosen ones
             visibility = tuple(device_array(np.asarray(v)[index.reshape(-1)]) for v in visibility)
-        return dataclasses.replace(self, gbuffer=self.gbuffer.at_samples(index), visibility=visibility, pixels=index.size // self.supersample**2)
+        return dataclasses.replace(self, gbuffer=self.gbuffer.at_samples(index), visibility=visibility, film=film)
 
     def with_shading(self, shading: str) -> "Renderer":
         """The same geometry stage shaded with another algorithm (no re-rasterisation).
@@ -199,7 +208,31 @@ def _checked(renderer: Renderer, params) -> ShadingParams:
                     f"light {k}'s {name} is {np.asarray(a).tolist()}, but its shadows were traced at prepare for "
                     f"{np.asarray(b).tolist()}: prepare again for the moved light"
                 )
+    missing = [] if renderer.effects_given else _missing_terms(renderer.effects, params)
+    if missing:
+        raise ValueError(
+            f"these params call for {', '.join(missing)}, which this renderer was compiled without (they were "
+            "zero at prepare): prepare again, or name what will change in prepare(..., fitted=(...))"
+        )
     return cast_floats(params, renderer.dtype)
+
+
+def _nonzero(x) -> bool:
+    """Whether ``x`` is known to be non-zero (a traced value is not known: False)."""
+    return not isinstance(x, jax.core.Tracer) and bool(np.any(np.asarray(x) != 0.0))
+
+
+def _missing_terms(effects, params: ShadingParams) -> list:
+    """The terms of ``params`` (named with their coefficient) that ``effects`` leaves out."""
+    mats = params.materials
+    missing = []
+    if params.lights:
+        missing += [f"{e} ({k})" for e, k in (("diffuse", "kd"), ("specular", "ks")) if e not in effects and any(_nonzero(getattr(m, k)) for m in mats)]
+    if "ambient" not in effects and params.ambient is not None and _nonzero(params.ambient.intensity) and any(_nonzero(m.ka) for m in mats):
+        missing.append("ambient (ka)")
+    if "depth_cue" not in effects and params.depth_cue is not None:
+        missing.append("depth_cue")
+    return missing
 
 
 def _trace_shadows(shading, gbuf, geometry, lights, backend, dtype):
@@ -228,11 +261,7 @@ def _shade_impl(renderer: Renderer, params):
         visibility=renderer.visibility,
         emitters=renderer.emitters,
     )
-    k = renderer.supersample
-    out = tuple(box_filter(x, k) for x in terms)
-    if renderer.pixels is not None:  # (1, P, 3) from at_pixels' layout
-        out = tuple(x.reshape(renderer.pixels, x.shape[-1]) for x in out)
-    return out
+    return tuple(renderer.film(x) for x in terms)
 
 
 def _shade_total_impl(renderer: Renderer, params):
@@ -254,6 +283,7 @@ def prepare(
     dtype=None,
     backend: str = "auto",
     shadow_backend: str = "auto",
+    rfilter: ReconstructionFilter | str | None = None,
 ) -> Renderer:
     """Run the geometry stage for ``scene`` and return its compiled shading stage.
 
@@ -261,7 +291,11 @@ def prepare(
         scene: the scene (its camera and meshes are used here; its materials and
             lights are what the returned renderer is called with).
         shading: ``"flat"``, ``"gouraud"`` or ``"phong"``.
-        supersample: ``s`` for an ``s x s`` box-filtered grid of samples per pixel.
+        supersample: ``s`` for an ``s x s`` grid of samples per pixel, which the
+            film's reconstruction filter turns into pixels (``render.Film``).
+        rfilter: that filter: default the camera's (``Camera.rfilter``; a loaded
+            scene's is its film's), or a ``ReconstructionFilter`` or kind name
+            (``"box"``: the cheapest, each pixel its own samples' mean).
         effects: the effect set to compile in; default ``scene.effects`` widened by
             ``fitted``. Passing fewer effects than the scene has drops those terms.
         fitted: names of parameters that will vary (e.g. ``("ks", "n")``), so that
@@ -279,6 +313,7 @@ def prepare(
         raise TypeError(f"prepare/render take a diffshade Scene, got {type(scene).__name__}")
     if shading not in SHADING_ALGORITHMS:
         raise ValueError(f"unknown shading algorithm {shading!r}; choose one of {SHADING_ALGORITHMS}")
+    effects_given = effects is not None
     if effects is None:
         effects = scene_effects(scene, fitted)
     effects = frozenset(effects)
@@ -290,6 +325,8 @@ def prepare(
             raise ValueError(f"unknown geometry back-end {name}={value!r}; choose one of {GEOMETRY_BACKENDS}")
     dtype = shading_dtype(dtype, "prepare")
     supersample = positive_int(supersample, "supersample", where="prepare")
+    rfilter = scene.camera.rfilter if rfilter is None else as_rfilter(rfilter, "prepare")
+    film = Film.whole(rfilter, supersample, scene.camera.height, scene.camera.width)
     geometry = scene_geometry(scene.shapes)
     gbuf = gbuffer(scene.camera, geometry, supersample=supersample, backend=backend, dtype=dtype)
     geometry_j = jax.tree_util.tree_map(lambda a: device_array(a, dtype if np.issubdtype(a.dtype, np.floating) else None), geometry)
@@ -309,13 +346,14 @@ def prepare(
         eye=device_array(scene.camera.origin, dtype),
         visibility=visibility,
         shadow_lights=shadow_lights,
+        film=film,
         shading=shading,
         effects=effects,
-        supersample=int(supersample),
         emitters=emitters,
         shadow_backend=shadow_backend,
         shape_count=len(scene.shapes),
         light_kinds=tuple(type(light).__name__ for light in scene.lights),
+        effects_given=effects_given,
     )
 
 
@@ -328,6 +366,7 @@ def render(
     dtype=None,
     backend: str = "auto",
     shadow_backend: str = "auto",
+    rfilter: ReconstructionFilter | str | None = None,
     **options,
 ):
     """Render ``scene`` to a linear-radiance image ``(H, W, 3)`` (row 0 at the top).
@@ -338,7 +377,9 @@ def render(
     (``diffshade.radiosity.prepare``; ``shading``: ``"gouraud"``, the default,
     interpolates vertex radiosities across patches, ``"flat"`` shows one value per
     patch; ``options`` such as ``count=``, ``samples=``, ``solver=`` go to it).
-    ``"raytrace"`` is reserved for the ray tracer.
+    ``"raytrace"`` is reserved for the ray tracer. ``supersample`` samples per
+    pixel in x and y are combined by the film's ``rfilter`` (default the
+    camera's, as Mitsuba's film does).
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
@@ -351,8 +392,9 @@ def render(
                 f"radiosity displays 'flat' (one value per patch) or 'gouraud' (interpolated) shading, got {shading!r}"
             )
         renderer = prepare_radiosity(
-            scene, interpolate=shading == "gouraud", supersample=supersample, dtype=dtype, backend=backend, **options
-        )
+            scene, interpolate=shading == "gouraud", supersample=supersample, dtype=dtype, backend=backend,
+            rfilter=rfilter, **options,
+        )  # fmt: skip
         return renderer(scene.params)
     if method != "raster":
         raise NotImplementedError(f"method={method!r} is not implemented yet; use method='raster' or 'radiosity'")
@@ -365,5 +407,6 @@ def render(
         dtype=dtype,
         backend=backend,
         shadow_backend=shadow_backend,
+        rfilter=rfilter,
     )
     return renderer(scene.params)

@@ -17,7 +17,7 @@ from ._scene import (
     effects as effects,
     mesh_is_convex as mesh_is_convex,
 )
-from .camera import Camera as Camera, look_at as look_at
+from .camera import FILTER_KINDS as FILTER_KINDS, Camera as Camera, ReconstructionFilter as ReconstructionFilter, look_at as look_at
 from .lights import (
     AbstractLight as AbstractLight,
     AmbientLight as AmbientLight,

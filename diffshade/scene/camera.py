@@ -29,9 +29,12 @@ import numpy as np
 
 from .._validate import positive_int
 
-__all__ = ["Camera", "look_at"]
+__all__ = ["Camera", "ReconstructionFilter", "FILTER_KINDS", "look_at"]
 
 _FOV_AXES = ("x", "y", "smaller", "larger")
+
+#: The film reconstruction filters diffshade models (Mitsuba's ``rfilter`` plugins of these names).
+FILTER_KINDS = ("box", "tent", "gaussian")
 
 
 def _normalize(v):
@@ -50,6 +53,74 @@ def _clip_value(x, name):
     if not math.isfinite(x):
         raise ValueError(f"Camera: {name} must be finite, got {x}")
     return x
+
+
+class ReconstructionFilter(eqx.Module):
+    """A film's reconstruction filter, as Mitsuba's ``rfilter`` plugins define it.
+
+    A 1-D weight ``w(x)`` of the distance ``x`` (in pixels) from a pixel's
+    centre, applied in x and in y: a sample at offset ``(dx, dy)`` counts
+    ``w(dx) w(dy)`` towards the pixel, and the film divides each pixel by the
+    sum of its weights (``render.Film``; Mitsuba's ``hdrfilm`` does the same,
+    so near the image border only the samples inside the image count).
+
+    - ``box``: ``w = 1`` for ``|x| <= radius`` (default 0.5: each sample counts
+      for the pixel it falls in; the mean over the pixel's area).
+    - ``tent``: ``w = max(0, 1 - |x| / radius)``, default radius 1.
+    - ``gaussian`` (Mitsuba's default film filter): ``w = max(0, exp(-x^2 /
+      (2 s^2)) - exp(-(4 s)^2 / (2 s^2)))`` with ``s = stddev`` (default 0.5),
+      cut off at ``radius = 4 stddev``.
+
+    Fields are static numbers: the film is part of the geometry stage.
+    """
+
+    kind: str = eqx.field(static=True)
+    radius: float = eqx.field(static=True)
+    stddev: float | None = eqx.field(static=True)
+
+    def __init__(self, kind: str = "box", *, radius=None, stddev=None):
+        if kind not in FILTER_KINDS:
+            raise ValueError(f"ReconstructionFilter: kind must be one of {FILTER_KINDS}, got {kind!r}")
+        if kind == "gaussian":
+            if radius is not None:
+                raise ValueError("ReconstructionFilter: a gaussian's radius is 4 stddev; give stddev, not radius")
+            self.stddev = _positive_length(0.5 if stddev is None else stddev, "stddev")
+            self.radius = 4.0 * self.stddev
+        else:
+            if stddev is not None:
+                raise ValueError(f"ReconstructionFilter: a {kind} filter has a radius, not a stddev")
+            self.stddev = None
+            self.radius = _positive_length((0.5 if kind == "box" else 1.0) if radius is None else radius, "radius")
+        self.kind = kind
+
+    @property
+    def is_pixel_box(self) -> bool:
+        """True for the box of radius 0.5: every sample counts for its own pixel alone."""
+        return self.kind == "box" and self.radius == 0.5
+
+    def weight(self, x) -> np.ndarray:
+        """``w(x)`` for distances ``x`` in pixels (float64 numpy)."""
+        a = np.abs(np.asarray(x, dtype=np.float64))
+        if self.kind == "box":
+            return (a <= self.radius).astype(np.float64)
+        if self.kind == "tent":
+            return np.maximum(0.0, 1.0 - a / self.radius)
+        alpha = -1.0 / (2.0 * self.stddev**2)
+        return np.maximum(0.0, np.exp(alpha * a * a) - math.exp(alpha * self.radius**2))
+
+    def __repr__(self):
+        size = f"stddev={self.stddev}" if self.kind == "gaussian" else f"radius={self.radius}"
+        return f"ReconstructionFilter({self.kind!r}, {size})"
+
+
+def _positive_length(x, name):
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        raise ValueError(f"ReconstructionFilter: {name} must be a number, got {x!r}") from None
+    if not (math.isfinite(x) and x > 0.0):
+        raise ValueError(f"ReconstructionFilter: {name} must be a positive number of pixels, got {x}")
+    return float(x)
 
 
 def look_at(origin, target, up):
@@ -78,6 +149,9 @@ class Camera(eqx.Module):
         width, height: film size in pixels.
         near_clip, far_clip: the depth range seen, ``0 < near_clip < far_clip``
             (Mitsuba's defaults 1e-2 and 1e4); see ``clip_range``.
+        rfilter: the film's ``ReconstructionFilter`` (default the box of
+            radius 0.5: a pixel is the mean over its area). ``render`` applies
+            it; ``ds.load`` reads it from the scene's film.
     """
 
     origin: tuple = eqx.field(static=True)
@@ -90,10 +164,11 @@ class Camera(eqx.Module):
     height: int = eqx.field(static=True)
     near_clip: float = eqx.field(static=True)
     far_clip: float = eqx.field(static=True)
+    rfilter: ReconstructionFilter = eqx.field(static=True)
 
     def __init__(
         self, origin, left, up, direction, *, fov=45.0, fov_axis="x", width=256, height=256,
-        near_clip=1e-2, far_clip=1e4,
+        near_clip=1e-2, far_clip=1e4, rfilter=None,
     ):  # fmt: skip
         if fov_axis not in _FOV_AXES:
             raise ValueError(f"Camera: fov_axis must be one of {_FOV_AXES}, got {fov_axis!r}")
@@ -119,6 +194,13 @@ class Camera(eqx.Module):
         self.height = int(height)
         self.near_clip = near
         self.far_clip = far
+        if rfilter is None:
+            rfilter = ReconstructionFilter()
+        elif isinstance(rfilter, str):
+            rfilter = ReconstructionFilter(rfilter)
+        elif not isinstance(rfilter, ReconstructionFilter):
+            raise TypeError(f"Camera: rfilter must be a ReconstructionFilter or a kind name, got {type(rfilter).__name__}")
+        self.rfilter = rfilter
 
     @classmethod
     def look_at(cls, origin, target, up=(0.0, 1.0, 0.0), **kwargs):
@@ -158,12 +240,12 @@ class Camera(eqx.Module):
         """The same camera (same horizontal field of view) on another film size.
 
         Used for supersampling: an ``s W x s H`` film has its pixel centres on the
-        ``s x s`` sub-pixel grid of the original.
+        ``s x s`` sub-pixel grid of the original. The filter is kept.
         """
         fov_x = 2.0 * math.degrees(math.atan(self.tan_half_fov_x))
         return Camera(
             self.origin, self.left, self.up, self.direction, fov=fov_x, fov_axis="x", width=width, height=height,
-            near_clip=self.near_clip, far_clip=self.far_clip,
+            near_clip=self.near_clip, far_clip=self.far_clip, rfilter=self.rfilter,
         )  # fmt: skip
 
     def rays(self, dtype=np.float64):

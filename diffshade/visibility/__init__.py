@@ -37,6 +37,7 @@ from ._epsilons import (
 from ._gbuffer import (
     GBuffer as GBuffer,
     SceneGeometry as SceneGeometry,
+    checked_pixel_indices as checked_pixel_indices,
     gbuffer as gbuffer,
     pixel_samples as pixel_samples,
     scene_geometry as scene_geometry,

@@ -43,6 +43,7 @@ __all__ = [
     "sphere_gbuffer",
     "shadow_visibility",
     "pixel_samples",
+    "checked_pixel_indices",
     "take_samples",
 ]
 
@@ -151,14 +152,19 @@ def pixel_samples(idx, supersample: int, film) -> np.ndarray:
     """
     s = int(supersample)
     H, W = film[0] // s, film[1] // s
+    py, px = np.divmod(checked_pixel_indices(idx, H, W), W)
+    rows = py[None, :, None] * s + np.arange(s)[:, None, None]  # (s, P, 1)
+    cols = px[None, :, None] * s + np.arange(s)[None, None, :]  # (1, P, s)
+    return (rows * (W * s) + cols).reshape(s, -1)
+
+
+def checked_pixel_indices(idx, H: int, W: int) -> np.ndarray:
+    """``idx`` as int64 flat pixel indices into an ``H x W`` image: a ValueError unless 1 or more, all inside."""
     idx = np.asarray(idx).reshape(-1)
     if idx.size == 0 or not np.issubdtype(idx.dtype, np.integer) or idx.min() < 0 or idx.max() >= H * W:
         got = f"{idx.size} of dtype {idx.dtype}" + (f" from {idx.min()} to {idx.max()}" if idx.size else "")
         raise ValueError(f"pixel indices must be 1 or more integers from 0 to {H * W - 1} (a {W} x {H} image), got {got}")
-    py, px = np.divmod(idx.astype(np.int64), W)
-    rows = py[None, :, None] * s + np.arange(s)[:, None, None]  # (s, P, 1)
-    cols = px[None, :, None] * s + np.arange(s)[None, None, :]  # (1, P, s)
-    return (rows * (W * s) + cols).reshape(s, -1)
+    return idx.astype(np.int64)
 
 
 def _float_dtype(dtype):
