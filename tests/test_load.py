@@ -298,6 +298,14 @@ def test_area_emitters_on_shapes_that_are_no_parallelogram_are_named(tmp_path):
             ds.load(d)
 
 
+def test_a_quad_with_a_nan_vertex_is_named_as_such_not_as_a_zero_area():
+    corners = np.array([(0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (1.0, 1.0, 0.0), (np.nan, 1.0, 0.0)])
+    with pytest.raises(ValueError, match="vertices are not all finite"):
+        ds.AreaLight.from_mesh(corners, [(0, 1, 2), (0, 2, 3)])
+    with pytest.raises(ValueError, match="no face of non-zero area"):
+        ds.AreaLight.from_mesh(np.zeros((4, 3)), [(0, 1, 2), (0, 2, 3)])
+
+
 # --------------------------------------------------------------------------- shapes
 
 

@@ -314,13 +314,12 @@ class _Graph:
         self.parent = {}  # child node index -> (parent index, property name)
         self.user_objects = set()  # .ptr of Mitsuba objects handed over in the dict
         for k, node in enumerate(self.nodes):
+            for child, name in self._children(k):
+                self.parent.setdefault(child, (k, name))
             props = node.props
-            for name in props.keys():
-                t = props.type(name)
-                if t == T.ResolvedReference:
-                    self.parent.setdefault(props[name].index(), (k, name))
-                elif t == T.Object and hasattr(props[name], "ptr"):
-                    self.user_objects.add(props[name].ptr)
+            self.user_objects.update(
+                props[name].ptr for name in props.keys() if props.type(name) == T.Object and hasattr(props[name], "ptr")
+            )
         self.user_id = [node.props.id() for node in self.nodes]
         self.plugin = [node.props.plugin_name() for node in self.nodes]
 
@@ -408,15 +407,17 @@ class _Graph:
             O.Scene: "scene",
         }.get(self.nodes[k].type, "plugin")
 
-    def used(self) -> set:
+    def used(self, top=None) -> set:
         """Indices of the nodes the scene uses: its shapes, emitters, sensors and whatever they reference, and the scene.
 
-        The roots are the scene's children other than declarations (BSDFs,
-        textures, media and the like, which only matter through a reference).
+        The roots are the scene's children (``top``, default ``references(0)``)
+        other than declarations (BSDFs, textures, media and the like, which only
+        matter through a reference).
         """
         O = self.mi.ObjectType
         declarations = (O.BSDF, O.Texture, O.Medium, O.Volume, O.PhaseFunction)
-        stack = [c for c in self.references(0) if self.nodes[c].type not in declarations]
+        top = self.references(0) if top is None else top
+        stack = [c for c in top if self.nodes[c].type not in declarations]
         seen = {0}
         while stack:
             k = stack.pop()
@@ -427,8 +428,12 @@ class _Graph:
 
     def references(self, k) -> list:
         """Indices of the nodes node ``k`` holds (its children and its ``ref``s), in order."""
+        return [child for child, _ in self._children(k)]
+
+    def _children(self, k) -> list:
+        """``(index, property name)`` of each node that node ``k`` holds, in order."""
         T, props = self.mi.Properties.Type, self.nodes[k].props
-        return [props[name].index() for name in props.keys() if props.type(name) == T.ResolvedReference]
+        return [(props[name].index(), name) for name in props.keys() if props.type(name) == T.ResolvedReference]
 
     def check_supported(self):
         """Refuse, naming type and id, every node diffshade cannot represent (before instantiating).
@@ -437,8 +442,9 @@ class _Graph:
         """
         O = self.mi.ObjectType
         sensors = []
-        used = self.used()
-        unused = [k for k in self.references(0) if k not in used]
+        top = self.references(0)
+        used = self.used(top)
+        unused = [k for k in top if k not in used]
         if unused:
             warnings.warn(
                 f"{self.label}: ignoring {len(unused)} declaration{'s' if len(unused) > 1 else ''} that no shape, "

@@ -467,7 +467,9 @@ class AreaLight(AbstractLight):
         n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         twice_area = np.linalg.norm(n, axis=1)
         size = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0))) if v.size else 0.0
-        if not (np.all(np.isfinite(v)) and size > 0 and np.any(twice_area > 0)):
+        if not np.all(np.isfinite(v)):
+            raise ValueError("the mesh's vertices are not all finite (NaN or infinite coordinates)")
+        if not (size > 0 and np.any(twice_area > 0)):
             raise ValueError("the mesh has no face of non-zero area")
         tol = rtol * size
         corners = []
