@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 
 import jax.numpy as jnp
 import numpy as np
@@ -26,6 +27,8 @@ __all__ = [
     "validate_mesh",
     "validate_image",
     "json_ready",
+    "check_memory",
+    "available_memory",
 ]
 
 
@@ -84,6 +87,43 @@ def number_arg(text: str) -> float:
     if not math.isfinite(value):
         raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
     return value
+
+
+def available_memory() -> int | None:
+    """Bytes of memory the system can still give (Linux ``MemAvailable``; else the physical size; None if unknown)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(nbytes: float, what: str, lower: str) -> None:
+    """A ValueError, before allocating, when ``what`` would need more memory than the system has free.
+
+    ``nbytes`` is an estimate (a refusal says so, with both sizes); ``lower`` names
+    the knob that shrinks it. Failing here takes a moment; failing in the
+    allocation would come after the work before it, as a traceback.
+    """
+    free = available_memory()
+    if free is not None and nbytes > free:
+        raise ValueError(
+            f"{what} needs about {_gib(nbytes)} of memory, more than the {_gib(free)} this machine has free: lower {lower}"
+        )
+
+
+def _gib(n: float) -> str:
+    """``n`` bytes in MiB, GiB, TiB or PiB, three significant digits."""
+    for unit, size in (("PiB", 2**50), ("TiB", 2**40), ("GiB", 2**30)):
+        if n >= size:
+            return f"{n / size:.3g} {unit}"
+    return f"{n / 2**20:.3g} MiB"
 
 
 def check_mesh_shapes(vertices, faces, where: str) -> None:

@@ -58,7 +58,54 @@ CASES = [
     ("aliased names", lambda s, t: ds.fit(s, t, ["kd", "sphere.kd"]), ValueError, r"params 'kd' and 'sphere.kd' name the same value"),
     ("aliased light names", lambda s, t: ds.fit(s, t, ["intensity", "light0.intensity"]), ValueError, r"'intensity' and 'light0.intensity' name the same"),
     ("load a dict with $params", lambda s, t: ds.load({"type": "scene"}, res=64), TypeError, r"\['res'\].*scene dict has none"),
+    ("film of 100000^2", lambda s, t: ds.render(ds.scenes.builtin("sphere", width=100000, height=100000)), ValueError,
+     r"a 100000 x 100000 film at 1 x 1 samples per pixel needs about .* TiB .*lower the film's width and height, or supersample"),
+    ("radiosity count 10^7", lambda s, t: ds.render(_furnace(), method="radiosity", count=10**7), ValueError,
+     r"radiosity with 10,00\d,\d{3} patches .* needs about .* PiB .*: lower count or raise size"),
+    ("phong BSDF kd < 0", lambda s, t: ds.load(_phong_dict(diffuse_reflectance={"type": "rgb", "value": [-0.5, 0.2, 0.2]})), ValueError,
+     r"bsdf type 'phong' \(id 'bsdf', in shape 'sphere' 'ball'\): phong BSDF: property 'diffuse_reflectance' must be non-negative"),
+    ("phong BSDF exponent 0", lambda s, t: ds.load(_phong_dict(exponent=0.0)), ValueError,
+     r"^cannot load Mitsuba scene dict: bsdf type 'phong' .*'ball'\): phong BSDF: property 'exponent' must be >= 1, got 0.0$"),
 ]
+
+
+def _furnace():
+    from test_radiosity_render import _furnace as furnace
+
+    return furnace()
+
+
+def _phong_dict(**props):
+    return {"type": "scene", "ball": {"type": "sphere", "bsdf": {"type": "phong", **props}}, "cam": {"type": "perspective"}}
+
+
+@pytest.mark.parametrize(
+    "name, content, phrase",
+    [
+        ("garbage.npy", b"\x00\x01junk" * 30, r"'.*garbage.npy' is not an .npy array: it does not start with the format's header \(the file is damaged"),
+        ("garbage.exr", b"junk" * 30, r"is not an OpenEXR image: it does not start with the format's header"),
+        ("empty.png", b"", r"is not a PNG: .*\(the file is empty\)"),
+        ("cut.exr", b"\x76\x2f\x31\x01" + b"\x00" * 40, r"is not a readable OpenEXR image \(Mitsuba's reader: "),
+    ],
+)
+def test_a_damaged_image_file_is_named_as_damaged(tmp_path, name, content, phrase):
+    """Where numpy said "pickled data" and Mitsuba gave a seek offset, the message says what the file is not."""
+    path = tmp_path / name
+    path.write_bytes(content)
+    with pytest.raises(ValueError, match=phrase):
+        ds.imageio.read_image(path)
+
+
+def test_a_16_bit_png_is_read_as_16_bit_and_said_to_be(tmp_path):
+    from PIL import Image
+
+    path = tmp_path / "deep.png"
+    Image.fromarray(np.full((2, 3), 40000, np.uint16)).save(path)
+    with pytest.warns(UserWarning, match="16-bit sRGB values .* 65536 sRGB levels"):
+        image = ds.imageio.read_image(path)
+    # the IEC sRGB curve at 40000 / 65535, computed here from its definition
+    c = 40000 / 65535
+    np.testing.assert_allclose(image, ((c + 0.055) / 1.055) ** 2.4, rtol=1e-6)
 
 
 @pytest.mark.parametrize("label, call, kind, phrase", CASES, ids=[c[0] for c in CASES])

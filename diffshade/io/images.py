@@ -197,6 +197,23 @@ def write_image(path, image) -> str:
     return path
 
 
+#: The first bytes of each format's files (PNG's signature, OpenEXR's magic number, numpy's .npy header).
+_MAGIC = {".png": (b"\x89PNG\r\n\x1a\n", "a PNG"), ".exr": (b"\x76\x2f\x31\x01", "an OpenEXR image"),
+          ".npy": (b"\x93NUMPY", "an .npy array")}
+
+
+def _check_magic(path, ext):
+    """A ValueError unless the file at ``path`` starts as files of its extension do (not a misleading reader error)."""
+    magic, what = _MAGIC[ext]
+    with open(path, "rb") as f:
+        head = f.read(len(magic))
+    if head != magic:
+        raise ValueError(
+            f"{path!r} is not {what}: it does not start with the format's header "
+            f"({'the file is empty' if not head else 'the file is damaged, or another format under this name'})"
+        )
+
+
 def read_image(path) -> np.ndarray:
     """Read an image written by ``write_image`` (or any RGB PNG/EXR) as linear float32 ``(H, W, 3)``.
 
@@ -210,27 +227,32 @@ def read_image(path) -> np.ndarray:
     ext = check_extension(path)
     if not os.path.exists(path):
         raise FileNotFoundError(f"no such image file: {path!r}")
+    _check_magic(path, ext)
     if ext == ".png":
         from PIL import Image  # pillow: for PNG files only
 
+        with Image.open(path) as im:
+            if im.mode in ("I;16", "I;16B", "I;16L", "I"):
+                bits, scale, arr = 16, 65535.0, np.asarray(im, dtype=np.float64)
+            else:
+                bits, scale, arr = 8, 255.0, np.asarray(im.convert("RGB"), dtype=np.float64)
         warnings.warn(
-            f"{path}: a PNG holds 8-bit sRGB values clipped to [0, 1]; decoded to linear, "
-            "it is quantised to 256 sRGB levels and loses everything above 1. "
+            f"{path}: a PNG holds {bits}-bit sRGB values clipped to [0, 1]; decoded to linear, "
+            f"it is quantised to {2**bits} sRGB levels and loses everything above 1. "
             "Use .exr or .npy for quantitative work.",
             UserWarning,
             stacklevel=2,
         )
-        with Image.open(path) as im:
-            if im.mode in ("I;16", "I;16B", "I;16L", "I"):
-                scale, arr = 65535.0, np.asarray(im, dtype=np.float64)
-            else:
-                scale, arr = 255.0, np.asarray(im.convert("RGB"), dtype=np.float64)
         if arr.ndim == 2:
             arr = np.repeat(arr[..., None], 3, axis=-1)
         return srgb_decode(arr / scale).astype(np.float32)
     if ext == ".exr":
         mi = _mitsuba()
-        bitmap = mi.Bitmap(path).convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32, srgb_gamma=False)
+        try:
+            bitmap = mi.Bitmap(path)
+        except RuntimeError as e:  # a damaged file: Mitsuba's reader says where it gave up
+            raise ValueError(f"{path!r} is not a readable OpenEXR image (Mitsuba's reader: {e})") from e
+        bitmap = bitmap.convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32, srgb_gamma=False)
         return np.array(bitmap, dtype=np.float32).reshape(bitmap.height(), bitmap.width(), 3)
     arr = np.load(path, allow_pickle=False)
     if arr.ndim != 3 or arr.shape[-1] != 3:

@@ -48,6 +48,7 @@ import contextlib
 import logging
 import math
 import os
+import re
 import warnings
 
 import mitsuba as mi
@@ -351,7 +352,24 @@ class _Graph:
         try:
             return self.parser.instantiate(self.config, self.state)
         except (RuntimeError, TypeError, ValueError) as e:  # plugin errors: missing files, bad properties
-            raise ValueError(f"cannot load {self.label}: Mitsuba says: {e}") from e
+            raise ValueError(self.plugin_error(str(e))) from e
+
+    def plugin_error(self, message: str) -> str:
+        """Mitsuba's message for a plugin that failed to instantiate, in diffshade's words.
+
+        A Python plugin's error (diffshade's ``phong`` with a negative reflectance,
+        say) reaches us as Mitsuba's parser message around the plugin's whole
+        traceback, naming the node by the id diffshade tagged it with. What the
+        user needs is the plugin's own last line and the node as they wrote it:
+        its type, id, the shape it belongs to and its file location.
+        """
+        lines = [line for line in message.splitlines() if line.strip()]
+        tag = re.search(rf"'{_TAG}(\d+)'", message)
+        if "Traceback (most recent call last)" not in message or tag is None:
+            return f"cannot load {self.label}: Mitsuba says: {message}"
+        k = int(tag.group(1))
+        detail = re.sub(r"^\w+(Error|Exception): ", "", lines[-1]).replace(f" {tag.group(0)}", "")
+        return f"cannot load {self.label}: {self.describe(k)}: {detail}"
 
     def node_of(self, obj):
         """Index of the parsed node ``obj`` was made from, or None (a default or user-made object)."""

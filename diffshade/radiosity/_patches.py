@@ -361,7 +361,7 @@ def _usable_faces(shapes):
     return kept, np.array(lengths), np.array(n_faces)
 
 
-def make_patches(scene, *, size=None, count=None) -> Patches:
+def make_patches(scene, *, size=None, count=None, check=None) -> Patches:
     """Split every triangle of every shape into ``m x m`` sub-triangles: the radiosity patches.
 
     Each shape ``s`` gets one level ``m_s = max(1, round(l_s / size))``, with
@@ -379,6 +379,9 @@ def make_patches(scene, *, size=None, count=None) -> Patches:
         scene: a ``Scene`` (its ``shapes``), or a sequence of ``Shape`` or ``Mesh``.
         size: target patch edge length (scene units), > 0.
         count: target total number of patches, a positive integer.
+        check: optional ``callable(N)``, called with the number of patches
+            before any is built (``radiosity.prepare`` refuses there an ``N x N``
+            form-factor matrix that cannot fit in memory).
 
     Returns:
         ``Patches``.
@@ -404,6 +407,8 @@ def make_patches(scene, *, size=None, count=None) -> Patches:
                 stacklevel=2,
             )
     m_all = np.where(live, _levels(np.where(live, lengths, 1.0), size), 1)
+    if check is not None:
+        check(int(np.sum(n_faces * m_all.astype(np.int64) ** 2)))
 
     parts = {key: [] for key in ("vertices", "vertex_index", "normals", "shape", "face")}
     first_patch, face_offsets = [], [0]

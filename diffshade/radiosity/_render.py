@@ -44,7 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._validate import positive_int, shading_dtype
+from .._validate import check_memory, positive_int, shading_dtype
 from ..render import Film, as_rfilter, cast_floats
 from ..scene import AreaLight, Scene
 from ..visibility import GBuffer, gbuffer, scene_geometry, take_samples
@@ -207,6 +207,14 @@ def _check_scene(scene: Scene):
             )
 
 
+#: Bytes per patch pair: the form factors, their visibility and the solve's copy, in float64.
+BYTES_PER_PATCH_PAIR = 3 * 8
+
+
+def _check_matrix_memory(n: int):
+    check_memory(BYTES_PER_PATCH_PAIR * float(n) ** 2, f"radiosity with {n:,} patches ({n:,} x {n:,} form factors)", "count or raise size")
+
+
 def prepare(scene: Scene, **options) -> RadiosityRenderer:
     """Radiosity's geometry stage for ``scene``: the renderer of ``prepare_with_timings`` (same options)."""
     return prepare_with_timings(scene, **options)[0]
@@ -261,7 +269,7 @@ def prepare_with_timings(
     rfilter = scene.camera.rfilter if rfilter is None else as_rfilter(rfilter, "radiosity.prepare")
     film = Film.whole(rfilter, supersample, scene.camera.height, scene.camera.width)
     t0 = time.perf_counter()
-    patches = make_patches(scene, size=size, count=count)
+    patches = make_patches(scene, size=size, count=count, check=_check_matrix_memory)
     t1 = time.perf_counter()
     F, info = form_factor_matrix(patches, method, backend=backend, progress=progress)
     t2 = time.perf_counter()

@@ -29,7 +29,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from .._validate import shading_dtype
+from .._validate import check_memory, shading_dtype
 from .._xla import device_array
 from ..scene import concatenate, normalize_rows
 from ._backends import GEOMETRY_BACKENDS, ray_backend
@@ -158,6 +158,12 @@ def pixel_samples(idx, supersample: int, film) -> np.ndarray:
     return (rows * (W * s) + cols).reshape(s, -1)
 
 
+#: Memory a render needs per (super)sample, for the estimate before the G-buffer is made: the
+#: G-buffer (~140 B in float64), the rays and the shading stage's temporaries. 560 B measured
+#: (peak resident memory of a 2048 x 2048 ``three_lights`` render, three lights with shadows).
+BYTES_PER_SAMPLE = 600
+
+
 def checked_pixel_indices(idx, H: int, W: int) -> np.ndarray:
     """``idx`` as int64 flat pixel indices into an ``H x W`` image: a ValueError unless 1 or more, all inside."""
     idx = np.asarray(idx).reshape(-1)
@@ -200,6 +206,10 @@ def gbuffer(camera, geometry: SceneGeometry, *, supersample: int = 1, backend: s
     s = int(supersample)
     if s < 1:
         raise ValueError(f"supersample must be a positive integer, got {supersample}")
+    check_memory(
+        BYTES_PER_SAMPLE * float(camera.width * s) * float(camera.height * s),
+        f"a {camera.width} x {camera.height} film at {s} x {s} samples per pixel", "the film's width and height, or supersample",
+    )
     cam = camera if s == 1 else camera.with_film(camera.width * s, camera.height * s)
     work = float(geometry.faces.shape[0]) * cam.width * cam.height
     rays = ray_backend(backend, geometry.vertices, geometry.faces, work=work, query="primary")
