@@ -323,8 +323,10 @@ def run_one(size, repeats):
     t = time_interleaved(fns, repeats)
     elementwise = {k: v["median_ms"] for k, v in t.items()}
     log("  single ops: " + ", ".join(f"{k} {v:.2f} ms" for k, v in elementwise.items()))
+    checks = call_checks(repeats)
     return {
         "elementwise_ms": elementwise,
+        "call_checks": checks,
         "dtype": jnp.dtype(dtype).name,
         "size": size,
         "effects": sorted(renderer.effects),
@@ -333,6 +335,31 @@ def run_one(size, repeats):
         "shading": shading,
         "jacobian": jacobian,
     }
+
+
+def call_checks(repeats, size=64, calls=200):
+    """What a Renderer's per-call input checks (``render._render._checked``) cost against its 64² shading call.
+
+    The scene with shadows, so every check runs (shape count, light kinds, each
+    shadowing light where its rays went, the terms compiled in). Each timing is
+    ``calls`` back-to-back checks, divided by ``calls``: one check is microseconds.
+    """
+    from diffshade.render._render import _checked  # noqa: PLC0415 (private: what is measured)
+
+    scene = ds.scenes.builtin("three_lights", width=size, height=size)
+    renderer = ds.prepare(scene)
+    params = scene.params
+
+    def checks():
+        for _ in range(calls):
+            _checked(renderer, params)
+
+    t = time_interleaved({"checks": checks, "call": lambda: renderer(params)}, repeats)
+    check_us = 1e3 * t["checks"]["median_ms"] / calls
+    log(f"  per-call checks at {size}²: {check_us:.1f} us against a {t['call']['median_ms']:.2f} ms call "
+        f"({100 * check_us / (1e3 * t['call']['median_ms']):.2f} %)")
+    return {"size": size, "effects": sorted(renderer.effects), "check_us": check_us, "call_ms": t["call"]["median_ms"],
+            "share": check_us / (1e3 * t["call"]["median_ms"]), "timings": t}
 
 
 def main(args):

@@ -886,6 +886,12 @@ def t_film(R):
                   "samples per fitted pixel", "fitted pixels' render [ms]"], rows)
 
 
+def _perf_checks(R):
+    """The per-call checks of perf_shading.json's float64 run (the one the other figures quote)."""
+    runs = R["perf"]["runs"]
+    return (runs.get("float64") or next(iter(runs.values())))["call_checks"]
+
+
 def _film(R, kind, model, s):
     (row,) = [r for r in R["film"]["rows"] if (r["filter"], r["model"], r["supersample"]) == (kind, model, s)]
     return row
@@ -1422,6 +1428,9 @@ VALUES = {
     "cold.iterations": lambda R: _range([r["iterations"] for r in R["cold"]["runs"]["second"]], 0),
     "cold.repeats": lambda R: str(R["cold"]["repeats"]),
     "cold.loadavg": lambda R: f"{R['cold']['machine']['loadavg_at_start'][0]:.1f}",
+    "perf.check_us": lambda R: f"{_perf_checks(R)['check_us']:.1f}",
+    "perf.check_call_ms": lambda R: ms(_perf_checks(R)["call_ms"]),
+    "perf.check_share": lambda R: f"{100 * _perf_checks(R)['share']:.2f}",
     "film.size": lambda R: str(R["film"]["config"]["size"]),
     "film.spp": lambda R: str(R["film"]["config"]["spp"]),
     "film.noise_max": lambda R: sci(max(r["noise_rel_rmse"] for r in R["film"]["rows"])),

@@ -96,6 +96,28 @@ def test_a_damaged_image_file_is_named_as_damaged(tmp_path, name, content, phras
         ds.imageio.read_image(path)
 
 
+def test_compare_with_a_variant_this_machine_cannot_run_is_one_line_and_exit_2(monkeypatch, capsys, tmp_path):
+    """``compare --variant cuda_ad_rgb`` without a GPU raised Mitsuba's ImportError as a traceback.
+
+    Mitsuba's own failure is reproduced (its ``set_variant`` raises that ImportError
+    where the CUDA back-end is missing), so the test means the same on a machine with a GPU.
+    """
+    import mitsuba as mi
+
+    real = mi.set_variant
+
+    def set_variant(*variants):
+        if any(str(v).startswith("cuda") for v in variants):
+            raise ImportError("jit_init_thread_state(): the CUDA backend hasn't been initialized.")
+        return real(*variants)
+
+    monkeypatch.setattr(mi, "set_variant", set_variant)
+    rc = main(["compare", "sphere", "--variant", "cuda_ad_rgb", "--width", "8", "--height", "8", "--out", str(tmp_path)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "\n" not in err and "Traceback" not in err
+    assert re.search(r"Mitsuba variant 'cuda_ad_rgb' cannot run on this machine .*use llvm_ad_rgb", err)
+
+
 def test_a_16_bit_png_is_read_as_16_bit_and_said_to_be(tmp_path):
     from PIL import Image
 

@@ -118,7 +118,13 @@ def register(variant: str | None = None) -> None:
     if variant in _CLASSES:
         return
     try:
-        mi.set_variant(variant)
+        try:
+            mi.set_variant(variant)
+        except ImportError as e:  # a variant built in but whose back-end is missing (cuda_* without a GPU)
+            raise ValueError(
+                f"Mitsuba variant {variant!r} cannot run on this machine ({str(e).splitlines()[0]}); "
+                "use llvm_ad_rgb (the CPU) or scalar_rgb"
+            ) from e
         m = importlib.import_module(f"mitsuba.{variant}")
         phong_cls, point_cls = _make_classes(m)
         m.register_bsdf("phong", phong_cls)

@@ -178,7 +178,7 @@ class Renderer(eqx.Module):
 
 
 def _checked(renderer: Renderer, params) -> ShadingParams:
-    """``params`` in ``renderer``'s dtype, once they are what it was prepared for (``Renderer``'s docstring).
+    """``params``, once they are what ``renderer`` was prepared for (``Renderer``'s docstring); a Scene gives its params.
 
     A function, not a method: an equinox module wraps a method on each attribute
     access, which cost 60 us a call, more than the checks themselves (4 us).
@@ -214,7 +214,7 @@ def _checked(renderer: Renderer, params) -> ShadingParams:
             f"these params call for {', '.join(missing)}, which this renderer was compiled without (they were "
             "zero at prepare): prepare again, or name what will change in prepare(..., fitted=(...))"
         )
-    return cast_floats(params, renderer.dtype)
+    return params
 
 
 def _nonzero(x) -> bool:
@@ -252,6 +252,8 @@ def _trace_shadows(shading, gbuf, geometry, lights, backend, dtype):
 
 
 def _shade_impl(renderer: Renderer, params):
+    # cast under the trace, where it costs nothing per call (eagerly, walking the params' tree took 70 us)
+    params = cast_floats(params, renderer.dtype)
     terms = shade_components(
         renderer.gbuffer,
         renderer.geometry,
