@@ -556,6 +556,10 @@ def _bad_calls():
             dict(F=Ff, rho=rf, emission=Wf, areas=af),
             r"rho\[\d, \d\] \* sum_j F\[\d, j\] = 1.0 \* [\d.]+ = [\d.]+ >= 1 \(to 64 eps\): patch \d loses no energy",
         ),
+        (  # rho = 0.999 in a closed room whose form factors overshoot: the form factors are named, not "rho = 1"
+            dict(F=Ff * 1.004, rho=np.full_like(rf, 0.999), emission=Wf, areas=af),
+            r"the form factors of patch \d sum to 1.004 > 1 .* rho\[\d, \d\] = 0.999 gives .*use more patches",
+        ),
         (dict(areas=np.where(np.arange(N) == 6, 0.0, areas)), "areas must be > 0: patch 6 has area 0.0"),
         (dict(F=asym, method="cg"), "method='cg' needs reciprocal form factors .* patch [01] has relative asymmetry"),
         (dict(tol=0.0), "tol must be positive"),

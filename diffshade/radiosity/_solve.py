@@ -588,8 +588,16 @@ def _check_values_eager(F, rho, emission, areas, reciprocity):
     q = rho * F.sum(axis=1)[:, None]
     if (q >= 1 - SINGULAR_MARGIN_EPS * eps).any():
         i, c = (int(k) for k in np.unravel_index(np.argmax(q), q.shape))
+        row = float(F[i].sum())
+        if row > 1.0 + SINGULAR_MARGIN_EPS * eps:  # the form factors, not the reflectance, break the bound
+            raise ValueError(
+                f"the form factors of patch {i} sum to {row:.6g} > 1 (a patch cannot see more than its whole "
+                f"hemisphere: the form factors' discretisation error), so rho[{i}, {c}] = {rho[i, c]} gives "
+                f"rho * sum_j F[{i}, j] = {q[i, c]:.6g} >= 1 and (I - diag(rho) F) would create energy; "
+                "use more patches (count=) or visibility samples, or a lower reflectance"
+            )
         raise ValueError(
-            f"rho[{i}, {c}] * sum_j F[{i}, j] = {rho[i, c]} * {F[i].sum()} = {q[i, c]} >= 1 "
+            f"rho[{i}, {c}] * sum_j F[{i}, j] = {rho[i, c]} * {row} = {q[i, c]} >= 1 "
             f"(to {SINGULAR_MARGIN_EPS} eps): patch {i} loses no energy (a closed enclosure with rho = 1), so "
             "(I - diag(rho) F) is singular or no solver is guaranteed to converge; reflectances must keep "
             "rho_i sum_j F_ij < 1"
