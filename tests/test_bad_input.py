@@ -62,6 +62,9 @@ CASES = [
      r"a 100000 x 100000 film at 1 x 1 samples per pixel needs about .* TiB .*lower the film's width and height, or supersample"),
     ("radiosity count 10^7", lambda s, t: ds.render(_furnace(), method="radiosity", count=10**7), ValueError,
      r"radiosity with 10,00\d,\d{3} patches .* needs about .* PiB .*: lower count or raise size"),
+    ("Shape(None, material)", lambda s, t: ds.Shape(None, ds.lambertian(0.5)), TypeError, r"Shape.mesh must be a diffshade Mesh .*got NoneType"),
+    ("Shape(mesh, None)", lambda s, t: ds.Shape(s.shapes[0].mesh, None), TypeError, r"Shape.material must be a Phong material .*got NoneType"),
+    ("Shape(mesh, material, 3)", lambda s, t: ds.Shape(s.shapes[0].mesh, ds.lambertian(0.5), 3), TypeError, r"Shape.name must be a string"),
     ("phong BSDF kd < 0", lambda s, t: ds.load(_phong_dict(diffuse_reflectance={"type": "rgb", "value": [-0.5, 0.2, 0.2]})), ValueError,
      r"bsdf type 'phong' \(id 'bsdf', in shape 'sphere' 'ball'\): phong BSDF: property 'diffuse_reflectance' must be non-negative"),
     ("phong BSDF exponent 0", lambda s, t: ds.load(_phong_dict(exponent=0.0)), ValueError,
@@ -116,6 +119,16 @@ def test_compare_with_a_variant_this_machine_cannot_run_is_one_line_and_exit_2(m
     err = capsys.readouterr().err.strip()
     assert rc == 2 and "\n" not in err and "Traceback" not in err
     assert re.search(r"Mitsuba variant 'cuda_ad_rgb' cannot run on this machine .*use llvm_ad_rgb", err)
+
+
+def test_a_reflectance_above_one_is_said_to_create_light():
+    """``Phong(kd=5.0)`` was accepted without a word; a fit may still reach such values (its bounds allow it), so a warning."""
+    with pytest.warns(UserWarning, match=r"Phong.kd = \[5.0, 5.0, 5.0\] exceeds 1: the material reflects more light") as record:
+        ds.Phong(kd=5.0)
+    assert len(record) == 1  # ka follows kd: one warning, not two
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ds.Phong(kd=1.0, ks=1.0, ka=1.0)  # the bound itself is physical
 
 
 def test_a_16_bit_png_is_read_as_16_bit_and_said_to_be(tmp_path):

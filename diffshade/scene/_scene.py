@@ -40,6 +40,7 @@ import numpy as np
 from .camera import Camera
 from .lights import AbstractLight, AmbientLight, AreaLight, DepthCue, concrete
 from .materials import Phong
+from .mesh import Mesh
 
 __all__ = [
     "Scene",
@@ -72,9 +73,17 @@ class ShadingParams(NamedTuple):
 class Shape(eqx.Module):
     """A triangle mesh with one material. ``name`` is the Mitsuba id where there is one."""
 
-    mesh: object
+    mesh: Mesh
     material: Phong
     name: str = eqx.field(static=True, default="")
+
+    def __check_init__(self):
+        if not isinstance(self.mesh, Mesh):
+            raise TypeError(f"Shape.mesh must be a diffshade Mesh (ds.geometry.icosphere(), ...), got {type(self.mesh).__name__}")
+        if not isinstance(self.material, Phong):
+            raise TypeError(f"Shape.material must be a Phong material (ds.Phong, ds.lambertian), got {type(self.material).__name__}")
+        if not isinstance(self.name, str):
+            raise TypeError(f"Shape.name must be a string (the Mitsuba id), got {type(self.name).__name__}")
 
 
 class Scene(eqx.Module):

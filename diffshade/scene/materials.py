@@ -12,6 +12,8 @@ these), mitsuba/ (a Mitsuba ``diffuse`` of reflectance rho is
 
 from __future__ import annotations
 
+import warnings
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
@@ -52,6 +54,15 @@ class Phong(eqx.Module):
         if c is not None and c < 1.0:
             raise ValueError(f"Phong.n must be >= 1, got {float(c)}")
         self.form = form
+        for name in ("kd", "ks") if ka is None else ("kd", "ka", "ks"):  # a default ka is kd: said once
+            value = concrete(getattr(self, name))
+            if value is not None and np.any(value > 1.0):
+                warnings.warn(
+                    f"Phong.{name} = {np.asarray(value).tolist()} exceeds 1: the material reflects more light "
+                    "than it receives (a physical reflectance lies in [0, 1])",
+                    UserWarning,
+                    stacklevel=2,
+                )
 
     @property
     def has_specular(self) -> bool:
