@@ -52,6 +52,7 @@ jax.config.update("jax_enable_x64", True)
 import mitsuba as mi  # noqa: E402
 
 import diffshade as ds  # noqa: E402
+from diffshade.render import Film  # noqa: E402
 import diffshade.mitsuba  # noqa: E402,F401  (registers the phong plugin)
 from diffshade.io.metrics import image_errors, interior_mask, scene_interior_mask  # noqa: E402
 from diffshade.visibility import sphere_gbuffer  # noqa: E402
@@ -128,7 +129,10 @@ def sphere_study(size, spps):
     }
     scene = ds.load(d)
     renderer = ds.prepare(scene)
-    exact = dataclasses.replace(renderer, gbuffer=sphere_gbuffer(scene.camera, supersample=8), supersample=8)
+    exact = dataclasses.replace(
+        renderer, gbuffer=sphere_gbuffer(scene.camera, supersample=8),
+        film=Film.whole(renderer.film.rfilter, 8, scene.camera.height, scene.camera.width),
+    )
     truth = np.asarray(exact(scene.params))
     mask = interior_mask(renderer.gbuffer) & interior_mask(sphere_gbuffer(scene.camera))
 

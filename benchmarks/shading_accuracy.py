@@ -61,6 +61,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import diffshade as ds  # noqa: E402
+from diffshade.render import Film  # noqa: E402
 from diffshade.scene.mesh import icosphere, uv_sphere  # noqa: E402
 from diffshade.render import cast_floats  # noqa: E402
 from diffshade.scene import EFFECTS  # noqa: E402
@@ -332,7 +333,7 @@ def supersampling_benchmark(size, level, factors, reference_factor, n, repeats):
     for s in factors:
         renderer, t_prep = time_once(ds.prepare, scene, shading="phong", supersample=s, dtype=F64)
         if exact_ref is None:
-            exact_r = dataclasses.replace(renderer, gbuffer=exact_ref_gbuf, supersample=reference_factor)
+            exact_r = dataclasses.replace(renderer, gbuffer=exact_ref_gbuf, film=Film.whole(renderer.film.rfilter, reference_factor, size, size))
             exact_ref = np.asarray(exact_r(params))
         exact_s = dataclasses.replace(renderer, gbuffer=sphere_gbuffer(scene.camera, supersample=s, dtype=F64))
         img = np.asarray(renderer(params))
