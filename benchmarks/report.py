@@ -887,9 +887,8 @@ def t_film(R):
 
 
 def _perf_checks(R):
-    """The per-call checks of perf_shading.json's float64 run (the one the other figures quote)."""
-    runs = R["perf"]["runs"]
-    return (runs.get("float64") or next(iter(runs.values())))["call_checks"]
+    """The per-call checks of perf_shading.json's run (float32 or float64) where they cost the largest share."""
+    return max((r["call_checks"] for r in R["perf"]["runs"].values()), key=lambda c: c["share"])
 
 
 def _film(R, kind, model, s):

@@ -19,7 +19,7 @@ normaliser is too: each axis' weights are normalised on their own
 (``axis_weights``), and the whole image is two 1-D filters, each a short sum of
 strided slices (no gather, cheap to differentiate). A film of some pixels only
 (``Film.at_pixels``, a fit's masked pixels) keeps just the samples those pixels
-read and the gather that combines them.
+read, and combines them in two 1-D gathers (``_Taps``: Kx + Ky taps per pixel, not Kx Ky).
 
 Neighbours: scene/camera.py (``ReconstructionFilter``), visibility/_gbuffer.py
 (the sample layout: ``pixel_samples``, ``GBuffer.at_samples``), _render.py and
@@ -29,6 +29,7 @@ radiosity/_render.py (both renderers display through a ``Film``).
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -109,6 +110,22 @@ def _filter_axis(x, axis: int, m: int, weights: np.ndarray, s: int):
     return out
 
 
+class _Taps(NamedTuple):
+    """A film of some pixels under a wide filter, in two 1-D stages (``Film.at_pixels``).
+
+    Stage 1 filters along x: each needed (sample row, pixel column) pair ``r`` is
+    ``h[r] = sum_k row_weight[r, k] sample[row_index[r, k]]``. Stage 2 along y:
+    pixel ``p`` is ``sum_k weight[p, k] h[index[p, k]]``. ``Kx + Ky`` taps per
+    pixel where one 2-D stage would take ``Kx Ky``.
+    """
+
+    samples: np.ndarray  # (U,) sorted whole-film sample ids that stage 1 reads
+    row_index: np.ndarray  # (R, Kx) into ``samples``
+    row_weight: np.ndarray  # (R, Kx)
+    index: np.ndarray  # (P, Ky) into the R pairs
+    weight: np.ndarray  # (P, Ky)
+
+
 class Film(eqx.Module):
     """How a renderer's shaded samples become its pixels (module docstring).
 
@@ -121,8 +138,9 @@ class Film(eqx.Module):
             the pixel box (``visibility.pixel_samples``), ``(1, U)`` for the ``U``
             samples ``P`` pixels read under a wider filter.
         pixels: None for the whole image, else ``P``: the film's images are ``(P, C)``.
-        index, weight: ``(P, K)`` under a wider filter on ``P`` pixels: pixel ``p``
-            is ``sum_k weight[p, k] sample[index[p, k]]`` (flat sample indices); else None.
+        taps: under a wider filter on ``P`` pixels, the two 1-D stages that make
+            them (``_Taps``: index and weight arrays), and ``ids``: the pixels'
+            and the samples' ids in the whole film, for a subset of this subset; else None.
     """
 
     rfilter: ReconstructionFilter = eqx.field(static=True)
@@ -130,8 +148,8 @@ class Film(eqx.Module):
     image: tuple = eqx.field(static=True)
     layout: tuple = eqx.field(static=True)
     pixels: int | None = eqx.field(static=True, default=None)
-    index: jnp.ndarray | None = None
-    weight: jnp.ndarray | None = None
+    taps: tuple | None = None
+    ids: tuple | None = None
 
     @classmethod
     def whole(cls, rfilter: ReconstructionFilter, supersample: int, height: int, width: int) -> "Film":
@@ -142,9 +160,11 @@ class Film(eqx.Module):
     def __call__(self, samples):
         """The pixels of shaded ``samples`` ``(rows, cols, C)`` laid out as ``layout``: ``(H, W, C)`` or ``(P, C)``."""
         s = self.supersample
-        if self.index is not None:
+        if self.taps is not None:
+            row_index, row_weight, index, weight = self.taps
             flat = samples.reshape(-1, samples.shape[-1])
-            return jnp.einsum("pk,pkc->pc", self.weight.astype(samples.dtype), flat[self.index])
+            h = jnp.einsum("rk,rkc->rc", row_weight.astype(samples.dtype), flat[row_index])
+            return jnp.einsum("pk,pkc->pc", weight.astype(samples.dtype), h[index])
         if self.rfilter.is_pixel_box:
             out = box_filter(samples, s)
             return out if self.pixels is None else out.reshape(self.pixels, samples.shape[-1])
@@ -160,30 +180,37 @@ class Film(eqx.Module):
         ``idx`` index the whole image, or this film's ``pixels`` when it has some.
         """
         s = self.supersample
-        if self.index is not None:  # a subset of a subset: keep the rows, renumber the samples they read
-            idx = checked_pixel_indices(idx, 1, self.pixels)
-            index, weight = np.asarray(self.index)[idx], np.asarray(self.weight)[idx]
+        if self.ids is not None:  # a subset of a subset: the pixels' whole-film ids, then their samples here
+            pixel_ids, sample_ids = (np.asarray(a) for a in self.ids)
+            pix = pixel_ids[checked_pixel_indices(idx, 1, self.pixels)]
         elif self.rfilter.is_pixel_box:
             samples = pixel_samples(idx, s, self.layout)
             return samples, Film(self.rfilter, s, self.image, samples.shape, samples.size // s**2)
         else:
-            index, weight = self._taps(checked_pixel_indices(idx, *self.image))
-        samples, inverse = np.unique(index, return_inverse=True)
+            pix, sample_ids = checked_pixel_indices(idx, *self.image), None
+        taps = self._taps(pix)
+        where = taps.samples if sample_ids is None else np.searchsorted(sample_ids, taps.samples)
         film = Film(
-            self.rfilter, s, self.image, (1, samples.size), int(index.shape[0]),
-            device_array(inverse.reshape(index.shape).astype(np.int32)), device_array(weight, dtype),
+            self.rfilter, s, self.image, (1, taps.samples.size), int(pix.size),
+            taps=(device_array(taps.row_index, np.int32), device_array(taps.row_weight, dtype),
+                  device_array(taps.index, np.int32), device_array(taps.weight, dtype)),
+            ids=(device_array(pix), device_array(taps.samples)),
         )  # fmt: skip
-        return samples.reshape(1, -1), film
+        return where.reshape(1, -1), film
 
-    def _taps(self, idx):
-        """``(index (P, K), weight (P, K))`` of the whole film's pixels ``idx`` (flat sample indices)."""
+    def _taps(self, pix) -> _Taps:
+        """The two stages (``_Taps``) of the whole film's pixels ``pix``; taps of zero weight point at a read sample."""
         s, (H, W) = self.supersample, self.image
         my, wy = axis_weights(self.rfilter, H, s)
         mx, wx = axis_weights(self.rfilter, W, s)
-        py, px = np.divmod(idx, W)
-        rows = py[:, None] * s - my + np.arange(wy.shape[1])[None, :]  # (P, Ky)
-        cols = px[:, None] * s - mx + np.arange(wx.shape[1])[None, :]  # (P, Kx)
-        weight = (wy[py][:, :, None] * wx[px][:, None, :]).reshape(idx.size, -1)
-        index = (np.clip(rows, 0, H * s - 1)[:, :, None] * (W * s) + np.clip(cols, 0, W * s - 1)[:, None, :]).reshape(idx.size, -1)
-        own = (py * s) * (W * s) + px * s  # a sample of the pixel itself, always read: where zero-weight taps point
-        return np.where(weight > 0.0, index, own[:, None]), weight
+        py, px = np.divmod(pix, W)
+        rows = py[:, None] * s - my + np.arange(wy.shape[1])[None, :]  # (P, Ky) sample rows
+        weight = wy[py]
+        rows = np.where(weight > 0.0, rows, (py * s)[:, None])  # outside the image: the pixel's own first row
+        pairs, index = np.unique(rows * W + px[:, None], return_inverse=True)  # (sample row, pixel column)
+        r, j = np.divmod(pairs, W)
+        cols = j[:, None] * s - mx + np.arange(wx.shape[1])[None, :]  # (R, Kx) sample columns
+        row_weight = wx[j]
+        cols = np.where(row_weight > 0.0, cols, (j * s)[:, None])
+        samples, row_index = np.unique(r[:, None] * (W * s) + cols, return_inverse=True)
+        return _Taps(samples, row_index.reshape(cols.shape), row_weight, index.reshape(rows.shape), weight)

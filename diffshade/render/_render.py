@@ -251,10 +251,11 @@ def _trace_shadows(shading, gbuf, geometry, lights, backend, dtype):
     return tuple(device_array(v, dtype) for v in vis)
 
 
-def _shade_impl(renderer: Renderer, params):
+def _sample_terms(renderer: Renderer, params):
+    """The five terms (ambient, diffuse, specular, fog, emission) at the renderer's samples, before the film."""
     # cast under the trace, where it costs nothing per call (eagerly, walking the params' tree took 70 us)
     params = cast_floats(params, renderer.dtype)
-    terms = shade_components(
+    return shade_components(
         renderer.gbuffer,
         renderer.geometry,
         params,
@@ -263,12 +264,16 @@ def _shade_impl(renderer: Renderer, params):
         visibility=renderer.visibility,
         emitters=renderer.emitters,
     )
-    return tuple(renderer.film(x) for x in terms)
+
+
+def _shade_impl(renderer: Renderer, params):
+    return tuple(renderer.film(x) for x in _sample_terms(renderer, params))
 
 
 def _shade_total_impl(renderer: Renderer, params):
-    a, d, s, fog, emission = _shade_impl(renderer, params)
-    return a + d + s + fog + emission
+    # the film is linear: filter the sum once, not each term (a wide filter's gather is most of a fit's call)
+    a, d, s, fog, emission = _sample_terms(renderer, params)
+    return renderer.film(a + d + s + fog + emission)
 
 
 _shade = eqx.filter_jit(_shade_impl)
