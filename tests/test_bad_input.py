@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 
 import io
+import math
 import re
 import warnings
 from contextlib import redirect_stderr
@@ -70,6 +71,64 @@ CASES = [
     ("phong BSDF exponent 0", lambda s, t: ds.load(_phong_dict(exponent=0.0)), ValueError,
      r"^cannot load Mitsuba scene dict: bsdf type 'phong' .*'ball'\): phong BSDF: property 'exponent' must be >= 1, got 0.0$"),
 ]
+
+
+# The cases that were already handled well, kept so: (label, call(tmp folder), exception type, message phrase).
+_TWO = ds.scenes.builtin("three_lights", width=16, height=16)
+_TARGET = np.full((16, 16, 3), 0.2)
+MATRIX = [
+    ("scene file missing", lambda d: ds.load(d / "nope.xml"), FileNotFoundError, r"Mitsuba scene file '.*nope.xml' does not exist"),
+    ("scene file empty", lambda d: ds.load(_write(d / "e.xml", "")), ValueError, r"cannot read Mitsuba scene file .*No document element found"),
+    ("scene file malformed", lambda d: ds.load(_write(d / "m.xml", "<scene version='3.0.0'><shape type='sphere'>")), ValueError,
+     r"cannot read Mitsuba scene file .*Start-end tags mismatch"),
+    ("scene unknown shape", lambda d: ds.load(_write(d / "u.xml", "<scene version='3.0.0'><shape type='disk' id='lid'/>"
+                                                    "<sensor type='perspective'/></scene>")), ValueError,
+     r"unsupported shape type 'disk' \(id 'lid', at .*u.xml \(line 1.*diffshade understands shapes"),
+    ("scene without sensor", lambda d: ds.load(_write(d / "n.xml", "<scene version='3.0.0'><shape type='sphere'/></scene>")), ValueError,
+     r"has no sensor; diffshade needs one 'perspective' sensor"),
+    ("scene not a Scene", lambda d: ds.render("sphere"), TypeError, r"prepare/render take a diffshade Scene, got str"),
+    ("scene without shapes", lambda d: ds.Scene(_TWO.camera, []), ValueError, r"Scene needs at least one shape"),
+    ("mesh vertices (V, 2)", lambda d: ds.geometry.Mesh(np.zeros((3, 2)), np.array([[0, 1, 2]])), ValueError, r"vertices must have shape \(V, 3\), got \(3, 2\)"),
+    ("mesh face out of range", lambda d: ds.geometry.Mesh(np.zeros((3, 3)), np.array([[0, 1, 5]])), ValueError, r"face index 5 out of range for 3 vertices"),
+    ("mesh NaN vertex", lambda d: ds.geometry.Mesh(np.array([[0, 0, 0], [1, 0, 0], [np.nan, 1, 0]]), np.array([[0, 1, 2]])), ValueError,
+     r"vertices must be finite; vertex 2 is \[nan, 1.0, 0.0\]"),
+    ("mesh float faces", lambda d: ds.geometry.Mesh(np.eye(3), np.array([[0.0, 1.0, 2.0]])), ValueError, r"faces must be an integer array .*float64"),
+    ("target of the wrong size", lambda d: ds.fit(_TWO, _TARGET[:8], ["floor.kd"]), ValueError, r"target is 16 x 8 pixels but the scene's camera renders 16 x 16"),
+    ("target NaN", lambda d: ds.fit(_TWO, np.where(_TARGET > 0, np.nan, 0), ["floor.kd"]), ValueError, r"target holds 768 non-finite values"),
+    ("target negative", lambda d: ds.fit(_TWO, _TARGET - 1.0, ["floor.kd"]), ValueError, r"target holds 768 negative values .*allow_negative=True"),
+    ("target 2-D", lambda d: ds.fit(_TWO, _TARGET[..., 0], ["floor.kd"]), ValueError, r"target must be an \(H, W, 3\) image, got shape \(16, 16\)"),
+    ("target all zero", lambda d: ds.fit(_TWO, 0 * _TARGET, ["floor.kd"]), ValueError, r"target is all zero: there is nothing to fit"),
+    ("mask of the wrong shape", lambda d: ds.fit(_TWO, _TARGET, ["floor.kd"], mask=np.ones((8, 8), bool)), ValueError, r"mask has shape \(8, 8\), the target is \(16, 16\)"),
+    ("mask empty", lambda d: ds.fit(_TWO, _TARGET, ["floor.kd"], mask=np.zeros((16, 16), bool)), ValueError, r"the mask selects no pixel"),
+    ("parameter unknown", lambda d: ds.fit(_TWO, _TARGET, ["shininess"]), ValueError, r"unknown parameter 'shininess': the field must be one of ka, kd"),
+    ("parameter list empty", lambda d: ds.fit(_TWO, _TARGET, []), ValueError, r"fit needs at least one parameter name"),
+    ("parameter ambiguous", lambda d: ds.fit(_TWO, _TARGET, ["kd"]), ValueError, r"'kd' is ambiguous, the scene has 2 shapes; .*\['sphere', 'floor'\]"),
+    ("parameter names no shape", lambda d: ds.fit(_TWO, _TARGET, ["teapot.kd"]), ValueError, r"'teapot.kd' names no shape; shape ids are \['sphere', 'floor'\]"),
+    ("bound lower > upper", lambda d: ds.fit(_TWO, _TARGET, ["floor.kd"], bounds={"kd": (0.9, 0.1)}), ValueError, r"bounds for 'floor.kd' must have lower < upper, got \(0.9, 0.1\)"),
+    ("bound NaN", lambda d: ds.fit(_TWO, _TARGET, ["floor.kd"], bounds={"kd": (math.nan, 1.0)}), ValueError, r"bounds for 'floor.kd' must have lower < upper, got \(nan, 1.0\)"),
+    ("weights negative", lambda d: ds.fit(_TWO, _TARGET, ["floor.kd"], weights=-np.ones((16, 16))), ValueError, r"weights must be finite and >= 0"),
+    ("weights NaN", lambda d: ds.fit(_TWO, _TARGET, ["floor.kd"], weights=np.full((16, 16), np.nan)), ValueError, r"weights must be finite and >= 0"),
+    ("weights of the wrong shape", lambda d: ds.fit(_TWO, _TARGET, ["floor.kd"], weights=np.ones((8, 8))), ValueError, r"weights must be \(H, W\) or \(H, W, 3\)"),
+    ("output format unknown", lambda d: ds.imageio.write_image(d / "out.jpg", _TARGET), ValueError, r"unsupported image format '.jpg'.*supported: .png, .exr, .npy"),
+    ("output image NaN", lambda d: ds.imageio.write_image(d / "nan.exr", np.full((4, 4, 3), np.nan)), ValueError, r"image holds 48 non-finite values \(48 NaN, 0 inf\)"),
+    ("output image 2-D", lambda d: ds.imageio.write_image(d / "flat.npy", np.zeros((4, 4))), ValueError, r"image must be an \(H, W, 3\) image .*got shape \(4, 4\)"),
+]
+
+
+def _write(path, text):
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize("label, call, kind, phrase", MATRIX, ids=[c[0] for c in MATRIX])
+def test_the_inputs_handled_well_stay_so(tmp_path, label, call, kind, phrase):
+    """One line per case: the exception type, a phrase of the message, and no file left behind but the inputs."""
+    before = set(tmp_path.iterdir())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(kind, match=phrase):
+            call(tmp_path)
+    assert set(tmp_path.iterdir()) - before <= {p for p in tmp_path.iterdir() if p.suffix == ".xml"}
 
 
 def _furnace():
