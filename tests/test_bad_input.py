@@ -35,6 +35,10 @@ def _counts(image, dtype):
     return np.round(np.clip(image, 0, 1) * 255).astype(dtype)
 
 
+_TWO = ds.scenes.builtin("three_lights", width=16, height=16)
+_TARGET = np.full((16, 16, 3), 0.2)
+_LEFT = np.arange(16)[None, :].repeat(16, 0) < 8
+
 # (label, call(scene, target), exception type, message phrase)
 CASES = [
     ("uint8 target", lambda s, t: ds.fit(s, _counts(t, np.uint8), ["kd"]), ValueError, r"dtype uint8.*floating point.*srgb_decode"),
@@ -68,14 +72,30 @@ CASES = [
     ("Shape(mesh, material, 3)", lambda s, t: ds.Shape(s.shapes[0].mesh, ds.lambertian(0.5), 3), TypeError, r"Shape.name must be a string"),
     ("phong BSDF kd < 0", lambda s, t: ds.load(_phong_dict(diffuse_reflectance={"type": "rgb", "value": [-0.5, 0.2, 0.2]})), ValueError,
      r"bsdf type 'phong' \(id 'bsdf', in shape 'sphere' 'ball'\): phong BSDF: property 'diffuse_reflectance' must be non-negative"),
+    ("mask of floats", lambda s, t: ds.fit(_TWO, _TARGET, ["floor.kd"], mask=np.full((16, 16), 0.5)), ValueError,
+     r"mask must be a boolean array .*got dtype float64; for per-pixel weights pass weights="),
+    ("param name not a string", lambda s, t: ds.fit(s, t, [3]), TypeError, r"params must be names .*got 3 \(int\)"),
+    ("bounds for no parameter", lambda s, t: ds.fit(s, t, ["kd"], bounds={"shininess": (0, 1)}), ValueError,
+     r"bounds names 'shininess', which is not a parameter"),
+    ("bounds not a pair", lambda s, t: ds.fit(s, t, ["kd"], bounds={"kd": 0.5}), ValueError, r"bounds for 'kd' must be a pair \(lower, upper\), got 0.5"),
+    ("bounds not a dict", lambda s, t: ds.fit(s, t, ["kd"], bounds=[(0, 1)]), TypeError, r"bounds must be a dict .*got list"),
+    ("weights all zero", lambda s, t: ds.fit(_TWO, _TARGET, ["floor.kd"], weights=np.zeros((16, 16))), ValueError,
+     r"weights are zero everywhere: no pixel would be fitted"),
+    ("weights zero where the mask is", lambda s, t: ds.fit(_TWO, _TARGET, ["floor.kd"], mask=_LEFT, weights=~_LEFT * 1.0), ValueError,
+     r"every pixel the mask selects has weight 0"),
+    ("mesh without faces", lambda s, t: ds.geometry.Mesh(np.eye(3), np.zeros((0, 3), int)), ValueError,
+     r"Mesh: has no faces \(3 vertices, 0 triangles\)"),
+    ("phong BSDF kd NaN", lambda s, t: ds.load(_phong_dict(diffuse_reflectance={"type": "rgb", "value": [math.nan, 0.2, 0.2]})), ValueError,
+     r"'ball'\): phong BSDF: property 'diffuse_reflectance' must be 3 finite values, got \[nan, 0.2, 0.2\]"),
+    ("radiosity solver unknown", lambda s, t: ds.render(_furnace(), method="radiosity", solver="nope"), ValueError,
+     r"radiosity solver: unknown method 'nope'; choose one of \('direct', 'jacobi'"),
+    ("one light too many", lambda s, t: _TWO.with_light(3, ds.DirectionalLight()), ValueError, r"with_light: light index 3 is out of range \(the scene has 3 lights\)"),
     ("phong BSDF exponent 0", lambda s, t: ds.load(_phong_dict(exponent=0.0)), ValueError,
      r"^cannot load Mitsuba scene dict: bsdf type 'phong' .*'ball'\): phong BSDF: property 'exponent' must be >= 1, got 0.0$"),
 ]
 
 
 # The cases that were already handled well, kept so: (label, call(tmp folder), exception type, message phrase).
-_TWO = ds.scenes.builtin("three_lights", width=16, height=16)
-_TARGET = np.full((16, 16, 3), 0.2)
 MATRIX = [
     ("scene file missing", lambda d: ds.load(d / "nope.xml"), FileNotFoundError, r"Mitsuba scene file '.*nope.xml' does not exist"),
     ("scene file empty", lambda d: ds.load(_write(d / "e.xml", "")), ValueError, r"cannot read Mitsuba scene file .*No document element found"),
@@ -111,6 +131,10 @@ MATRIX = [
     ("weights of the wrong shape", lambda d: ds.fit(_TWO, _TARGET, ["floor.kd"], weights=np.ones((8, 8))), ValueError, r"weights must be \(H, W\) or \(H, W, 3\)"),
     ("output format unknown", lambda d: ds.imageio.write_image(d / "out.jpg", _TARGET), ValueError, r"unsupported image format '.jpg'.*supported: .png, .exr, .npy"),
     ("output image NaN", lambda d: ds.imageio.write_image(d / "nan.exr", np.full((4, 4, 3), np.nan)), ValueError, r"image holds 48 non-finite values \(48 NaN, 0 inf\)"),
+    ("output folder missing", lambda d: ds.imageio.write_image(d / "no" / "out.npy", _TARGET), FileNotFoundError,
+     r"cannot write '.*out.npy': its folder '.*no' does not exist"),
+    ("output JSON folder missing", lambda d: ds.io.write_json(d / "no" / "fit.json", {}), FileNotFoundError,
+     r"cannot write '.*fit.json': its folder '.*no' does not exist"),
     ("output image 2-D", lambda d: ds.imageio.write_image(d / "flat.npy", np.zeros((4, 4))), ValueError, r"image must be an \(H, W, 3\) image .*got shape \(4, 4\)"),
 ]
 
@@ -336,3 +360,45 @@ def test_a_value_that_ends_on_its_bound_is_named(sphere):
     said = [d for d in bright.diagnostics if "bound" in d]
     assert len(said) == 1 and said[0].startswith("kd[r] ends at") and "upper bound of its range (0, 1)" in said[0], said
     assert np.asarray(bright.params["kd"])[0] > 0.999 and np.all(np.asarray(bright.params["kd"])[1:] < 0.99)
+
+
+def test_bounds_for_a_field_nothing_fitted_has_are_said_to_be_ignored(sphere):
+    """``bounds={"ks": ...}`` in a fit of kd alone changed nothing and said nothing; now a warning names it (the fit goes on)."""
+    scene, target = sphere
+    with pytest.warns(UserWarning, match=r"bounds for 'ks' are ignored: nothing fitted is 'ks'"):
+        r = ds.fit(scene, target, ["kd"], bounds={"ks": (0.0, 0.5)})
+    np.testing.assert_allclose(np.asarray(r.params["kd"]), np.asarray(scene.shapes[0].material.kd), rtol=1e-5)
+
+
+def test_update_traces_the_shadows_of_a_moved_light_again(three_lights):
+    """``Renderer.update``: the refused moved light (above) rendered right, as a fresh ``render`` of the moved scene.
+
+    Also on a renderer of some pixels (a fit's, ``at_pixels``): its pixels are
+    those of the fresh whole render. The unmoved renderer is returned as is.
+    """
+    scene, renderer = three_lights
+    point = scene.lights[0]
+    moved = scene.with_light(0, ds.PointLight(position=np.asarray(point.position) + 1.0, intensity=point.intensity))
+    reference = np.asarray(ds.render(moved))
+    assert np.abs(reference - np.asarray(renderer(scene.params))).max() > 1e-2  # the move shows
+    updated = renderer.update(moved.params)
+    np.testing.assert_allclose(np.asarray(updated(moved.params)), reference, rtol=1e-6, atol=1e-7)
+    idx = np.flatnonzero(reference.sum(-1) > 0)[::3]
+    some = renderer.at_pixels(idx).update(moved.params)
+    np.testing.assert_allclose(np.asarray(some(moved.params)), reference.reshape(-1, 3)[idx], rtol=1e-6, atol=1e-7)
+    assert renderer.update(scene.params) is renderer
+    swapped = scene.with_light(0, ds.DirectionalLight(direction=(0.0, -1.0, 0.0)))
+    with pytest.raises(ValueError, match=r"prepared for lights \['PointLight'"):
+        renderer.update(swapped.params)
+
+
+def test_update_refuses_an_area_light_whose_surface_is_in_the_image():
+    """The lamp's own rectangle is in the G-buffer: moving the light without it would shade a lamp where none is seen."""
+    from test_area_light import lamp_scene
+
+    scene = lamp_scene(12, 12)
+    renderer = ds.prepare(scene)
+    lamp = scene.lights[0]
+    moved = scene.with_light(0, dataclasses.replace(lamp, vertices=np.asarray(lamp.vertices) + 0.1))
+    with pytest.raises(ValueError, match=r"light 0's .* changed, but its emitting surface is part of the image's geometry"):
+        renderer.update(moved.params)

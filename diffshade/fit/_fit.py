@@ -149,6 +149,9 @@ def _options(scene, target, params, grey, loss, init, dtype, solver, max_steps, 
     params = [p for p in params.split(",") if p] if isinstance(params, str) else list(params)
     if not params:
         raise ValueError("fit needs at least one parameter name in params")
+    for p in params:
+        if not isinstance(p, str):
+            raise TypeError(f"params must be names (strings such as 'kd' or 'sphere.kd'), got {p!r} ({type(p).__name__})")
     if len(set(params)) != len(params):
         raise ValueError(f"params names a value twice: {params}")
     grey = tuple(grey)
@@ -376,7 +379,7 @@ def fit(
     enable_compilation_cache()
     opts = _options(scene, target, params, grey, loss, init, dtype, solver, max_steps, rtol, atol)
     supersample = positive_int(supersample, "supersample", where="fit")
-    values, xi0, conventions = fitted_values(opts.scenes, opts.params, opts.grey, dict(bounds or {}))
+    values, xi0, conventions = fitted_values(opts.scenes, opts.params, opts.grey, bounds)
     spec = Spec(values, opts.huber, opts.solver.minimiser)
     t0 = time.perf_counter()
     renderers = jax.block_until_ready(_renderers(opts, method, shading, supersample, backend, method_options, rfilter))

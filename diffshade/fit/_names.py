@@ -21,7 +21,7 @@ import numpy as np
 
 from ..scene import PointLight, Scene, SpotLight
 
-__all__ = ["PARAMETERS", "DEFAULT_BOUNDS", "RGB_FIELDS", "LINEAR_FIELDS", "Loc", "resolve", "get", "replace", "start_value", "bounds_for"]
+__all__ = ["PARAMETERS", "DEFAULT_BOUNDS", "RGB_FIELDS", "LINEAR_FIELDS", "Loc", "resolve", "get", "replace", "start_value", "bounds_for", "checked_bounds"]
 
 #: The fields a fit can recover (a name is a field, or ``"<owner>.<field>"``).
 PARAMETERS = ("ka", "kd", "ks", "n", "attenuation", "intensity")
@@ -137,12 +137,37 @@ def start_value(scene: Scene, loc: Loc, grey: bool, name: str) -> np.ndarray:
     return v.reshape(3)
 
 
+def checked_bounds(bounds, params: list) -> dict:
+    """``bounds`` as a dict of ``(lo, hi)`` floats, keyed by a field or one of ``params``.
+
+    A key that is neither a field nor a name is an error; one for a field or a
+    name that nothing in ``params`` has is a warning (it would be ignored).
+    """
+    if bounds is None:
+        return {}
+    if not isinstance(bounds, dict):
+        raise TypeError(f"bounds must be a dict of name: (lower, upper), got {type(bounds).__name__}")
+    fields = {p.rpartition(".")[2] for p in params}
+    out = {}
+    for key, pair in bounds.items():
+        if not isinstance(key, str) or (key.rpartition(".")[2] not in PARAMETERS):
+            raise ValueError(f"bounds names {key!r}, which is not a parameter; keys are fields ({', '.join(PARAMETERS)}) or names in params")
+        if key not in params and key not in fields:
+            warnings.warn(f"bounds for {key!r} are ignored: nothing fitted is {key!r} (params {params})", stacklevel=4)
+        try:
+            lo, hi = (float(x) for x in pair)
+        except (TypeError, ValueError):
+            raise ValueError(f"bounds for {key!r} must be a pair (lower, upper), got {pair!r}") from None
+        out[key] = (lo, hi)
+    return out
+
+
 def bounds_for(bounds: dict, name: str, fld: str) -> tuple:
-    """``(lo, hi)`` of ``name``: ``DEFAULT_BOUNDS`` overridden by field, then by full name."""
+    """``(lo, hi)`` of ``name``: ``DEFAULT_BOUNDS`` overridden by field, then by full name (``bounds`` checked)."""
     lo, hi = DEFAULT_BOUNDS[fld]
     for key in (fld, name):
         if key in bounds:
-            lo, hi = (float(x) for x in bounds[key])
+            lo, hi = bounds[key]
     if not lo < hi:
         raise ValueError(f"bounds for {name!r} must have lower < upper, got ({lo}, {hi})")
     if fld in ("ka", "kd", "ks", "intensity", "attenuation") and lo < 0:

@@ -33,7 +33,7 @@ import numpy as np
 from .._numerics import safe_sqrt
 from .._xla import device_array
 from ._maps import AbstractMap, ScaledSimplex, Sigmoid, Softplus
-from ._names import RGB_FIELDS, Loc, bounds_for, replace, resolve, start_value
+from ._names import RGB_FIELDS, Loc, bounds_for, checked_bounds, replace, resolve, start_value
 
 __all__ = ["Value", "Spec", "Data", "fitted_values", "pixel_data", "residuals_xi", "residuals_at", "residuals_y", "jacobian_xi", "huber_residual"]
 
@@ -187,6 +187,7 @@ def fitted_values(scenes, params, grey, bounds) -> tuple:
                 raise ValueError(f"params {seen[k, loc]!r} and {name!r} name the same value; give it once")
             seen[k, loc] = name
     fields = {name: name.rpartition(".")[2] for name in params}
+    bounds = checked_bounds(bounds, list(params))
     for name in grey:
         if fields[name] not in RGB_FIELDS:
             raise ValueError(f"grey applies to colour values ({', '.join(RGB_FIELDS)}), not {name!r}")
@@ -261,7 +262,12 @@ def _checked_mask(mask, shape, where):
     m = np.asarray(mask)
     if m.shape != shape:
         raise ValueError(f"{where} has shape {m.shape}, the target is {shape}")
-    return m.astype(bool)
+    if m.dtype != bool:
+        raise ValueError(
+            f"{where} must be a boolean array (True: fit the pixel), got dtype {m.dtype}; "
+            "for per-pixel weights pass weights=, for a 0/1 array pass mask > 0"
+        )
+    return m
 
 
 def _checked_weights(weights, shape, where):
@@ -272,6 +278,8 @@ def _checked_weights(weights, shape, where):
         raise ValueError(f"{where} must be (H, W) or (H, W, 3) = {shape + (3,)}, got {w.shape}")
     if not np.all(np.isfinite(w)) or np.any(w < 0):
         raise ValueError(f"{where} must be finite and >= 0")
+    if not np.any(w > 0):
+        raise ValueError(f"{where} are zero everywhere: no pixel would be fitted")
     return w
 
 
@@ -297,10 +305,12 @@ def pixel_data(scenes, renderers, targets, mask, weights, *, supersample, allow_
         covered = np.asarray(r.gbuffer.hit).reshape(shape[0], supersample, shape[1], supersample).any(axis=(1, 3))
         m = covered if masks[k] is None else _checked_mask(masks[k], shape, "mask" if len(scenes) == 1 else f"mask {k}")
         w = np.ones(shape + (3,)) if wlist[k] is None else _checked_weights(wlist[k], shape, "weights")
+        if not np.any(m):
+            raise ValueError(f"{where}: the mask selects no pixel (nothing of the scene is covered there)")
         m = m & np.any(w > 0, axis=-1)
         idx = np.flatnonzero(m.reshape(-1))
         if idx.size == 0:
-            raise ValueError(f"{where}: the mask selects no pixel (nothing of the scene is covered there)")
+            raise ValueError(f"{where}: every pixel the mask selects has weight 0 (the weights are > 0 only outside it)")
         if not np.any(tt.reshape(-1, 3)[idx] > 0):
             raise ValueError(f"{where} is zero on every fitted pixel: there is nothing to fit")
         idxs.append(idx)

@@ -128,6 +128,8 @@ def atomic_output(path):
         mode = os.stat(path).st_mode & 0o7777
     except FileNotFoundError:
         mode = 0o666 & ~_umask()
+    if not os.path.isdir(folder or "."):
+        raise FileNotFoundError(f"cannot write {path!r}: its folder {folder!r} does not exist")
     fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=f".tmp{ext}", dir=folder)
     os.close(fd)
     try:

@@ -45,7 +45,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._validate import check_memory, positive_int, shading_dtype
-from ..render import Film, as_rfilter, cast_floats
+from ..render import Film, cast_floats
+from ..scene import as_rfilter
 from ..scene import AreaLight, Scene
 from ..visibility import GBuffer, gbuffer, scene_geometry, take_samples
 from ._form_factors import AbstractFormFactorMethod, as_form_factor_method, form_factor_matrix

@@ -5,7 +5,7 @@ ray tracer, volumes to come) are siblings of this package and are reached
 through ``render(method=...)``.
 """
 
-from ._film import Film as Film, as_rfilter as as_rfilter, axis_weights as axis_weights
+from ._film import Film as Film, axis_weights as axis_weights
 from ._render import (
     METHODS as METHODS,
     Renderer as Renderer,

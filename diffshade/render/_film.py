@@ -40,7 +40,7 @@ from .._xla import device_array
 from ..scene import ReconstructionFilter
 from ..visibility import checked_pixel_indices, pixel_samples
 
-__all__ = ["Film", "box_filter", "axis_weights", "as_rfilter"]
+__all__ = ["Film", "box_filter", "axis_weights"]
 
 
 def box_filter(image, s):
@@ -49,15 +49,6 @@ def box_filter(image, s):
         return image
     H, W = image.shape[0] // s, image.shape[1] // s
     return image.reshape(H, s, W, s, image.shape[-1]).mean(axis=(1, 3))
-
-
-def as_rfilter(rfilter, where: str) -> ReconstructionFilter:
-    """``rfilter`` as a ``ReconstructionFilter``: one already, or a kind name with its defaults."""
-    if isinstance(rfilter, ReconstructionFilter):
-        return rfilter
-    if isinstance(rfilter, str):
-        return ReconstructionFilter(rfilter)
-    raise TypeError(f"{where}: rfilter must be a ReconstructionFilter or a kind name ('box', 'tent', 'gaussian'), got {rfilter!r}")
 
 
 @functools.lru_cache(maxsize=64)
@@ -181,7 +172,7 @@ class Film(eqx.Module):
         """
         s = self.supersample
         if self.ids is not None:  # a subset of a subset: the pixels' whole-film ids, then their samples here
-            pixel_ids, sample_ids = (np.asarray(a) for a in self.ids)
+            pixel_ids, sample_ids = self.ids
             pix = pixel_ids[checked_pixel_indices(idx, 1, self.pixels)]
         elif self.rfilter.is_pixel_box:
             samples = pixel_samples(idx, s, self.layout)
@@ -194,7 +185,7 @@ class Film(eqx.Module):
             self.rfilter, s, self.image, (1, taps.samples.size), int(pix.size),
             taps=(device_array(taps.row_index, np.int32), device_array(taps.row_weight, dtype),
                   device_array(taps.index, np.int32), device_array(taps.weight, dtype)),
-            ids=(device_array(pix), device_array(taps.samples)),
+            ids=(pix, taps.samples),  # numpy: only the host reads them (a jit leaves unused leaves out)
         )  # fmt: skip
         return where.reshape(1, -1), film
 

@@ -31,11 +31,11 @@ import numpy as np
 
 from .._validate import positive_int, shading_dtype
 from .._xla import device_array, enable_compilation_cache
-from ..scene import AreaLight, ReconstructionFilter
-from ..scene import EFFECTS, Scene, ShadingParams, effects as scene_effects
+from ..scene import AreaLight, ReconstructionFilter, as_rfilter
+from ..scene import EFFECTS, TERM_COEFFICIENTS, Scene, ShadingParams, effects as scene_effects, shading_terms
 from ..shading import SHADING_ALGORITHMS, shade_components, shading_points
 from ..visibility import GEOMETRY_BACKENDS, GBuffer, SceneGeometry, gbuffer, scene_geometry, shadow_visibility
-from ._film import Film, as_rfilter, box_filter
+from ._film import Film, box_filter
 
 __all__ = [
     "Renderer",
@@ -99,8 +99,10 @@ class Renderer(eqx.Module):
     (``ks > 0`` on a renderer prepared where every ``ks`` was 0 and not
     ``fitted``, an ambient light added, ...: its term would be silently left
     out; a renderer given ``effects=`` explicitly is taken at its word). A
-    mismatch is a ``ValueError`` saying what changed; prepare again for the new scene. Values inside a traced function (a fit's)
-    are not compared: only their structure is known there.
+    mismatch is a ``ValueError`` saying what changed; prepare again for the new
+    scene, or, for lights that moved, ``update(params)``, which traces their
+    shadow rays again and keeps the rest of the geometry stage. Values inside a
+    traced function (a fit's) are not compared: only their structure is known there.
     """
 
     gbuffer: GBuffer
@@ -160,6 +162,31 @@ class Renderer(eqx.Module):
             visibility = _trace_shadows(shading, self.gbuffer, self.geometry, self.shadow_lights, self.shadow_backend, self.dtype)
         return dataclasses.replace(self, shading=shading, visibility=visibility)
 
+    def update(self, params: ShadingParams) -> "Renderer":
+        """This renderer for ``params`` whose lights moved: their shadow rays traced again, the rest kept.
+
+        The G-buffer, the film and the compiled shading stage stay; only the
+        shadow visibility (``visibility``) is traced again, at this renderer's
+        points, to the lights of ``params``, for those whose ``shadow_fields``
+        changed (all of them, as one trace). The result renders ``params`` as a
+        fresh ``prepare`` of the changed scene does. What needs more than the
+        shadow rays is still refused: another kind or number of lights, another
+        scene's materials, a term compiled out, or an area light whose own
+        surface is in the image (its shape is part of the geometry stage).
+        Without shadows nothing depends on the lights' positions: ``self``.
+        """
+        params = _checked_structure(self, params)
+        moved = _moved_lights(self, params)
+        if not moved:
+            return self
+        for k, name in moved:
+            if any(k == light for light, _ in self.emitters):
+                raise ValueError(
+                    f"light {k}'s {name} changed, but its emitting surface is part of the image's geometry: prepare again"
+                )
+        visibility = _trace_shadows(self.shading, self.gbuffer, self.geometry, params.lights, self.shadow_backend, self.dtype)
+        return dataclasses.replace(self, visibility=visibility, shadow_lights=tuple(params.lights))
+
     def components(self, params: ShadingParams):
         """``(ambient, diffuse, specular)`` images; the fog colour and emission are in none of them."""
         a, d, s, _, _ = _shade(self, _checked(self, params))
@@ -183,6 +210,20 @@ def _checked(renderer: Renderer, params) -> ShadingParams:
     A function, not a method: an equinox module wraps a method on each attribute
     access, which cost 60 us a call, more than the checks themselves (4 us).
     """
+    params = _checked_structure(renderer, params)
+    moved = _moved_lights(renderer, params)
+    if moved:
+        k, name = moved[0]
+        a, b = getattr(params.lights[k], name), getattr(renderer.shadow_lights[k], name)
+        raise ValueError(
+            f"light {k}'s {name} is {np.asarray(a).tolist()}, but its shadows were traced at prepare for "
+            f"{np.asarray(b).tolist()}: renderer.update(params) traces them again (or prepare again)"
+        )
+    return params
+
+
+def _checked_structure(renderer: Renderer, params) -> ShadingParams:
+    """``_checked`` but for the lights' positions: the params' type, shape count, light kinds and compiled terms."""
     if isinstance(params, Scene):
         params = params.params
     if not isinstance(params, ShadingParams):
@@ -198,16 +239,6 @@ def _checked(renderer: Renderer, params) -> ShadingParams:
             f"this renderer was prepared for lights {list(renderer.light_kinds)}, got {list(kinds)}: "
             "prepare again for the new lights"
         )
-    for k, (new, old) in enumerate(zip(params.lights, renderer.shadow_lights or ())):
-        for name in () if new is old else type(old).shadow_fields:
-            a, b = getattr(new, name), getattr(old, name)
-            if a is b or isinstance(a, jax.core.Tracer):
-                continue
-            if not np.array_equal(np.asarray(a), np.asarray(b)):
-                raise ValueError(
-                    f"light {k}'s {name} is {np.asarray(a).tolist()}, but its shadows were traced at prepare for "
-                    f"{np.asarray(b).tolist()}: prepare again for the moved light"
-                )
     missing = [] if renderer.effects_given else _missing_terms(renderer.effects, params)
     if missing:
         raise ValueError(
@@ -217,22 +248,23 @@ def _checked(renderer: Renderer, params) -> ShadingParams:
     return params
 
 
-def _nonzero(x) -> bool:
-    """Whether ``x`` is known to be non-zero (a traced value is not known: False)."""
-    return not isinstance(x, jax.core.Tracer) and bool(np.any(np.asarray(x) != 0.0))
+def _moved_lights(renderer: Renderer, params: ShadingParams) -> list:
+    """``[(light index, field)]``: the shadow fields of ``params``' lights that differ from where the shadows were traced."""
+    moved = []
+    for k, (new, old) in enumerate(zip(params.lights, renderer.shadow_lights or ())):
+        for name in () if new is old else type(old).shadow_fields:
+            a, b = getattr(new, name), getattr(old, name)
+            if a is b or isinstance(a, jax.core.Tracer):
+                continue
+            if not np.array_equal(np.asarray(a), np.asarray(b)):
+                moved.append((k, name))
+    return moved
 
 
 def _missing_terms(effects, params: ShadingParams) -> list:
-    """The terms of ``params`` (named with their coefficient) that ``effects`` leaves out."""
-    mats = params.materials
-    missing = []
-    if params.lights:
-        missing += [f"{e} ({k})" for e, k in (("diffuse", "kd"), ("specular", "ks")) if e not in effects and any(_nonzero(getattr(m, k)) for m in mats)]
-    if "ambient" not in effects and params.ambient is not None and _nonzero(params.ambient.intensity) and any(_nonzero(m.ka) for m in mats):
-        missing.append("ambient (ka)")
-    if "depth_cue" not in effects and params.depth_cue is not None:
-        missing.append("depth_cue")
-    return missing
+    """The terms ``params`` call for (named with their coefficient) that ``effects`` leaves out."""
+    called = shading_terms(params, traced_nonzero=False)
+    return [t if TERM_COEFFICIENTS[t] is None else f"{t} ({TERM_COEFFICIENTS[t]})" for t in sorted(called - effects)]
 
 
 def _trace_shadows(shading, gbuf, geometry, lights, backend, dtype):

@@ -14,10 +14,12 @@ from ._scene import (
     ShadingParams as ShadingParams,
     Shape as Shape,
     can_occlude as can_occlude,
+    TERM_COEFFICIENTS as TERM_COEFFICIENTS,
     effects as effects,
+    shading_terms as shading_terms,
     mesh_is_convex as mesh_is_convex,
 )
-from .camera import FILTER_KINDS as FILTER_KINDS, Camera as Camera, ReconstructionFilter as ReconstructionFilter, look_at as look_at
+from .camera import FILTER_KINDS as FILTER_KINDS, Camera as Camera, ReconstructionFilter as ReconstructionFilter, as_rfilter as as_rfilter, look_at as look_at
 from .lights import (
     AbstractLight as AbstractLight,
     AmbientLight as AmbientLight,

@@ -47,6 +47,8 @@ __all__ = [
     "Shape",
     "ShadingParams",
     "effects",
+    "shading_terms",
+    "TERM_COEFFICIENTS",
     "EFFECTS",
     "mesh_is_convex",
     "CONVEXITY_RTOL",
@@ -168,38 +170,56 @@ class Scene(eqx.Module):
         return effects(self)
 
 
-def _nonzero(x) -> bool:
+def _nonzero(x, unknown: bool = True) -> bool:
+    """Whether ``x`` is non-zero; a traced value (not known) counts as ``unknown``."""
     c = concrete(x)
-    return c is None or bool(np.any(c != 0.0))
+    return unknown if c is None else bool(np.any(c != 0.0))
 
 
 def _is_fitted(fitted, field: str) -> bool:
     return any(f == field or f.endswith("." + field) for f in fitted)
 
 
+#: The local model's terms, each with the coefficient that switches it on (for messages).
+TERM_COEFFICIENTS = {"ambient": "ka", "diffuse": "kd", "specular": "ks", "depth_cue": None}
+
+
+def shading_terms(params: ShadingParams, fitted=(), traced_nonzero: bool = True) -> frozenset:
+    """The terms of ``TERM_COEFFICIENTS`` that shading values ``params`` call for, with the names in ``fitted`` varying.
+
+    A term is left out only when it is *exactly* zero and not fitted: fitting
+    ``ks`` of a material whose ``ks`` starts at 0 keeps ``specular``. A traced
+    value counts as ``traced_nonzero`` (``effects`` keeps its term; a renderer's
+    per-call check, which cannot know it, does not refuse it).
+    """
+    nonzero = lambda x: _nonzero(x, traced_nonzero)  # noqa: E731
+    mats, amb = params.materials, params.ambient
+    out = set()
+    if amb is not None and (nonzero(amb.intensity) or _is_fitted(fitted, "intensity")):
+        if any(nonzero(m.ka) for m in mats) or _is_fitted(fitted, "ka"):
+            out.add("ambient")
+    if params.lights:
+        for term in ("diffuse", "specular"):
+            k = TERM_COEFFICIENTS[term]
+            if any(nonzero(getattr(m, k)) for m in mats) or _is_fitted(fitted, k):
+                out.add(term)
+    if params.depth_cue is not None:
+        out.add("depth_cue")
+    return frozenset(out)
+
+
 def effects(scene: Scene, fitted=()) -> frozenset:
     """The effects ``scene`` calls for when the parameters named in ``fitted`` vary.
 
-    A term is left out only when it is *exactly* zero and not fitted: fitting
-    ``ks`` of a material whose ``ks`` starts at 0 keeps ``specular``.
+    The local model's terms (``shading_terms``), each light's own effects, and
+    ``shadows`` where a lit term is on and something can occlude.
     """
-    fitted = tuple(fitted)
-    mats = scene.materials
-    out = set()
-    if scene.ambient is not None and (_nonzero(scene.ambient.intensity) or _is_fitted(fitted, "intensity")):
-        if any(_nonzero(m.ka) for m in mats) or _is_fitted(fitted, "ka"):
-            out.add("ambient")
+    out = set(shading_terms(scene.params, tuple(fitted)))
     if scene.lights:
-        if any(_nonzero(m.kd) for m in mats) or _is_fitted(fitted, "kd"):
-            out.add("diffuse")
-        if any(_nonzero(m.ks) for m in mats) or _is_fitted(fitted, "ks"):
-            out.add("specular")
         for light in scene.lights:
             out |= light.effects
         if out & {"diffuse", "specular"} and can_occlude(scene.shapes):
             out.add("shadows")
-    if scene.depth_cue is not None:
-        out.add("depth_cue")
     return frozenset(out)
 
 

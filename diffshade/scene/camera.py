@@ -29,7 +29,7 @@ import numpy as np
 
 from .._validate import positive_int
 
-__all__ = ["Camera", "ReconstructionFilter", "FILTER_KINDS", "look_at"]
+__all__ = ["Camera", "ReconstructionFilter", "FILTER_KINDS", "as_rfilter", "look_at"]
 
 _FOV_AXES = ("x", "y", "smaller", "larger")
 
@@ -113,6 +113,17 @@ class ReconstructionFilter(eqx.Module):
         return f"ReconstructionFilter({self.kind!r}, {size})"
 
 
+def as_rfilter(rfilter, where: str) -> ReconstructionFilter:
+    """``rfilter`` as a ``ReconstructionFilter``: one already, a kind name with its defaults, or None (the pixel box)."""
+    if rfilter is None:
+        return ReconstructionFilter()
+    if isinstance(rfilter, ReconstructionFilter):
+        return rfilter
+    if isinstance(rfilter, str):
+        return ReconstructionFilter(rfilter)
+    raise TypeError(f"{where}: rfilter must be a ReconstructionFilter or a kind name {FILTER_KINDS}, got {rfilter!r}")
+
+
 def _positive_length(x, name):
     try:
         x = float(x)
@@ -194,13 +205,7 @@ class Camera(eqx.Module):
         self.height = int(height)
         self.near_clip = near
         self.far_clip = far
-        if rfilter is None:
-            rfilter = ReconstructionFilter()
-        elif isinstance(rfilter, str):
-            rfilter = ReconstructionFilter(rfilter)
-        elif not isinstance(rfilter, ReconstructionFilter):
-            raise TypeError(f"Camera: rfilter must be a ReconstructionFilter or a kind name, got {type(rfilter).__name__}")
-        self.rfilter = rfilter
+        self.rfilter = as_rfilter(rfilter, "Camera")
 
     @classmethod
     def look_at(cls, origin, target, up=(0.0, 1.0, 0.0), **kwargs):

@@ -278,6 +278,8 @@ class Mesh(eqx.Module):
 
     def __init__(self, vertices, faces, normals=None):
         vertices, faces = validate_mesh(vertices, faces, "Mesh")
+        if faces.shape[0] == 0:
+            raise ValueError(f"Mesh: has no faces ({vertices.shape[0]} vertices, 0 triangles); a mesh needs at least one triangle")
         if vertices.shape[0] > np.iinfo(np.int32).max:
             raise ValueError(f"Mesh: too many vertices for int32 indices ({vertices.shape[0]})")
         faces = faces.astype(np.int32)
