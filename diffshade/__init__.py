@@ -23,6 +23,7 @@ from .render import Renderer as Renderer, prepare as prepare, render as render
 from .scene import (
     AmbientLight as AmbientLight,
     AreaLight as AreaLight,
+    MeshAreaLight as MeshAreaLight,
     Attenuation as Attenuation,
     Camera as Camera,
     DepthCue as DepthCue,

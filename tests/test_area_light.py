@@ -411,3 +411,99 @@ class TestErrors:
     def test_illuminate_points_to_samples(self):
         with pytest.raises(TypeError, match="illuminate_samples"):
             ds.AreaLight(SQUARE_DOWN).illuminate(jnp.zeros(3))
+
+
+# ---------------------------------------------------------------------------
+# Emitting meshes (MeshAreaLight): a sphere's closed form, a square as two triangles
+# ---------------------------------------------------------------------------
+def _sphere_light(samples, level=5, radius=0.3, centre=(0.0, 0.0, 2.0)):
+    ball = geometry.icosphere(centre, radius, level=level)
+    return ds.MeshAreaLight.from_mesh(ball.vertices, ball.faces, ball.normals, samples=samples), ball
+
+
+def _factor(light, p, n):
+    """``integral max(0, cos) cos' / r^2 dA`` from the light's samples (``I_p,j`` times ``pi``)."""
+    l_hat, intensity = light.illuminate_samples(p)
+    return float(jnp.sum(intensity[:, 0] * jnp.clip(l_hat @ n, 0.0, None))) * np.pi
+
+
+def test_a_sphere_emitter_gives_the_closed_form_irradiance():
+    """A Lambertian sphere of radius R at distance d, seen by a point facing its centre: ``pi (R / d)^2``.
+
+    Lambert's formula summed over the level-5 icosphere's 20480 triangles (the
+    exact diffuse term) is that closed form to the tessellation's area deficit
+    (the mesh is inscribed: its projected disc is smaller, by about 1e-3 at
+    level 5); the stratified samples converge to it, and the Morton order keeps
+    1024 samples within 1% (in the icosphere's own face order they were 49% off).
+    """
+    R, d = 0.3, 2.0
+    p, n = jnp.array([0.0, 0.0, 0.0]), jnp.array([0.0, 0.0, 1.0])
+    closed = np.pi * (R / d) ** 2
+    light, _ = _sphere_light(1024)
+    exact = float(jnp.sum(jax.vmap(lambda t, m: lambert_polygon(p, n, t, m))(light.triangles, light.normals)))
+    assert abs(exact / closed - 1) < 2e-3, exact / closed
+    errors = {S: abs(_factor(_sphere_light(S)[0], p, n) / exact - 1) for S in (256, 1024, 16384)}
+    assert errors[1024] < 1e-2 and errors[16384] < 1e-3, errors
+    # through the shading stage: a diffuse point under the sphere, without shadows (exact) and with (sampled)
+    mat = ds.lambertian(1.0)
+    out = local_illumination(p, n, jnp.array([0.0, 1.0, 1.0]), mat, (light,), None, None, DIFFUSE_AREA)
+    np.testing.assert_allclose(float(out[1][0]), exact / np.pi, rtol=1e-9)
+    out = local_illumination(p, n, jnp.array([0.0, 1.0, 1.0]), mat, (light,), None, None, SAMPLED, (jnp.ones(1024),))
+    np.testing.assert_allclose(float(out[1][0]), _factor(light, p, n) / np.pi, rtol=1e-9)
+
+
+def test_a_square_as_two_triangles_is_the_parallelogram_light():
+    """Split into two triangles, a square lamp's exact diffuse term is the AreaLight's; its samples converge to it."""
+    square = ds.AreaLight(SQUARE_DOWN)
+    light = ds.MeshAreaLight(np.array([SQUARE_DOWN[[0, 1, 2]], SQUARE_DOWN[[0, 2, 3]]]), samples=4096)
+    np.testing.assert_allclose(np.asarray(light.normals), [[0, 0, -1], [0, 0, -1]], atol=1e-15)
+    for p, n in ((jnp.array([0.3, -0.2, 0.0]), jnp.array([0.0, 0.0, 1.0])), (jnp.array([1.5, 0.0, 0.5]), jnp.array(unit((-1.0, 0.0, 1.0))))):
+        reference = float(lambert_polygon(p, n, square.vertices, square.normal))
+        out = local_illumination(p, n, jnp.array([0.0, 0.0, 3.0]), ds.lambertian(1.0), (light,), None, None, DIFFUSE_AREA)
+        np.testing.assert_allclose(float(out[1][0]) * np.pi, reference, rtol=1e-10)
+        assert abs(_factor(light, p, n) / reference - 1) < 2e-3
+
+
+def test_mesh_emitter_orientation_follows_the_shading_normals_and_flip():
+    """Mitsuba emits on the shading normal's side: a triangle wound against its vertex normals is turned; flip_normals turns all."""
+    v = np.array([(0.0, 0.0, 1.0), (1.0, 0.0, 1.0), (0.0, 1.0, 1.0)])  # wound to face +z
+    down = np.tile((0.0, 0.0, -1.0), (3, 1))
+    assert np.asarray(ds.MeshAreaLight.from_mesh(v, [(0, 1, 2)]).normals)[0, 2] == 1.0
+    assert np.asarray(ds.MeshAreaLight.from_mesh(v, [(0, 1, 2)], down).normals)[0, 2] == -1.0
+    assert np.asarray(ds.MeshAreaLight.from_mesh(v, [(0, 1, 2)], down, flip_normals=True).normals)[0, 2] == 1.0
+
+
+@pytest.mark.parametrize(
+    "triangles, samples, phrase",
+    [
+        (np.zeros((2, 3)), 16, r"triangles must have shape \(T, 3, 3\)"),
+        (np.zeros((1, 3, 3)), 16, r"span zero area"),
+        (np.full((1, 3, 3), np.nan), 16, r"must be finite"),
+        (SQUARE_DOWN[None, :3], 0, r"samples must be an integer >= 1, got 0"),
+        (SQUARE_DOWN[None, :3], 2.5, r"samples must be an integer >= 1, got 2.5"),
+    ],
+)
+def test_mesh_emitter_bad_input(triangles, samples, phrase):
+    with pytest.raises(ValueError, match=phrase):
+        ds.MeshAreaLight(triangles, samples=samples)
+
+
+def test_mesh_emitter_gradient_of_its_radiance_is_finite_and_right():
+    """d(image)/d(L_e) through a sampled sphere emitter over a floor: float64 central differences."""
+    light, ball = _sphere_light(64, level=2, radius=0.3, centre=(0.0, 0.6, 0.0))
+    floor = geometry.rectangle(geometry.translate((0.0, -0.5, 0.0)) @ geometry.rotate((1, 0, 0), -90.0) @ geometry.scale(2.0), resolution=2)
+    light = ds.MeshAreaLight.from_mesh(ball.vertices, ball.faces, ball.normals, intensity=2.0, samples=64, shape="lamp")
+    shapes = [ds.Shape(ball, ds.Phong(kd=0.0, ka=0.0), name="lamp"), ds.Shape(floor, ds.lambertian(0.5), name="floor")]
+    cam = ds.Camera.look_at((0.0, 1.5, 3.0), (0.0, -0.3, 0.0), fov=50.0, width=12, height=12)
+    scene = ds.Scene(cam, shapes, [light])
+    assert {"area", "shadows"} <= scene.effects
+    r = ds.prepare(scene, dtype=jnp.float64)
+
+    def loss(le):
+        lights = (eqx.tree_at(lambda l: l.intensity, scene.params.lights[0], le),)
+        return jnp.sum(r(scene.params._replace(lights=lights)) ** 2)
+
+    le = jnp.array([2.0, 1.0, 0.5])
+    g = jax.grad(loss)(le)
+    assert all_finite(g)
+    np.testing.assert_allclose(np.asarray(g), central_difference(loss, le, 1e-4), rtol=1e-6)

@@ -328,3 +328,29 @@ def test_seeds():
         reference(scene, 4, seed=-1)
     with pytest.raises(ValueError, match="passes"):
         reference(scene, 4, passes="all")
+
+
+def test_a_mesh_area_light_exports_as_its_shapes_emitter_and_comes_back():
+    """A sphere emitter (``MeshAreaLight`` of its shape): exported as that mesh with an ``area`` emitter, loaded back alike.
+
+    Seen from the front, Mitsuba's render shows L_e on the sphere (its pixels
+    the lamp covers completely); without a shape, the light becomes a black mesh of its triangles.
+    """
+    ball = icosphere((0.0, 0.0, 0.0), 1.0, level=2)
+    radiance = np.array([2.0, 3.0, 4.0])
+    light = ds.MeshAreaLight.from_mesh(ball.vertices, ball.faces, ball.normals, intensity=radiance, samples=16, shape="lamp")
+    camera = ds.Camera.look_at((0.0, 0.0, 4.0), (0.0, 0.0, 0.0), fov=8.0, width=8, height=8)  # sees the ball's middle only
+    scene = ds.Scene(camera, [ds.Shape(ball, ds.lambertian(0.5), name="lamp")], [light])
+    d = to_mitsuba(scene)
+    assert d["lamp"].emitter() is not None
+    back = load(d)
+    (got,) = back.lights
+    assert isinstance(got, ds.MeshAreaLight) and got.shape == "lamp"
+    np.testing.assert_allclose(float(got.area), float(light.area), rtol=RTOL)
+    np.testing.assert_allclose(np.asarray(got.intensity), radiance, rtol=RTOL)
+    np.testing.assert_allclose(reference(scene, 4), np.broadcast_to(radiance, (8, 8, 3)), rtol=1e-5)
+    bare = ds.Scene(camera, [ds.Shape(rectangle(translate((0.0, 0.0, -3.0))), ds.lambertian(0.5), name="wall")],
+                    [ds.MeshAreaLight(light.triangles, radiance)])
+    (shapeless,) = load(to_mitsuba(bare)).lights
+    assert isinstance(shapeless, ds.MeshAreaLight) and shapeless.shape == "light_0"
+    np.testing.assert_allclose(float(shapeless.area), float(light.area), rtol=RTOL)

@@ -285,17 +285,40 @@ def test_area_light_on_an_obj_quad(variant, tmp_path):
     np.testing.assert_allclose(float(rect.area), float(light.area), rtol=RTOL)
 
 
-def test_area_emitters_on_shapes_that_are_no_parallelogram_are_named(tmp_path):
-    """An obj that is not one flat quad (a folded pair of triangles, a triangle) keeps the area emitter an error naming it."""
+@pytest.mark.parametrize("host", ["folded obj", "triangle obj", "triangle obj, flip_normals", "sphere", "cube"])
+def test_area_emitters_on_shapes_that_are_no_parallelogram_are_mesh_lights(host, tmp_path):
+    """An obj that is not one flat quad, a sphere, a cube: a ``MeshAreaLight`` of the shape's triangles (was an error).
+
+    Reference: Mitsuba's own shape and emitter. The triangles' area is the shape's
+    ``surface_area()`` (the sphere's tessellation is inscribed: level 5 is 1.6e-3
+    short of 4 pi R^2); an open mesh emits on the side Mitsuba's emitter sends
+    light to; a closed one outward. The shape stays visible and reflecting.
+    """
     folded = np.array([(0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (1.0, 1.0, 0.5), (0.0, 1.0, 0.0)])
-    cases = {
-        "folded": _quad_obj(tmp_path / "folded.obj", folded, [(1, 2, 3), (1, 3, 4)]),
-        "triangle": _quad_obj(tmp_path / "tri.obj", folded[:3] * (1, 1, 0), [(1, 2, 3)]),
-    }
-    for label, filename in cases.items():
-        d = _scene(lamp={"type": "obj", "filename": filename, "emitter": {"type": "area", "id": "glow"}})
-        with pytest.raises(ValueError, match=r"area emitter on shape type 'obj' \(id 'lamp'.*(not flat|3 distinct corners).*quad"):
-            ds.load(d)
+    emitter = {"type": "area", "id": "glow", "radiance": _rgb((5.0, 4.0, 3.0))}
+    entry = {
+        "folded obj": {"type": "obj", "filename": _quad_obj(tmp_path / "folded.obj", folded, [(1, 2, 3), (1, 3, 4)])},
+        "triangle obj": {"type": "obj", "filename": _quad_obj(tmp_path / "tri.obj", folded[:3] * (1, 1, 0), [(1, 2, 3)])},
+        "triangle obj, flip_normals": {"type": "obj", "filename": _quad_obj(tmp_path / "tri.obj", folded[:3] * (1, 1, 0), [(1, 2, 3)]),
+                                       "flip_normals": True},
+        "sphere": {"type": "sphere", "center": [0.2, 0.1, -0.3], "radius": 0.5},
+        "cube": {"type": "cube", "to_world": _T(translate((0.2, 0.1, -0.3)) @ rotate((0.0, 1.0, 0.0), 30.0) @ scale(0.4))},
+    }[host]
+    d = _scene(lamp={**entry, "emitter": emitter})
+    scene = _load(d)
+    (light,) = scene.lights
+    assert isinstance(light, ds.MeshAreaLight) and light.shape == "lamp" and _shape(scene, "lamp") is not None
+    np.testing.assert_allclose(np.asarray(light.intensity), (5.0, 4.0, 3.0))
+    mi_shape = mi.load_dict(d).shapes()[0]
+    tess = 2e-3 if host == "sphere" else RTOL
+    np.testing.assert_allclose(float(light.area), float(np.asarray(mi_shape.surface_area()).reshape(-1)[0]), rtol=tess)
+    tri, normals = np.asarray(light.triangles), np.asarray(light.normals)
+    centroids = tri.mean(axis=1)
+    if host in ("sphere", "cube"):
+        assert np.all(np.einsum("tc,tc->t", normals, centroids - (0.2, 0.1, -0.3)) > 0)  # outward
+    else:
+        for c, n in zip(centroids, normals):
+            assert _emits_towards(mi_shape.emitter(), c + 0.5 * n) and not _emits_towards(mi_shape.emitter(), c - 0.5 * n)
 
 
 def test_a_quad_with_a_nan_vertex_is_named_as_such_not_as_a_zero_area():
@@ -632,10 +655,6 @@ UNSUPPORTED = {
                                                                  "diffuse_reflectance": _checkerboard()}}},
                        r"textured diffuse_reflectance.*'checkerboard'.*'ph'"),
     "envmap": (lambda t: {"env": {"type": "envmap", "filename": _bitmap(t)["filename"]}}, r"emitter type 'envmap' \(id 'env'"),
-    "area on a sphere": (lambda t: {"ball": {"type": "sphere", "emitter": {"type": "area", "id": "glow"}}},
-                         r"emitter type 'area' \(id 'glow'.*shape type 'sphere' \(id 'ball'"),
-    "area on a cube": (lambda t: {"box": {"type": "cube", "emitter": {"type": "area", "id": "glow"}}},
-                       r"emitter type 'area' \(id 'glow'.*shape type 'cube' \(id 'box'"),
     "textured area": (lambda t: {"lamp": {"type": "rectangle", "emitter": {"type": "area", "id": "tv",
                                                                          "radiance": _checkerboard()}}},
                       r"textured radiance.*'checkerboard'.*'tv'"),

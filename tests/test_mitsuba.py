@@ -205,7 +205,7 @@ def mitsuba_render(scene_dict, spp=SPP, seed=0):
     return total
 
 
-def _check(scene, ref_a, ref_b, allowance: Allowance, *, supersample=SUPERSAMPLE, label=""):
+def _check(scene, ref_a, ref_b, allowance: Allowance, *, supersample=SUPERSAMPLE, label="", median_bound=MEDIAN_BOUND):
     """diffshade's render of ``scene`` against the mean of two Mitsuba renders: the bounds of the module docstring."""
     image = np.asarray(ds.render(scene, supersample=supersample), dtype=np.float64)
     mask = scene_interior_mask(scene)
@@ -213,7 +213,7 @@ def _check(scene, ref_a, ref_b, allowance: Allowance, *, supersample=SUPERSAMPLE
     agreement = mc_agreement(image, ref_a, mask, b2=ref_b)
     msg = f"{label}: {e}; {agreement}; allowed: {allowance}"
     print(msg)
-    assert e.median_rel < MEDIAN_BOUND, msg
+    assert e.median_rel < median_bound, msg
     assert e.rel_rmse < RMSE_BOUND, msg
     assert agreement.within(allowance.bias, allowance.rmse, SIGMAS), msg
     return image, mask, agreement
@@ -464,3 +464,47 @@ def test_zero_intensity_emitter_and_one_sided_rectangle_seen_from_behind():
     assert inside.sum() > 10  # not vacuous (16 pixels here)
     assert np.max(0.5 * (ref_a + ref_b)[inside]) < 1e-6
 
+
+
+def _hexagon_obj(path):
+    """A flat hexagon of six triangles round its centre, facing down (-y), 1.5 above the floor's origin."""
+    ang = np.linspace(0.0, 2.0 * np.pi, 7)[:-1]
+    rim = np.c_[0.4 * np.cos(ang), np.full(6, 1.5), 0.4 * np.sin(ang)]
+    lines = ["v 0.0 1.5 0.0"] + [f"v {float(x)!r} {float(y)!r} {float(z)!r}" for x, y, z in rim]
+    lines += [f"f 1 {2 + i} {2 + (i + 1) % 6}" for i in range(6)]
+    path.write_text("\n".join(lines) + "\n")
+    return str(path)
+
+
+# Emitting meshes (MeshAreaLight) over a floor with a ball: each host against Mitsuba's
+# render of the same dict, at 256 light samples (the knob: the level-5 sphere's 20480
+# triangles need them; at 64 its bias was +3.0e-2). Measured (bias, model RMSE): sphere
+# -6.0e-3, 1.6e-3 (the inscribed tessellation's -1.6e-3 of area, and the samples);
+# cube -1.3e-3, 3.3e-4; hexagon +2.8e-4, 3.6e-3. Allowances leave 2x room.
+# The median bound is the module's 0.5 % but for two cases, with their measured reason:
+# - sphere: the per-pixel error of 256 samples spread over 20480 triangles in Morton
+#   order, 1.3e-2 as a median on the dim floor (Mitsuba's noise there: 1.8e-3);
+# - cube: Mitsuba's own noise, a 3.8e-2 median between its two renders at 1024 spp.
+MESH_EMITTER_SAMPLES = 256
+MESH_EMITTER_CASES = {
+    "sphere": (Allowance(bias=1.2e-2, rmse=4e-3), 2e-2),
+    "cube": (Allowance(bias=3e-3, rmse=1e-3), 3e-2),
+    "hexagon": (Allowance(bias=1e-3, rmse=8e-3), MEDIAN_BOUND),
+}
+
+
+@pytest.mark.parametrize("host", ["sphere", "cube", "hexagon"])
+def test_area_emitters_on_meshes_spheres_and_cubes(host, tmp_path):
+    lamp = {
+        "sphere": {"type": "sphere", "center": [0.6, 0.9, 0.3], "radius": 0.3},
+        "cube": {"type": "cube", "to_world": _T(ds.geometry.translate((0.5, 1.0, 0.2)) @ ds.geometry.scale(0.25))},
+        "hexagon": {"type": "obj", "filename": _hexagon_obj(tmp_path / "hex.obj"), "face_normals": True},
+    }[host]
+    d = {"type": "scene", "sensor": _sensor(origin=(0.0, 2.0, 5.0), target=(0.0, -0.5, 0.0), fov=50.0), "floor": _floor(),
+         "ball": {"type": "sphere", "center": [-0.3, -0.6, 0.0], "radius": 0.4, "bsdf": {"type": "diffuse", "reflectance": _rgb(0.5)}},
+         "lamp": {**lamp, "bsdf": {"type": "diffuse", "reflectance": _rgb(0.0)}, "emitter": {"type": "area", "radiance": _rgb(4.0)}}}
+    scene = load(d, area_samples=MESH_EMITTER_SAMPLES)
+    assert isinstance(scene.lights[0], ds.MeshAreaLight) and {"shadows", "area"} <= scene.effects
+    ref_a, ref_b = (mitsuba_render(d, spp=1024, seed=s) for s in (0, 7))
+    allowance, median_bound = MESH_EMITTER_CASES[host]
+    _check(scene, ref_a, ref_b, allowance, label=f"emitting {host}", median_bound=median_bound)

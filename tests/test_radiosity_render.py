@@ -222,3 +222,26 @@ def test_radiosity_displays_through_the_cameras_film():
     np.testing.assert_allclose(whole, by_hand, rtol=1e-12)
     idx = np.array([0, 19, 210, 399])
     np.testing.assert_allclose(np.asarray(renderer.at_pixels(idx)(furnace.params)), whole.reshape(-1, 3)[idx], rtol=1e-12)
+
+
+def test_an_emitting_mesh_emits_from_its_patches():
+    """A flat hexagon lamp (a ``MeshAreaLight``, six triangles) over a floor: the floor's radiosity is the direct light.
+
+    The lamp is black, so nothing comes back: each floor point's radiance is
+    ``rho / pi L_e`` times Lambert's formula over the hexagon, which the raster
+    renderer evaluates exactly without shadows (the reference). Measured: the
+    floor's mean 2.8e-3 low, relative RMSE 1.9e-2 (the patches' piecewise-constant radiosity).
+    """
+    ang = np.linspace(0.0, 2.0 * np.pi, 7)[:-1]
+    vertices = np.vstack([[0.0, 1.0, 0.0], np.c_[0.5 * np.cos(ang), np.ones(6), 0.5 * np.sin(ang)]])
+    lamp = ds.geometry.Mesh(vertices, np.array([(0, 1 + i, 1 + (i + 1) % 6) for i in range(6)]))  # facing down
+    floor = ds.geometry.rectangle(ds.geometry.rotate((1, 0, 0), -90.0) @ ds.geometry.scale(2.0), resolution=8)
+    light = ds.MeshAreaLight.from_mesh(lamp.vertices, lamp.faces, lamp.normals, intensity=3.0, samples=64, shape="lamp")
+    cam = ds.Camera.look_at((0.0, 2.5, 3.0), (0.0, 0.0, 0.0), fov=45.0, width=32, height=32)
+    scene = ds.Scene(cam, [ds.Shape(lamp, ds.Phong(kd=0.0, ka=0.0), name="lamp"), ds.Shape(floor, ds.lambertian(0.5), name="floor")], [light])
+    exact = np.asarray(ds.prepare(scene, effects=scene.effects - {"shadows"})(scene.params), np.float64)
+    image = np.asarray(ds.render(scene, method="radiosity"), np.float64)
+    floor_px = (exact.sum(-1) > 0) & (exact.sum(-1) < 8.9)  # not the lamp (L_e = 3 per channel), not the background
+    assert floor_px.sum() > 500
+    assert abs(image[floor_px].mean() / exact[floor_px].mean() - 1) < 1e-2
+    assert np.sqrt(np.mean((image[floor_px] / exact[floor_px] - 1) ** 2)) < 4e-2

@@ -28,7 +28,7 @@ import math
 import numpy as np
 
 from .._validate import positive_int
-from ..scene import AreaLight, Attenuation, DirectionalLight, PointLight, SpotLight, Phong, Scene, concrete
+from ..scene import AREA_LIGHTS, AreaLight, Attenuation, DirectionalLight, MeshAreaLight, Mesh, PointLight, SpotLight, Phong, Scene, concrete
 from ._load import _mitsuba_variant
 from ._plugins import register
 
@@ -172,7 +172,7 @@ def _pass_integrator(scene, lights, ambient=False, ambient_pass=False):
     if ambient_pass:
         return {"type": "direct", "emitter_samples": 0, "bsdf_samples": 1, "hide_emitters": True}
     chosen = [scene.lights[k] for k in lights]
-    areas = [light for light in chosen if isinstance(light, AreaLight)]
+    areas = [light for light in chosen if isinstance(light, AREA_LIGHTS)]
     return {
         "type": "direct",
         "emitter_samples": 1,
@@ -248,17 +248,22 @@ def _scene_dict(mi, scene, *, lights, ambient=False, ambient_pass=False, spp=64,
     emitting = {}  # shape index -> light index
     names = {s.name: k for k, s in enumerate(scene.shapes) if s.name}
     for k, light in enumerate(scene.lights):
-        if isinstance(light, AreaLight) and light.shape:
+        if isinstance(light, AREA_LIGHTS) and light.shape:
             if light.shape not in names:
                 raise ValueError(
-                    f"scene.lights[{k}] is an AreaLight of shape {light.shape!r}, but the scene has no shape of "
+                    f"scene.lights[{k}] is an {type(light).__name__} of shape {light.shape!r}, but the scene has no shape of "
                     f"that name (shapes: {sorted(names)})"
                 )
             emitting[names[light.shape]] = k
 
     for k, shape in enumerate(scene.shapes):
         bsdf = _bsdf(shape.material, k, ambient_pass)
-        if k in emitting:
+        if k in emitting and isinstance(scene.lights[emitting[k]], MeshAreaLight):  # the shape's own mesh emits
+            j = emitting[k]
+            _check_mesh_coincides(shape, scene.lights[j], k, j)
+            emitter = _area_emitter(scene.lights[j], j) if j in lights else None
+            d[shape_keys[k]] = _mesh(mi, shape.mesh, shape_keys[k], bsdf, emitter)
+        elif k in emitting:
             j = emitting[k]
             light = scene.lights[j]
             _check_coincide(shape, light, k, j)
@@ -272,7 +277,13 @@ def _scene_dict(mi, scene, *, lights, ambient=False, ambient_pass=False, spp=64,
     for k in lights:
         light = scene.lights[k]
         key = _fresh(f"light_{k}", taken)
-        if isinstance(light, AreaLight):
+        if isinstance(light, MeshAreaLight):
+            if light.shape:
+                continue  # attached to its shape above
+            tri = _values(light.triangles, "MeshAreaLight.triangles").reshape(-1, 3)
+            mesh = Mesh(tri, np.arange(tri.shape[0]).reshape(-1, 3))
+            d[key] = _mesh(mi, mesh, key, {"type": "diffuse", "reflectance": _rgb(0.0, "black")}, _area_emitter(light, k))
+        elif isinstance(light, AreaLight):
             if light.shape:
                 continue  # attached to its shape above
             d[key] = {
@@ -341,10 +352,12 @@ def _bsdf(material, k, ambient_pass):
     }
 
 
-def _mesh(mi, mesh, name, bsdf):
-    """An ``mi.Mesh`` (current variant) of diffshade's vertices, faces and vertex normals, with ``bsdf``."""
+def _mesh(mi, mesh, name, bsdf, emitter=None):
+    """An ``mi.Mesh`` (current variant) of diffshade's vertices, faces and vertex normals, with ``bsdf`` (and ``emitter``)."""
     props = mi.Properties()
     props["bsdf"] = mi.load_dict(bsdf)
+    if emitter is not None:
+        props["emitter"] = mi.load_dict(emitter)
     m = mi.Mesh(name, mesh.num_vertices, mesh.num_faces, props, has_vertex_normals=True)
     params = mi.traverse(m)
     # the buffers' own array types: mi.Float in JIT variants, dr.scalar.ArrayXf in scalar ones
@@ -405,6 +418,19 @@ def _check_coincide(shape, light, k, j):
             f"scene.lights[{j}] is an AreaLight of shape {shape.name!r}, but that shape (scene.shapes[{k}]) is "
             "not exactly the light's parallelogram facing its normal; Mitsuba would emit from the whole shape. "
             "Make the shape ds.geometry.rectangle of the light's corners, or give the light shape=''"
+        )
+
+
+def _check_mesh_coincides(shape, light, k, j):
+    """The shape a MeshAreaLight names must be its triangles (Mitsuba emits from the whole shape, on its normals' side)."""
+    tri = _values(light.triangles, "MeshAreaLight.triangles")
+    mesh_tri = shape.mesh.vertices[shape.mesh.faces]
+    area = lambda t: 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1).sum()  # noqa: E731
+    if tri.shape != mesh_tri.shape or abs(area(tri) - area(mesh_tri)) > _COINCIDE_RTOL * area(tri):
+        raise ValueError(
+            f"scene.lights[{j}] is a MeshAreaLight of shape {shape.name!r}, but that shape (scene.shapes[{k}]) has "
+            f"{mesh_tri.shape[0]} triangles of another area than the light's {tri.shape[0]}; Mitsuba would emit from "
+            "the whole shape. Make the light MeshAreaLight.from_mesh of the shape's mesh, or give it shape=''"
         )
 
 

@@ -29,6 +29,8 @@ Mitsuba                      diffshade
                              visible, reflecting ``Shape`` named by ``AreaLight.shape``
 ``area`` on an obj/ply quad  the same (``AreaLight.from_mesh``): a mesh that is one
                              planar parallelogram, as a luminaire made in a modeller is
+``area`` on another mesh,    ``MeshAreaLight`` (``MeshAreaLight.from_mesh``): its triangles,
+a ``sphere`` or a ``cube``   sampled by area; the shape stays visible and reflecting
 ``perspective``              ``Camera`` (fov, fov_axis, to_world, film size and filter, clips)
 ==========================  =====================================================
 
@@ -57,7 +59,7 @@ import numpy as np
 
 from ..scene import Camera, ReconstructionFilter
 from ..scene import Mesh, icosphere, rectangle
-from ..scene import AmbientLight, AreaLight, Attenuation, DirectionalLight, PointLight, SpotLight
+from ..scene import AmbientLight, AreaLight, Attenuation, DirectionalLight, MeshAreaLight, PointLight, SpotLight
 from ..scene import Phong, lambertian
 from ..scene import Scene, Shape
 from ..scene import DEFAULT_SPHERE_LEVEL
@@ -76,11 +78,10 @@ SHAPE_TYPES = ("sphere", "rectangle", "cube", "obj", "ply")
 BSDF_TYPES = ("diffuse", "phong")
 EMITTER_TYPES = ("point", "attenuated_point", "spot", "directional", "constant", "area")
 
-#: The shapes an ``area`` emitter may sit on: diffshade's ``AreaLight`` is a parallelogram, so a
-#: ``rectangle``, or an ``obj``/``ply`` mesh that is one (``AreaLight.from_mesh``: a quad luminaire).
-AREA_HOSTS = ("rectangle", "obj", "ply")
-_AREA_HOSTS_RULE = ("diffshade's AreaLight is a parallelogram, so area emitters must sit on a 'rectangle' "
-                    "or on an obj/ply mesh that is one planar parallelogram (a quad)")
+#: The shapes an ``area`` emitter may sit on: a ``rectangle`` or an obj/ply quad (an ``AreaLight``,
+#: ``AreaLight.from_mesh``), any other obj/ply mesh, a ``sphere`` or a ``cube`` (a ``MeshAreaLight``).
+AREA_HOSTS = ("rectangle", "obj", "ply", "sphere", "cube", "mesh")
+_AREA_HOSTS_RULE = f"area emitters may sit on the shapes {AREA_HOSTS}"
 SENSOR_TYPES = ("perspective",)
 
 # Textures that are one colour everywhere (value read as ``<name>.value``).
@@ -593,7 +594,9 @@ class _Converter:
                     f"{what} has an anisotropic scale in its to_world (scale factors {scales.tolist()}); "
                     "an ellipsoid is not supported: use a mesh (obj/ply)"
                 )
-            return icosphere(m[:3, 3], float(scales.mean()), level=self.sphere_level)
+            mesh = icosphere(m[:3, 3], float(scales.mean()), level=self.sphere_level)
+            self.mesh_emitter(obj, mesh.vertices, mesh.faces, None, name, False)
+            return mesh
         if kind == "rectangle":
             m = _matrix(params["to_world"])
             mesh = rectangle(m, resolution=self.rectangle_resolution)
@@ -605,9 +608,6 @@ class _Converter:
                 )
             return _flip(mesh) if flipped else mesh
         if kind in ("cube", "obj", "ply", "mesh"):
-            emitter = obj.emitter()
-            if emitter is not None and kind == "cube":
-                raise ValueError(f"unsupported area emitter on {what}: {_AREA_HOSTS_RULE}")
             vertices = _floats(obj.vertex_positions_buffer()).reshape(-1, 3)
             faces = np.asarray(obj.faces_buffer(), dtype=np.int64).reshape(-1, 3)
             normals = None
@@ -618,16 +618,21 @@ class _Converter:
                 # every face its own corners, whose diffshade normals are then the face's.
                 vertices, faces = vertices[faces].reshape(-1, 3), np.arange(3 * len(faces)).reshape(-1, 3)
             mesh = Mesh(vertices, faces, normals)
-            if emitter is not None:
-                try:
-                    self.area_lights[emitter.ptr] = AreaLight.from_mesh(
-                        vertices, faces, normals, intensity=self.value(emitter, "radiance", "emitter"),
-                        samples=self.area_samples, shape=name, flip_normals=flipped,
-                    )
-                except ValueError as e:
-                    raise ValueError(f"unsupported area emitter on {what}: {e}; {_AREA_HOSTS_RULE}") from e
+            self.mesh_emitter(obj, vertices, faces, normals, name, flipped)
             return _flip(mesh) if flipped else mesh
         raise ValueError(f"unsupported {what}; diffshade understands shapes {SHAPE_TYPES}")
+
+    def mesh_emitter(self, obj, vertices, faces, normals, name, flipped) -> None:
+        """The area light of mesh shape ``obj``, if it has one: a parallelogram's ``AreaLight``, else a ``MeshAreaLight``."""
+        emitter = obj.emitter()
+        if emitter is None:
+            return
+        common = dict(intensity=self.value(emitter, "radiance", "emitter"), samples=self.area_samples, shape=name)
+        try:  # a quad luminaire: the exact parallelogram (its diffuse term and sampling as a rectangle's)
+            light = AreaLight.from_mesh(vertices, faces, normals, flip_normals=flipped, **common)
+        except ValueError:
+            light = MeshAreaLight.from_mesh(vertices, faces, normals, flip_normals=flipped, **common)
+        self.area_lights[emitter.ptr] = light
 
     # -- materials ---------------------------------------------------------
 

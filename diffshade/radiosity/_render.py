@@ -47,7 +47,7 @@ import numpy as np
 from .._validate import check_memory, positive_int, shading_dtype
 from ..render import Film, cast_floats
 from ..scene import as_rfilter
-from ..scene import AreaLight, Scene
+from ..scene import AREA_LIGHTS, Scene
 from ..visibility import GBuffer, gbuffer, scene_geometry, take_samples
 from ._form_factors import AbstractFormFactorMethod, as_form_factor_method, form_factor_matrix
 from ._patches import locate, make_patches
@@ -187,7 +187,7 @@ def _check_scene(scene: Scene):
     if not isinstance(scene, Scene):
         raise TypeError(f"radiosity.prepare takes a diffshade Scene, got {type(scene).__name__}")
     for k, light in enumerate(scene.lights):
-        if not isinstance(light, AreaLight):
+        if not isinstance(light, AREA_LIGHTS):
             raise ValueError(
                 f"radiosity simulates diffuse transport between surfaces: light {k} is a "
                 f"{type(light).__name__}, which has no surface; use area lights (Mitsuba 'area' emitters)"

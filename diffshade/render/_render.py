@@ -31,7 +31,7 @@ import numpy as np
 
 from .._validate import positive_int, shading_dtype
 from .._xla import device_array, enable_compilation_cache
-from ..scene import AreaLight, ReconstructionFilter, as_rfilter
+from ..scene import AREA_LIGHTS, ReconstructionFilter, as_rfilter
 from ..scene import EFFECTS, TERM_COEFFICIENTS, Scene, ShadingParams, effects as scene_effects, shading_terms
 from ..shading import SHADING_ALGORITHMS, shade_components, shading_points
 from ..visibility import GEOMETRY_BACKENDS, GBuffer, SceneGeometry, gbuffer, scene_geometry, shadow_visibility
@@ -377,7 +377,7 @@ def prepare(
     if "area" in effects:
         names = [s.name for s in scene.shapes]
         emitters = tuple(
-            (k, names.index(light.shape)) for k, light in enumerate(scene.lights) if isinstance(light, AreaLight) and light.shape
+            (k, names.index(light.shape)) for k, light in enumerate(scene.lights) if isinstance(light, AREA_LIGHTS) and light.shape
         )
     return Renderer(
         gbuffer=gbuf,

@@ -23,7 +23,9 @@ from .camera import FILTER_KINDS as FILTER_KINDS, Camera as Camera, Reconstructi
 from .lights import (
     AbstractLight as AbstractLight,
     AmbientLight as AmbientLight,
+    AREA_LIGHTS as AREA_LIGHTS,
     AreaLight as AreaLight,
+    MeshAreaLight as MeshAreaLight,
     Attenuation as Attenuation,
     DepthCue as DepthCue,
     DirectionalLight as DirectionalLight,

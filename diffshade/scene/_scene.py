@@ -38,7 +38,7 @@ import equinox as eqx
 import numpy as np
 
 from .camera import Camera
-from .lights import AbstractLight, AmbientLight, AreaLight, DepthCue, concrete
+from .lights import AREA_LIGHTS, AbstractLight, AmbientLight, DepthCue, concrete
 from .materials import Phong
 from .mesh import Mesh
 
@@ -120,8 +120,8 @@ class Scene(eqx.Module):
         if len(names) != len(set(names)):
             raise ValueError(f"Scene: shape names must be unique, got {names}")
         for light in lights:
-            if isinstance(light, AreaLight) and light.shape and light.shape not in names:
-                raise ValueError(f"AreaLight.shape {light.shape!r} names no shape of the scene (shape names: {names})")
+            if isinstance(light, AREA_LIGHTS) and light.shape and light.shape not in names:
+                raise ValueError(f"{type(light).__name__}.shape {light.shape!r} names no shape of the scene (shape names: {names})")
         self.camera, self.shapes, self.lights = camera, shapes, lights
         self.ambient, self.depth_cue = ambient, depth_cue
 

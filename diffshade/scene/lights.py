@@ -11,7 +11,10 @@ An ``AreaLight`` (Mitsuba's ``area`` emitter on a ``rectangle``) is not a delta
 light: it answers the same question once per sample point of its surface
 (``illuminate_samples``), each sample acting as a point light, and it also
 exposes its corners so that shading/illumination.py can integrate its diffuse term
-exactly (Lambert's polygon formula).
+exactly (Lambert's polygon formula). A ``MeshAreaLight`` is the same for an
+emitting triangle mesh (``area`` on an obj/ply mesh, a ``sphere`` or a ``cube``):
+its samples are spread over the triangles by area, and its exact diffuse term
+is Lambert's formula summed over its triangles.
 
 Every field that is a number is a differentiable leaf; what selects code paths
 (the spot profile) is static. Construction validates values (negative
@@ -42,6 +45,8 @@ __all__ = [
     "PointLight",
     "SpotLight",
     "AreaLight",
+    "MeshAreaLight",
+    "AREA_LIGHTS",
     "Attenuation",
     "DepthCue",
     "AbstractLight",
@@ -357,7 +362,34 @@ class SpotLight(AbstractLight):
 PARALLELOGRAM_RTOL = 1e-6
 
 
-class AreaLight(AbstractLight):
+def _set_emitter_fields(light, intensity, samples, shape) -> None:
+    """An area light's ``intensity`` (L_e), ``samples`` (checked by the caller) and ``shape``, checked and set."""
+    name = type(light).__name__
+    if not isinstance(shape, str):
+        raise ValueError(f"{name}.shape must be a shape name (str), got {type(shape).__name__}")
+    light.intensity = nonnegative(rgb(intensity, f"{name}.intensity"), f"{name}.intensity")
+    light.samples = int(samples)
+    light.shape = shape
+
+
+class AbstractAreaLight(AbstractLight):
+    """A light with a surface: ``samples`` points on it, each a point light (``illuminate_samples``)."""
+
+    samples: eqx.AbstractVar[int]
+
+    @property
+    def num_samples(self) -> int:
+        return self.samples
+
+    def illuminate(self, p):
+        raise TypeError(f"{type(self).__name__} has many samples: use illuminate_samples(p) (or the exact diffuse formula)")
+
+    @property
+    def effects(self):
+        return frozenset({"area"})
+
+
+class AreaLight(AbstractAreaLight):
     """A one-sided emitting parallelogram of radiance ``L_e`` (Mitsuba's ``area`` on a ``rectangle``).
 
     ``vertices`` (4, 3) are counter-clockwise seen from the emitting side, so the
@@ -416,12 +448,8 @@ class AreaLight(AbstractLight):
         k = int(round(np.sqrt(int(samples)))) if samples > 0 else 0
         if samples < 1 or k * k != samples:
             raise ValueError(f"AreaLight.samples must be a perfect square k^2 >= 1 (1, 4, 9, 16, ...), got {samples}")
-        if not isinstance(shape, str):
-            raise ValueError(f"AreaLight.shape must be a shape name (str), got {type(shape).__name__}")
         self.vertices = v
-        self.intensity = nonnegative(rgb(intensity, "AreaLight.intensity"), "AreaLight.intensity")
-        self.samples = int(samples)
-        self.shape = shape
+        _set_emitter_fields(self, intensity, samples, shape)
 
     @classmethod
     def from_to_world(cls, to_world, intensity=1.0, samples=16, shape="", *, flip_normals=False):
@@ -503,10 +531,6 @@ class AreaLight(AbstractLight):
         return cls(c, intensity=intensity, samples=samples, shape=shape)
 
     @property
-    def num_samples(self) -> int:
-        return self.samples
-
-    @property
     def edges(self):
         """``(v1 - v0, v3 - v0)``: the parallelogram's two spanning edges."""
         return self.vertices[1] - self.vertices[0], self.vertices[3] - self.vertices[0]
@@ -530,9 +554,6 @@ class AreaLight(AbstractLight):
         e1, e2 = self.edges
         return self.vertices[0] + a.reshape(-1, 1) * e1 + b.reshape(-1, 1) * e2
 
-    def illuminate(self, p):
-        raise TypeError("AreaLight has many samples: use illuminate_samples(p) (or the exact diffuse formula)")
-
     shadow_fields: ClassVar[tuple] = ("vertices",)
 
     def shadow_targets(self) -> ShadowTargets:
@@ -552,10 +573,6 @@ class AreaLight(AbstractLight):
         cos_emit = clamp_min(-dot3(l_hat, self.normal), 0.0)
         weight = cos_emit * (self.area / (self.samples * jnp.pi)) / (r * r)
         return l_hat, weight[:, None] * self.intensity
-
-    @property
-    def effects(self):
-        return frozenset({"area"})
 
 
 class DepthCue(eqx.Module):
@@ -590,3 +607,146 @@ class DepthCue(eqx.Module):
         s = jnp.clip((d - self.near) / (self.far - self.near), 0.0, 1.0)
         return self.alpha_near + s * (self.alpha_far - self.alpha_near)
 
+
+#: The golden ratio's fractional part: the second coordinate of ``MeshAreaLight``'s samples.
+_GOLDEN = 0.6180339887498949
+
+
+def _morton_order(points, bits: int = 10) -> np.ndarray:
+    """The permutation that sorts ``points`` (N, 3) along the Z-order curve of their bounding box."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    q = ((points - lo) / np.where(hi > lo, hi - lo, 1.0) * (2**bits - 1)).astype(np.int64)
+    code = np.zeros(points.shape[0], dtype=np.int64)
+    for b in range(bits):
+        for axis in range(3):
+            code |= ((q[:, axis] >> b) & 1) << (3 * b + axis)
+    return np.argsort(code, kind="stable")
+
+
+class MeshAreaLight(AbstractAreaLight):
+    """A one-sided emitting triangle mesh of radiance ``L_e`` (Mitsuba's ``area`` on an obj/ply mesh, a sphere, a cube).
+
+    ``triangles`` (T, 3, 3) are each counter-clockwise seen from their emitting
+    side, so triangle ``t`` emits along ``normalize((b - a) x (c - a))``;
+    ``intensity`` is the emitted radiance ``L_e`` (RGB), as for ``AreaLight``,
+    whose units and per-sample formula this light shares: sample ``j`` of ``S``
+    acts as a point light ``I_p,j = L_e max(0, cos theta'_j) (A / S) / pi``
+    (``A`` the total area, ``theta'_j`` at the sample's triangle).
+
+    Sampling is deterministic and stratified by area: sample ``j`` sits at
+    ``u_j = (j + 1/2) / S`` of the mesh's cumulative area, in the triangle
+    whose share holds ``u_j``, at the point of that triangle given by ``u_j``'s
+    place within the share and by ``frac(j phi)`` (the golden ratio), folded
+    into the triangle (an area-preserving map of the unit square). Every sample
+    stands for the same area ``A / S``, so a triangle gets samples in
+    proportion to its area, and the sum converges to the integral as ``S``
+    grows (no noise; a triangle smaller than ``A / S`` may get none). The
+    triangles are kept in the Morton (Z-curve) order of their centroids, so
+    that an even spread along the cumulative area is an even spread over the
+    surface: in a mesh's own face order (an icosphere's is by subdivision),
+    every 20th triangle can be the same corner of each parent, and 1024
+    samples on a level-5 sphere were 49% off.
+
+    ``shape`` (static) names the scene ``Shape`` that is the light's visible
+    surface, as for ``AreaLight``. The triangles are fixed in a fit (the
+    geometry stage traces shadow rays to the samples); ``intensity`` is
+    differentiable.
+    """
+
+    triangles: jnp.ndarray
+    intensity: jnp.ndarray
+    samples: int = eqx.field(static=True)
+    shape: str = eqx.field(static=True)
+
+    def __init__(self, triangles, intensity=1.0, samples=16, shape=""):
+        t = as_float(triangles)
+        if t.ndim != 3 or t.shape[1:] != (3, 3) or t.shape[0] < 1:
+            raise ValueError(f"MeshAreaLight.triangles must have shape (T, 3, 3) with T >= 1, got shape {t.shape}")
+        c = concrete(t)
+        if c is not None:
+            if not np.all(np.isfinite(c)):
+                raise ValueError("MeshAreaLight.triangles must be finite (NaN or infinite coordinates)")
+            twice = np.linalg.norm(np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]), axis=1)
+            if not twice.sum() > 0.0:
+                raise ValueError("MeshAreaLight.triangles span zero area: nothing would emit")
+            t = t[_morton_order(c.mean(axis=1))]
+        if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1:
+            raise ValueError(f"MeshAreaLight.samples must be an integer >= 1, got {samples!r}")
+        self.triangles = t
+        _set_emitter_fields(self, intensity, samples, shape)
+
+    @classmethod
+    def from_mesh(cls, vertices, faces, normals=None, intensity=1.0, samples=16, shape="", *, flip_normals=False):
+        """The triangles of a mesh as an emitter, each turned to emit on its shading normals' side.
+
+        Mitsuba's area emitter emits on the side of the shading normal: where a
+        triangle's vertex ``normals`` point against its winding on average, it
+        is taken the other way round; ``flip_normals`` turns every triangle.
+        """
+        v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+        f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+        tri = v[f]
+        if normals is not None:
+            geometric = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+            shading = np.asarray(normals, dtype=np.float64).reshape(-1, 3)[f].sum(axis=1)
+            against = np.einsum("tc,tc->t", geometric, shading) < 0.0
+            tri[against] = tri[against][:, [0, 2, 1]]
+        if flip_normals:
+            tri = tri[:, [0, 2, 1]]
+        return cls(tri, intensity=intensity, samples=samples, shape=shape)
+
+    @property
+    def normals(self):
+        """(T, 3) the triangles' unit emitting normals."""
+        t = self.triangles
+        return safe_normalize(cross3(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]))
+
+    @property
+    def areas(self):
+        """(T,) the triangles' areas."""
+        t = self.triangles
+        return 0.5 * safe_norm(cross3(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]))
+
+    @property
+    def area(self):
+        return jnp.sum(self.areas)
+
+    def _samples(self):
+        """``(points (S, 3), index (S,) of each one's triangle)`` (the class docstring's layout)."""
+        t, areas = self.triangles, self.areas
+        S = self.samples
+        j = jnp.arange(S, dtype=t.dtype)
+        u = (j + 0.5) / S
+        cdf = jnp.cumsum(areas) / jnp.sum(areas)
+        k = jnp.clip(jnp.searchsorted(cdf, u, side="right"), 0, t.shape[0] - 1)
+        lo = jnp.concatenate([jnp.zeros(1, t.dtype), cdf])[k]
+        r = jnp.clip((u - lo) / clamp_min(cdf[k] - lo, 1e-300), 0.0, 1.0)
+        w = jnp.mod(j * _GOLDEN, 1.0)
+        fold = r + w > 1.0
+        r, w = jnp.where(fold, 1.0 - r, r), jnp.where(fold, 1.0 - w, w)
+        a = t[k, 0]
+        return a + r[:, None] * (t[k, 1] - a) + w[:, None] * (t[k, 2] - a), k
+
+    def sample_points(self):
+        """The ``S`` sample points (S, 3)."""
+        return self._samples()[0]
+
+    shadow_fields: ClassVar[tuple] = ("triangles",)
+
+    def shadow_targets(self) -> ShadowTargets:
+        """Its sample points, per sample (a sample facing away weighs 0: its ray is traced all the same)."""
+        return ShadowTargets(np.asarray(self.sample_points(), dtype=np.float64), sampled=True)
+
+    def illuminate_samples(self, p):
+        """Per sample: the unit direction to it (S, 3) and ``I_p,j / r_j^2`` (S, 3), as ``AreaLight.illuminate_samples``."""
+        points, k = self._samples()
+        to_light = points - p
+        l_hat = safe_normalize(to_light)
+        r = clamp_min(safe_norm(to_light), MIN_LIGHT_DISTANCE)
+        cos_emit = clamp_min(-dot3(l_hat, self.normals[k]), 0.0)
+        weight = cos_emit * (self.area / (self.samples * jnp.pi)) / (r * r)
+        return l_hat, weight[:, None] * self.intensity
+
+
+#: The lights with a surface (sampled, with radiance ``L_e``; radiosity's emitters).
+AREA_LIGHTS = (AbstractAreaLight,)

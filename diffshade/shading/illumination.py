@@ -47,7 +47,7 @@ import jax.numpy as jnp
 
 from .._lambert import components, projected_solid_angle
 from .._numerics import clamp_min, dot3, safe_norm, safe_normalize, safe_pow
-from ..scene import AreaLight
+from ..scene import AREA_LIGHTS, MeshAreaLight
 
 __all__ = ["local_illumination", "specular_lobe", "apply_depth_cue", "lambert_polygon"]
 
@@ -127,7 +127,7 @@ def local_illumination(p, n_hat, eye, material, lights, ambient, depth_cue, effe
     if want_diffuse or want_specular:
         for k, light in enumerate(lights):
             vis = None if visibility is None else visibility[k]
-            if isinstance(light, AreaLight):
+            if isinstance(light, AREA_LIGHTS):
                 if "area" not in effects:
                     continue
                 d, s = _area_light(p, n_hat, v_hat, material, light, vis, effects)
@@ -149,12 +149,15 @@ def local_illumination(p, n_hat, eye, material, lights, ambient, depth_cue, effe
 
 
 def _area_light(p, n_hat, v_hat, material, light, vis, effects):
-    """Diffuse and specular from one ``AreaLight`` at ``p``: sampled sums, or the exact diffuse."""
+    """Diffuse and specular from one area light (``AREA_LIGHTS``) at ``p``: sampled sums, or the exact diffuse."""
     zero = jnp.zeros(3, dtype=p.dtype)
     diff, spec = zero, zero
     sampled_diffuse = "diffuse" in effects and "shadows" in effects
     if "diffuse" in effects and not sampled_diffuse:
-        factor = lambert_polygon(p, n_hat, light.vertices, light.normal)
+        if isinstance(light, MeshAreaLight):  # Lambert's formula per triangle, summed
+            factor = jnp.sum(jax.vmap(lambda t, n: lambert_polygon(p, n_hat, t, n))(light.triangles, light.normals))
+        else:
+            factor = lambert_polygon(p, n_hat, light.vertices, light.normal)
         diff = light.intensity * material.kd * (factor / jnp.pi)
     if sampled_diffuse or "specular" in effects:
         l_hat, intensity = light.illuminate_samples(p)  # (S, 3) each
