@@ -37,6 +37,7 @@ import importlib.util
 import inspect
 import itertools
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -134,8 +135,10 @@ def run_cases(module, keyword=None):
         for name, fn in comparison_tests(module, keyword):
             for params in parameter_sets(fn):
                 before, t0 = len(rows), time.perf_counter()
+                # a test that writes files (an obj it loads) gets a fresh folder, as pytest's tmp_path
+                extra = {"tmp_path": Path(tempfile.mkdtemp())} if "tmp_path" in inspect.signature(fn).parameters else {}
                 try:
-                    fn(**params)
+                    fn(**params, **extra)
                 except AssertionError as e:  # an assertion of the test itself, outside _check
                     if len(rows) == before:
                         rows.append({"label": f"{name}{params}", "passed": False, "message": str(e).splitlines()[0]})
