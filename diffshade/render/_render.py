@@ -263,7 +263,7 @@ def _moved_lights(renderer: Renderer, params: ShadingParams) -> list:
 
 def _missing_terms(effects, params: ShadingParams) -> list:
     """The terms ``params`` call for (named with their coefficient) that ``effects`` leaves out."""
-    called = shading_terms(params, traced_nonzero=False)
+    called = shading_terms(params, traced_nonzero=False, known=effects)
     return [t if TERM_COEFFICIENTS[t] is None else f"{t} ({TERM_COEFFICIENTS[t]})" for t in sorted(called - effects)]
 
 

@@ -184,24 +184,27 @@ def _is_fitted(fitted, field: str) -> bool:
 TERM_COEFFICIENTS = {"ambient": "ka", "diffuse": "kd", "specular": "ks", "depth_cue": None}
 
 
-def shading_terms(params: ShadingParams, fitted=(), traced_nonzero: bool = True) -> frozenset:
+def shading_terms(params: ShadingParams, fitted=(), traced_nonzero: bool = True, known=frozenset()) -> frozenset:
     """The terms of ``TERM_COEFFICIENTS`` that shading values ``params`` call for, with the names in ``fitted`` varying.
 
     A term is left out only when it is *exactly* zero and not fitted: fitting
     ``ks`` of a material whose ``ks`` starts at 0 keeps ``specular``. A traced
     value counts as ``traced_nonzero`` (``effects`` keeps its term; a renderer's
-    per-call check, which cannot know it, does not refuse it).
+    per-call check, which cannot know it, does not refuse it). Terms in
+    ``known`` are not looked at (their values are not read; they are not in the
+    result): a renderer's check asks only about the terms it lacks, since
+    reading a value off the device costs microseconds per field.
     """
     nonzero = lambda x: _nonzero(x, traced_nonzero)  # noqa: E731
     mats, amb = params.materials, params.ambient
     out = set()
-    if amb is not None and (nonzero(amb.intensity) or _is_fitted(fitted, "intensity")):
+    if "ambient" not in known and amb is not None and (nonzero(amb.intensity) or _is_fitted(fitted, "intensity")):
         if any(nonzero(m.ka) for m in mats) or _is_fitted(fitted, "ka"):
             out.add("ambient")
     if params.lights:
         for term in ("diffuse", "specular"):
             k = TERM_COEFFICIENTS[term]
-            if any(nonzero(getattr(m, k)) for m in mats) or _is_fitted(fitted, k):
+            if term not in known and (any(nonzero(getattr(m, k)) for m in mats) or _is_fitted(fitted, k)):
                 out.add(term)
     if params.depth_cue is not None:
         out.add("depth_cue")
