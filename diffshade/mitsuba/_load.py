@@ -80,7 +80,7 @@ EMITTER_TYPES = ("point", "attenuated_point", "spot", "directional", "constant",
 
 #: The shapes an ``area`` emitter may sit on: a ``rectangle`` or an obj/ply quad (an ``AreaLight``,
 #: ``AreaLight.from_mesh``), any other obj/ply mesh, a ``sphere`` or a ``cube`` (a ``MeshAreaLight``).
-AREA_HOSTS = ("rectangle", "obj", "ply", "sphere", "cube", "mesh")
+AREA_HOSTS = SHAPE_TYPES + ("mesh",)
 _AREA_HOSTS_RULE = f"area emitters may sit on the shapes {AREA_HOSTS}"
 SENSOR_TYPES = ("perspective",)
 

@@ -373,9 +373,17 @@ def _set_emitter_fields(light, intensity, samples, shape) -> None:
 
 
 class AbstractAreaLight(AbstractLight):
-    """A light with a surface: ``samples`` points on it, each a point light (``illuminate_samples``)."""
+    """A light with a surface: ``samples`` points on it, each a point light (``illuminate_samples``).
+
+    ``polygons() -> (corners (K, k, 3), normals (K, 3))``: its surface as ``K``
+    one-sided convex polygons, counter-clockwise about their emitting normals,
+    over which shading integrates the diffuse term exactly (Lambert's formula).
+    """
 
     samples: eqx.AbstractVar[int]
+
+    def polygons(self):
+        raise NotImplementedError
 
     @property
     def num_samples(self) -> int:
@@ -545,6 +553,10 @@ class AreaLight(AbstractAreaLight):
     def area(self):
         e1, e2 = self.edges
         return safe_norm(cross3(e1, e2))
+
+    def polygons(self):
+        """One polygon, the parallelogram: ``(vertices[None], normal[None])``."""
+        return self.vertices[None], self.normal[None]
 
     def sample_points(self):
         """The ``S = k^2`` cell centres (S, 3), row-major in (v1 - v0, v3 - v0)."""
@@ -726,6 +738,10 @@ class MeshAreaLight(AbstractAreaLight):
         r, w = jnp.where(fold, 1.0 - r, r), jnp.where(fold, 1.0 - w, w)
         a = t[k, 0]
         return a + r[:, None] * (t[k, 1] - a) + w[:, None] * (t[k, 2] - a), k
+
+    def polygons(self):
+        """Its triangles and their emitting normals."""
+        return self.triangles, self.normals
 
     def sample_points(self):
         """The ``S`` sample points (S, 3)."""

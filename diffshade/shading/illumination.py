@@ -47,7 +47,7 @@ import jax.numpy as jnp
 
 from .._lambert import components, projected_solid_angle
 from .._numerics import clamp_min, dot3, safe_norm, safe_normalize, safe_pow
-from ..scene import AREA_LIGHTS, MeshAreaLight
+from ..scene import AREA_LIGHTS
 
 __all__ = ["local_illumination", "specular_lobe", "apply_depth_cue", "lambert_polygon"]
 
@@ -154,10 +154,8 @@ def _area_light(p, n_hat, v_hat, material, light, vis, effects):
     diff, spec = zero, zero
     sampled_diffuse = "diffuse" in effects and "shadows" in effects
     if "diffuse" in effects and not sampled_diffuse:
-        if isinstance(light, MeshAreaLight):  # Lambert's formula per triangle, summed
-            factor = jnp.sum(jax.vmap(lambda t, n: lambert_polygon(p, n_hat, t, n))(light.triangles, light.normals))
-        else:
-            factor = lambert_polygon(p, n_hat, light.vertices, light.normal)
+        corners, normals = light.polygons()  # Lambert's formula per polygon, summed
+        factor = jnp.sum(jax.vmap(lambda c, n: lambert_polygon(p, n_hat, c, n))(corners, normals))
         diff = light.intensity * material.kd * (factor / jnp.pi)
     if sampled_diffuse or "specular" in effects:
         l_hat, intensity = light.illuminate_samples(p)  # (S, 3) each
