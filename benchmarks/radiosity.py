@@ -236,14 +236,18 @@ def _info(info):
     }
 
 
-def run_config(M, scene, truth, *, count, form_factors="contour", samples=4, resolution=64, repeats=2):
-    """Prepare (patches, form factors, G-buffer), solve directly, compare with the reference: one row."""
+def run_config(M, scene, truth, *, count, form_factors="contour", samples=4, resolution=64, repeats=2, gather=False):
+    """Prepare (patches, form factors, G-buffer), solve directly, compare with the reference: one row.
+
+    With ``gather``, the renderer also makes the final gather (the default
+    display), and the row has its errors and the seconds it added.
+    """
     import dataclasses
 
     np = M.np
     t0 = time.perf_counter()
     method = M.rad.Contour(samples=samples) if form_factors == "contour" else M.rad.Hemicube(resolution)
-    renderer, timings = M.rad.prepare_with_timings(scene, count=count, form_factors=method)
+    renderer, timings = M.rad.prepare_with_timings(scene, count=count, form_factors=method, gather=gather)
     prepare_s = time.perf_counter() - t0
     params = scene.params
     rho, W = renderer.reflectance(params), renderer.emission(params)
@@ -274,6 +278,11 @@ def run_config(M, scene, truth, *, count, form_factors="contour", samples=4, res
         "gouraud": truth.errors(gouraud),
         "flat": truth.errors(flat),
     }
+    if gather:
+        t0 = time.perf_counter()
+        image = M.np.asarray(renderer.gathered(params, B))
+        row["gather"] = truth.errors(image)
+        row["gather_display_s"] = time.perf_counter() - t0
     row["total_s"] = row["prepare_s"] + row["solve_warm_s"]
     return renderer, B, row
 
@@ -471,10 +480,12 @@ def tables(results: dict) -> dict[str, str]:
     out = {}
     rows = results["count"]
     out["radiosity-count"] = _table(
-        ["patches", "walls max err", "walls (flat)", "boxes max err", "image rel. RMSE", "unoccluded s", "visibility s",
+        ["patches", "walls max err", "walls (flat)", "boxes max err", "image rel. RMSE", "gather: walls",
+         "gather: boxes", "gather: RMSE", "unoccluded s", "visibility s", "G-buffer + gather s",
          "LU solve s (warm / first)", "LU GFLOP/s", "geometry + solve s", "load (1 min)"],
         [[r["patches"], _pct(r["gouraud"]["wall_max"]), _pct(r["flat"]["wall_max"]), _pct(r["gouraud"]["box_max"]),
-          _pct(r["gouraud"]["rel_rmse"]), _s(r["unoccluded_s"]), _s(r["visibility_s"]),
+          _pct(r["gouraud"]["rel_rmse"]), _pct(r["gather"]["wall_max"]), _pct(r["gather"]["box_max"]),
+          _pct(r["gather"]["rel_rmse"]), _s(r["unoccluded_s"]), _s(r["visibility_s"]), _s(r["gbuffer_s"]),
           f"{_s(r['solve_warm_s'])} / {_s(r['solve_first_s'])}", f"{r['lu_gflops']:.1f}", _s(r["total_s"]),
           "–" if r.get("loadavg_1min") is None else f"{r['loadavg_1min']:.1f}"]
          for r in rows],
@@ -573,10 +584,12 @@ def run(cfg):
         raise ValueError(f"sweep_count {cfg['sweep_count']} must be one of the counts {cfg['counts']}")
     for count in cfg["counts"]:
         repeats = 3 if count <= 2000 else 1  # LU at 4000+ patches takes seconds a call
-        renderer, B, row = run_config(M, scene, truth, count=count, samples=cfg["samples_default"], repeats=repeats)
+        renderer, B, row = run_config(M, scene, truth, count=count, samples=cfg["samples_default"], repeats=repeats,
+                                      gather=True)
         row["loadavg_1min"] = (M.load_average() or [None])[0]  # other work on a shared machine skews times
         results["count"].append(row)
-        log(f"  N={row['patches']}: walls {row['gouraud']['wall_max']:.2%} (flat {row['flat']['wall_max']:.2%}), "
+        log(f"  N={row['patches']}: walls {row['gouraud']['wall_max']:.2%} (flat {row['flat']['wall_max']:.2%}, "
+            f"gather {row['gather']['wall_max']:.2%}, its RMSE {row['gather']['rel_rmse']:.2%}), "
             f"boxes {row['gouraud']['box_max']:.2%}, rel RMSE {row['gouraud']['rel_rmse']:.2%}; "
             f"unoccluded {row['unoccluded_s']:.2f} s, visibility {row['visibility_s']:.2f} s, "
             f"LU {row['solve_warm_s']:.2f} s (first {row['solve_first_s']:.2f} s)")

@@ -1068,10 +1068,13 @@ def _rad_row(R, count):
 
 
 def t_radiosity_walls(R):
-    rows = [[r["patches"], f"{r['gouraud']['wall_max']:.1%}", f"{r['gouraud']['box_max']:.1%}",
-             sec(r["form_factors_s"]), sec(r["solve_warm_s"]), sec(r["total_s"])] for r in R["rad"]["count"]]
-    return table(["patches", "largest wall error", "largest box error", "form factors [s]", "LU solve [s]",
-                  "geometry + solve [s]"], rows)
+    rows = [[r["patches"], f"{r['gather']['wall_max']:.1%}", f"{r['gather']['box_max']:.1%}",
+             f"{r['gather']['rel_rmse']:.1%}", f"{r['gouraud']['wall_max']:.1%}", f"{r['gouraud']['rel_rmse']:.1%}",
+             sec(r["form_factors_s"]), sec(r["gbuffer_s"]), sec(r["solve_warm_s"]), sec(r["total_s"])]
+            for r in R["rad"]["count"]]
+    return table(["patches", "gather: largest wall error", "gather: largest box error", "gather: rel. RMSE",
+                  "Gouraud: largest wall error", "Gouraud: rel. RMSE", "form factors [s]", "G-buffer + gather [s]",
+                  "LU solve [s]", "geometry + solve [s]"], rows)
 
 
 # ----------------------------------------------------------------------------------
@@ -1487,6 +1490,15 @@ VALUES = {
     "rad.iterative_exponents": lambda R: _range([v["exponent"] for k, v in R["rad"]["analysis"]["power_laws"].items()
                                                  if k.startswith("solve_") and k != "solve_direct"], 1),
     "rad.minutes": lambda R: f"{R['rad']['total_seconds'] / 60:.1f}",
+    # the final gather at the default count (1000 patches)
+    "rad.patches_1000": lambda R: str(_rad_row(R, 1000)["patches"]),
+    "rad.gather_wall_1000": lambda R: f"{_rad_row(R, 1000)['gather']['wall_max']:.1%}",
+    "rad.gather_rmse_1000": lambda R: f"{_rad_row(R, 1000)['gather']['rel_rmse']:.1%}",
+    "rad.gouraud_wall_1000": lambda R: f"{_rad_row(R, 1000)['gouraud']['wall_max']:.1%}",
+    "rad.gouraud_rmse_1000": lambda R: f"{_rad_row(R, 1000)['gouraud']['rel_rmse']:.1%}",
+    "rad.total_s_1000": lambda R: f"{_rad_row(R, 1000)['total_s']:.1f}",
+    "rad.gather_wall_4000": lambda R: f"{_rad_row(R, 4000)['gather']['wall_max']:.1%}",
+    "rad.gather_rmse_4000": lambda R: f"{_rad_row(R, 4000)['gather']['rel_rmse']:.1%}",
     "acc.level5_phong_rel_rmse": lambda R: short(_tess(R["acc"], "icosphere", "phong", 50.0, _default_level(R["acc"]))[0]["rel_rmse"]),
 }
 

@@ -31,7 +31,14 @@ import jax.numpy as jnp
 
 from ._numerics import angle_over_sin, safe_div, safe_sqrt, safe_unit3
 
-__all__ = ["components", "projected_solid_angle"]
+__all__ = ["components", "projected_solid_angle", "PLANE_TOL"]
+
+#: A point counts as in front of a polygon only when its height above the
+#: polygon's plane exceeds ``PLANE_TOL (1 + |x|_1)`` (scene units): ~16 float32
+#: ulps at unit scale. Nearer, the heights of the corners are rounding noise and
+#: the value is 0, the limit of the projected solid angle of a polygon in the
+#: receiver's own plane.
+PLANE_TOL = 1e-6
 
 
 def components(a):
@@ -92,7 +99,8 @@ def projected_solid_angle(x, n, corners, front=None):
 
     Returns:
         The integral (``pi`` times the form factor from ``x`` to the polygon);
-        0 unless ``x`` is strictly in front of the polygon's plane.
+        0 unless ``x`` is in front of the polygon's plane by more than
+        ``PLANE_TOL (1 + |x|_1)``.
     """
     k = len(corners)
     rel = [_sub(v, x) for v in corners]  # corners relative to the receiver
@@ -113,5 +121,9 @@ def projected_solid_angle(x, n, corners, front=None):
         leaves_any = leaves_any | leaves
     total = total + jnp.where(leaves_any, _edge_term(q_exit, q_entry, n), 0.0)
     normal = _twice_area_vector(corners) if front is None else front
-    in_front = _dot(_sub(x, corners[0]), normal) > 0.0
+    # strictly in front by more than rounding: a point on the polygon's own plane (a pixel on
+    # the emitter itself) has all heights ~0, and the formula would read their signs' noise
+    height = _dot(_sub(x, corners[0]), normal)
+    scale = safe_sqrt(_dot(normal, normal)) * (1.0 + jnp.abs(x[0]) + jnp.abs(x[1]) + jnp.abs(x[2]))
+    in_front = height > PLANE_TOL * scale
     return jnp.where(in_front, 0.5 * total, 0.0)

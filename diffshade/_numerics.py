@@ -187,13 +187,19 @@ def angle_over_sin(s, c):
       gradient would cancel catastrophically.
     - ``c <= 0`` (antiparallel: the point lies on the edge's line between its
       ends, or a zero vector): ``gamma -> pi`` and the direction of ``a x b`` is
-      undefined, so the edge's contribution is undefined; this returns 0 there
-      (value and gradient finite), which drops that one edge.
+      undefined, so the edge's contribution is undefined; this returns 0 where
+      ``s < sqrt(eps) |c|`` (value and gradient finite), which drops that one
+      edge: nearer, the direction of ``a x b`` is rounding noise. Above that
+      the quotient is well conditioned (``gamma`` near ``pi``, not a difference
+      of near-equal terms) and is used as it is: a point 1e-4 from a polygon's
+      edge keeps that edge, whose term is most of the polygon's (a switch at
+      ``s < 1e-3 |c|`` for both signs of ``c`` once dropped it).
     """
     s = jnp.asarray(s)
     c = jnp.asarray(c, dtype=s.dtype)
-    series = s < ANGLE_SERIES_REL * jnp.abs(c)
-    near_zero = series | (s <= tiny(s) ** 0.25)
+    series = (c > 0) & (s < ANGLE_SERIES_REL * c)
+    antiparallel = (c <= 0) & (s < jnp.sqrt(jnp.finfo(s.dtype).eps) * jnp.abs(c))
+    near_zero = series | antiparallel | (s <= tiny(s) ** 0.25)
     direct = jnp.arctan2(jnp.where(near_zero, 1.0, s), jnp.where(near_zero, 1.0, c)) / jnp.where(near_zero, 1.0, s)
     c_safe = jnp.where(series & (c > 0), c, 1.0)
     x2 = (s / c_safe) ** 2

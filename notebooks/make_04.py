@@ -301,33 +301,36 @@ def wall_max(image):
 code(r"""
 COUNT = 2000
 (renderer, tm), t_prep = timed(rad.prepare_with_timings, scene, count=COUNT)
-(image_gouraud, t_first) = timed(renderer, scene.params)
-(image_gouraud, t_warm) = timed(renderer, scene.params)
-flat_renderer = dataclasses.replace(renderer, interpolate=False)
-image_flat = np.asarray(flat_renderer(scene.params))
+(image_gather, t_first) = timed(renderer, scene.params)  # the default: the per-pixel final gather
+(image_gather, t_warm) = timed(renderer, scene.params)
+B = renderer.radiosities(scene.params)[0]
+image_gouraud = np.asarray(renderer.display(B))  # the patches themselves, interpolated
+image_flat = np.asarray(dataclasses.replace(renderer, interpolate=False).display(B))
 print(f"{renderer.count} patches: prepare {t_prep:.1f} s (patches {tm.patches:.2f}, unoccluded form factors "
-      f"{tm.form_factors:.2f}, visibility {tm.visibility:.2f}, G-buffer {tm.gbuffer:.2f}); "
-      f"solve + display {t_warm:.2f} s ({t_first:.1f} s the first time, compiling)")
+      f"{tm.form_factors:.2f}, visibility {tm.visibility:.2f}, G-buffer and gather {tm.gbuffer:.2f}); "
+      f"solve + gather {t_warm:.2f} s ({t_first:.1f} s the first time, compiling)")
 
-errs_g, errs_f = shape_errors(image_gouraud), shape_errors(image_flat)
-print(f"\n{'shape':<11} {'flat (R, G, B)':>24} {'gouraud (R, G, B)':>24} {'ref. noise':>10}")
+errs_g, errs_f, errs_x = shape_errors(image_gouraud), shape_errors(image_flat), shape_errors(image_gather)
+print(f"\n{'shape':<11} {'flat (R, G, B)':>24} {'gouraud (R, G, B)':>24} {'gather (R, G, B)':>24} {'ref. noise':>10}")
 for n in SHAPES:
     fmt = lambda e: " ".join(f"{100 * x:+6.2f}%" for x in e)  # noqa: E731
-    print(f"{n:<11} {fmt(errs_f[n]):>24} {fmt(errs_g[n]):>24} {100 * noise[n].max():>9.2f}%")
-print(f"\nlargest wall error: flat {wall_max(image_flat):.2%}, gouraud {wall_max(image_gouraud):.2%} (goal: 3%)")
+    print(f"{n:<11} {fmt(errs_f[n]):>24} {fmt(errs_g[n]):>24} {fmt(errs_x[n]):>24} {100 * noise[n].max():>9.2f}%")
+print(f"\nlargest wall error: flat {wall_max(image_flat):.2%}, gouraud {wall_max(image_gouraud):.2%}, "
+      f"gather {wall_max(np.asarray(image_gather)):.2%}")
 """)
 
 code(r"""
 rel = np.full(mask.shape, np.nan)
-rel[mask] = (np.asarray(image_gouraud)[mask] - reference[mask]).sum(-1) / reference[mask].sum(-1)
-fig, axes = plt.subplots(1, 4, figsize=(13, 3.4))
-for ax, img, title in zip(axes, (reference, image_flat, image_gouraud),
-                          ("Mitsuba path tracer", f"radiosity, flat ({renderer.count} patches)", "radiosity, gouraud")):
+rel[mask] = (np.asarray(image_gather)[mask] - reference[mask]).sum(-1) / reference[mask].sum(-1)
+fig, axes = plt.subplots(1, 5, figsize=(16, 3.4))
+for ax, img, title in zip(axes, (reference, image_flat, image_gouraud, np.asarray(image_gather)),
+                          ("Mitsuba path tracer", f"radiosity, flat ({renderer.count} patches)", "radiosity, gouraud",
+                           "radiosity, final gather")):
     ax.imshow(srgb(img), interpolation="nearest")
     ax.set_title(title, fontsize=9)
-im = axes[3].imshow(rel, cmap="RdBu_r", vmin=-0.15, vmax=0.15, interpolation="nearest")
-axes[3].set_title("gouraud / Mitsuba - 1 (interior pixels)", fontsize=9)
-fig.colorbar(im, ax=axes[3], shrink=0.85)
+im = axes[4].imshow(rel, cmap="RdBu_r", vmin=-0.15, vmax=0.15, interpolation="nearest")
+axes[4].set_title("gather / Mitsuba - 1 (interior pixels)", fontsize=9)
+fig.colorbar(im, ax=axes[4], shrink=0.85)
 for ax in axes:
     ax.set_xticks([]), ax.set_yticks([])
 fig.tight_layout()
@@ -337,6 +340,12 @@ print(f"per-pixel relative difference on interior pixels: median {np.nanmedian(r
 """)
 
 md(r"""
+The final gather (the default) computes each pixel's light from the lights directly
+and gathers the patches' reflected light at the pixel's own point, with its own form
+factors and visibility: shadows, corners and contact lines are per pixel, and its
+errors are a fraction of the displays'. What it keeps is the patches' error in light
+reflected twice or more: still negative, about 2% on the walls at 1000 patches.
+
 Flat display shows the patches; Gouraud display hides them, but it averages each
 vertex over all the patches around it, including floor patches hidden under the
 boxes (dark) next to visible ones, so it darkens the floor near the contact lines
@@ -366,10 +375,11 @@ code(r"""
 study = []
 renderers = {COUNT: (renderer, tm, t_prep)}
 for count in (300, 1000):
-    (r, tm_r), t = timed(rad.prepare_with_timings, scene, count=count)
+    (r, tm_r), t = timed(rad.prepare_with_timings, scene, count=count, gather=False)  # the patches alone
     renderers[count] = (r, tm_r, t)
 for count in (300, 1000, COUNT):
     r, tm_r, t = renderers[count]
+    r = dataclasses.replace(r, gather=None, direct=None)  # the Gouraud display of the patches
     image = np.asarray(r(scene.params))
     B, t_solve = timed(lambda: r.radiosities(scene.params)[0])  # warm (compiled by the call above)
     study.append(dict(count=r.count, walls=wall_max(image), flat=wall_max(dataclasses.replace(r, interpolate=False)(scene.params)),

@@ -173,13 +173,13 @@ class TestLambertPolygon:
 # ---------------------------------------------------------------------------
 @jax.jit
 def _sampled_diffuse(p, n, light):
-    m = ds.Phong(kd=1.0, ks=0.0)
-    return local_illumination(p, n, jnp.full(3, 5.0), m, (light,), None, None, SAMPLED)[1]
+    l_hat, intensity = light.illuminate_samples(p)  # the samples' sum, which shadows and specular use
+    return jnp.sum(intensity * jnp.maximum(l_hat @ n, 0.0)[:, None], axis=0)
 
 
 def sampled_diffuse(p, n, light):
     d = _sampled_diffuse(jnp.asarray(p, dtype=jnp.float64), jnp.asarray(unit(n)), light)
-    return float(d[0]) * np.pi  # k_d L_e / pi * integral -> the integral
+    return float(d[0]) * np.pi  # L_e / pi * integral -> the integral
 
 
 @pytest.mark.parametrize("p, n", [((0.3, 0.2, 0.0), (0.3, 0.0, 1.0)), ((1.5, 0.2, 0.3), (0.0, 0.0, 1.0))])
@@ -206,6 +206,38 @@ def test_exact_diffuse_is_used_without_shadows():
     np.testing.assert_allclose(d, expected, rtol=1e-10)
 
 
+def test_shadowed_diffuse_is_the_exact_term_times_the_visible_share():
+    """With shadows, the diffuse term is Lambert's exact formula scaled by the samples' visible share.
+
+    References: the quadrature of the unshadowed integral (wholly visible), 0
+    (wholly hidden), and, with samples blocked, the exact term times
+    ``sum_visible w_j / sum_all w_j`` with ``w_j`` each sample's unshadowed
+    contribution computed here from ``illuminate_samples``. Its gradient with
+    respect to the point matches float64 central differences.
+    """
+    p, n = np.array([0.3, 0.2, 0.0]), unit((0.3, 0.0, 1.0))
+    light = ds.AreaLight(SQUARE_DOWN, intensity=(1.0, 2.0, 0.5), samples=16)
+    m = ds.Phong(kd=(0.6, 0.5, 0.4))
+
+    def diffuse(point, vis):
+        return local_illumination(point, jnp.asarray(n), jnp.full(3, 5.0), m, (light,), None, None, SAMPLED, (vis,))[1]
+
+    exact = np.array([0.6, 1.0, 0.2]) / np.pi * quadrature(p, n, SQUARE_DOWN, 400)
+    np.testing.assert_allclose(diffuse(jnp.asarray(p), jnp.ones(16)), exact, rtol=1e-10)
+    np.testing.assert_allclose(diffuse(jnp.asarray(p), jnp.zeros(16)), 0.0, atol=0.0)
+    vis = jnp.asarray((np.arange(16) % 3 == 0).astype(np.float64))
+    l_hat, intensity = light.illuminate_samples(jnp.asarray(p))
+    w = np.asarray(intensity[:, 0] * jnp.maximum(l_hat @ jnp.asarray(n), 0.0))
+    share = float(np.sum(w * np.asarray(vis)) / np.sum(w))
+    assert 0.2 < share < 0.5
+    np.testing.assert_allclose(diffuse(jnp.asarray(p), vis), exact * share, rtol=1e-10)
+    g = jax.grad(lambda q: diffuse(q, vis)[1])(jnp.asarray(p))
+    h = 1e-6
+    fd = [(float(diffuse(jnp.asarray(p + h * e), vis)[1]) - float(diffuse(jnp.asarray(p - h * e), vis)[1])) / (2 * h)
+          for e in np.eye(3)]
+    np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-9)
+
+
 @pytest.mark.parametrize("form", ["classic", "modified", "blinn"])
 def test_one_sample_is_a_point_light(form):
     # Units: sample j acts as a point light of I_p = L_e cos(theta') A / (S pi) at its position.
@@ -221,23 +253,29 @@ def test_one_sample_is_a_point_light(form):
     effects = frozenset({"diffuse", "specular", "area", "shadows"})
     got = local_illumination(jnp.asarray(p), jnp.asarray(n), jnp.asarray(eye), m, (light,), None, None, effects)
     ref = local_illumination(jnp.asarray(p), jnp.asarray(n), jnp.asarray(eye), m, (point,), None, None, effects)
-    for g, r in zip(got[1:], ref[1:]):
-        np.testing.assert_allclose(g, r, rtol=1e-12)
+    np.testing.assert_allclose(got[2], ref[2], rtol=1e-12)  # the specular term is the sampled sum
     assert float(got[2][0]) > 0.0  # the highlight is really there
+    # the diffuse term is exact (Lambert's formula times the visible share, here 1), not the one sample's
+    exact = 0.4 * np.array([3.0, 2.0, 1.0]) / np.pi * quadrature(p, n, np.asarray(light.vertices), 400)
+    np.testing.assert_allclose(got[1], exact, rtol=1e-9)
 
 
 def test_visibility_multiplies_each_sample():
-    # Half the samples blocked: the sampled sum over the visible half only.
+    # Half the samples blocked: the specular term is the sampled sum over the visible half only
+    # (classic Phong, written out here: k_s sum_j v_j I_j max(R_j . V, 0)^n, R_j = 2 (N . L_j) N - L_j).
     light = ds.AreaLight(SQUARE_DOWN, samples=16)
-    p, n = jnp.zeros(3), jnp.array([0.0, 0.0, 1.0])
+    p, n, eye = jnp.zeros(3), jnp.array([0.0, 0.0, 1.0]), np.array([0.4, 0.1, 3.0])
     m = ds.Phong(kd=1.0, ks=0.3, n=5.0)
     effects = frozenset({"diffuse", "specular", "area", "shadows"})
     vis = jnp.asarray((np.arange(16) % 2).astype(float))
-    _, d, s = local_illumination(p, n, jnp.full(3, 3.0), m, (light,), None, None, effects, (vis,))
-    l_hat, intensity = light.illuminate_samples(p)
-    cos = np.clip(np.asarray(l_hat) @ np.asarray(n), 0, None)
-    expected = np.sum(np.asarray(intensity)[:, 0] * cos * np.asarray(vis))
-    assert float(d[0]) == pytest.approx(expected, rel=1e-13)
+    _, _, s = local_illumination(p, n, jnp.asarray(eye), m, (light,), None, None, effects, (vis,))
+    l_hat, intensity = (np.asarray(a) for a in light.illuminate_samples(p))
+    cos = l_hat @ np.asarray(n)
+    r = 2.0 * cos[:, None] * np.asarray(n) - l_hat
+    lobe = np.where(cos > 0, np.clip(r @ unit(eye), 0, None) ** 5.0, 0.0)
+    expected = 0.3 * np.sum(intensity[:, 0] * lobe * np.asarray(vis))
+    assert expected > 0.0
+    assert float(s[0]) == pytest.approx(expected, rel=1e-12)
 
 
 # ---------------------------------------------------------------------------

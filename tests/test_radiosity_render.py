@@ -34,10 +34,15 @@ def _furnace(rho=0.5, le=2.0, width=24):
     return ds.Scene(camera, [ds.Shape(inside, ds.lambertian(rho), name="room")], [light])
 
 
-@pytest.mark.parametrize("shading", ["flat", "gouraud"])
+@pytest.mark.parametrize("shading", ["flat", "gouraud", "gather"])
 @pytest.mark.parametrize("rho", [0.5, 0.9])
 def test_furnace_image(shading, rho):
-    """Every pixel shows L_e / (1 - rho): the form factors' row sums (1 to ~1e-5) over 1 - rho."""
+    """Every pixel shows L_e / (1 - rho): the form factors' row sums (1 to ~1e-5) over 1 - rho.
+
+    With the gather, every sample's own form factors to the patches sum to 1 as
+    well, on the room's edges and corners too (where a point lies in the plane
+    of the wall it meets: ``_gather_points`` moves it into its own patch).
+    """
     scene = _furnace(rho)
     image = np.asarray(ds.render(scene, method="radiosity", shading=shading, count=300, samples=1))
     expected = 2.0 / (1.0 - rho)
@@ -98,7 +103,7 @@ def test_cornell_box_walls_match_mitsuba_and_converge(cornell, cornell_500, corn
     scene, refs = cornell
     fine_renderer = cornell_script["result"].renderers[0]
     assert fine_renderer.count > 3500 and not fine_renderer.interpolate
-    coarse = np.asarray(dataclasses.replace(cornell_500, interpolate=False)(scene.params))
+    coarse = np.asarray(dataclasses.replace(cornell_500, interpolate=False).display(cornell_500.radiosities(scene.params)[0]))
     fine = np.asarray(fine_renderer(scene.params))
     e_coarse, noise = _wall_errors(scene, coarse, refs)
     e_fine, _ = _wall_errors(scene, fine, refs)
@@ -108,6 +113,61 @@ def test_cornell_box_walls_match_mitsuba_and_converge(cornell, cornell_500, corn
     # discretisation error falls with patch size (measured, flat: worst wall 4.6% at 500, 0.91% at 4000;
     # the reference's noise 0.6%)
     assert max(e_fine.values()) < 0.5 * max(e_coarse.values()), (e_fine, e_coarse)
+
+
+@pytest.fixture(scope="module")
+def cornell_default(cornell):
+    """The Cornell box's radiosity renderer at the defaults (1000 patches, the final gather)."""
+    return rad.prepare(cornell[0])
+
+
+def test_final_gather_matches_mitsuba_far_better_than_the_patches(cornell, cornell_default):
+    """At the defaults, the final gather against Mitsuba's path tracer: walls within 2%, relative RMSE under 3%.
+
+    Measured (32^2, 1000 patches): worst wall 1.6% and RMSE 2.4% with the
+    gather, against 4.9% and 6.5% for the same solve shown Gouraud-style; the
+    reference's noise is under 1% (asserted in the test above). Every wall is
+    low: what is left is the patches' own error in the light reflected twice or
+    more (the one-bounce gather alone is within 0.9% of Mitsuba's depth-3 minus
+    depth-2 render on every wall). The issue's 1% on the walls is not met.
+    """
+    scene, refs = cornell
+    B, _ = cornell_default.radiosities(scene.params)
+    gathered = np.asarray(cornell_default(scene.params))
+    gouraud = np.asarray(cornell_default.display(B))
+    e_gather, _ = _wall_errors(scene, gathered, refs)
+    e_gouraud, _ = _wall_errors(scene, gouraud, refs)
+    mask = ds.metrics.scene_interior_mask(scene)
+    rmse = {name: ds.metrics.image_errors(img, refs[0], mask, reference2=refs[1]).rel_rmse
+            for name, img in (("gather", gathered), ("gouraud", gouraud))}
+    assert max(e_gather.values()) < 0.02, e_gather
+    assert max(e_gather.values()) < 0.5 * max(e_gouraud.values()), (e_gather, e_gouraud)
+    assert rmse["gather"] < 0.03 and rmse["gather"] < 0.5 * rmse["gouraud"], rmse
+
+
+def test_final_gather_is_finite_and_continuous_at_a_concave_corner_and_a_patch_border():
+    """Points approaching the line where two walls of a closed room meet, and points either side of a patch border.
+
+    Reference: closure. In a closed room the form factors from any point to all
+    patches sum to 1 (the hemisphere), however near the point is to the other
+    wall; a point 1e-4 from that wall once lost the wall's whole edge term
+    (``angle_over_sin`` dropped angles within 1e-3 of pi), and one on the line
+    lost the wall itself. Across a patch border the factors are the same on
+    either side to the step.
+    """
+    room = _furnace()
+    patches = rad.make_patches(room, count=300)
+    n = np.array([[1.0, 0.0, 0.0]])  # the wall x = -1, which meets the wall y = 1 at a concave edge
+    for h in (1e-1, 1e-3, 1e-4, 1e-5):  # nearer than PLANE_TOL, the renderer first moves the point (test_furnace_image)
+        G, _ = rad.gather_factors(np.array([[-1.0, 1.0 - h, 0.3]]), n, patches)
+        assert np.all(np.isfinite(G)) and abs(G.sum() - 1.0) < 1e-6, (h, G.sum())
+    # on a patch border of the wall x = -1 (a grid line of its patches) and 1e-9 either side
+    corners = patches.corners[np.abs(patches.normals[:, 0] - 1.0) < 1e-9]
+    y_border = float(np.unique(np.round(corners[..., 1], 12))[1])
+    rows = [rad.gather_factors(np.array([[-1.0, y_border + d, 0.1]]), n, patches)[0] for d in (-1e-9, 0.0, 1e-9)]
+    for r in rows[::2]:
+        np.testing.assert_allclose(r, rows[1], atol=1e-7)
+    assert abs(rows[1].sum() - 1.0) < 1e-6
 
 
 def test_image_gradient_matches_finite_differences(cornell, cornell_500):
@@ -188,7 +248,7 @@ def test_radiosity_bad_scenes():
     shiny = furnace.with_material("room", ds.Phong(kd=0.5, ks=0.2))
     with pytest.raises(ValueError, match="specular term"):
         rad.prepare(shiny)
-    with pytest.raises(ValueError, match="'flat' .* or 'gouraud'"):
+    with pytest.raises(ValueError, match="radiosity shading is 'gather' .* 'gouraud' .* or 'flat' .* got 'phong'"):
         ds.render(furnace, method="radiosity", shading="phong")
     with pytest.raises(ValueError, match="reflectances \\(kd\\) and area-light intensities, not \\['room.n'\\]"):
         ds.fit(furnace, np.ones((24, 24, 3)), ["room.n"], method="radiosity")

@@ -108,7 +108,7 @@ import numpy as np
 from .._validate import positive_int, positive_number, shading_dtype
 from .._xla import device_array, enable_compilation_cache
 from ..radiosity import prepare as prepare_radiosity
-from ..render import cast_floats, prepare
+from ..render import cast_floats, prepare, radiosity_display
 from ..scene import Scene
 from ._diagnostics import bound_sentences, diagnostics
 from ._loop import Pieces, Solver, Solve, solve, solver_from
@@ -187,13 +187,12 @@ def _renderers(opts: _Options, method, shading, supersample, backend, method_opt
         ]
     if method != "radiosity":
         raise ValueError(f"fit method must be 'raster' or 'radiosity', got {method!r}")
-    if shading not in (None, "flat", "gouraud"):
-        raise ValueError(f"radiosity fits use 'flat' or 'gouraud' shading, got {shading!r}")
+    display = radiosity_display(shading)
     bad = [n for n in opts.params if n.rpartition(".")[2] not in ("kd", "intensity")]
     if bad:
         raise ValueError(f"a radiosity fit recovers reflectances (kd) and area-light intensities, not {bad}")
     return [
-        prepare_radiosity(s, interpolate=shading != "flat", supersample=supersample, dtype=opts.dtype, backend=backend, **options)
+        prepare_radiosity(s, **display, supersample=supersample, dtype=opts.dtype, backend=backend, **options)
         for s in opts.scenes
     ]
 

@@ -6,6 +6,7 @@ The energy balance ``B_i = W_i + rho_i sum_j F_ij B_j``, i.e.
 - ``make_patches`` splits the scene's surfaces into patches (the accuracy knob);
 - ``form_factor(a, b)`` (public contract) and ``point_to_polygon`` are Lambert's
   contour formula (``diffshade/_lambert.py``, shared with area lights);
+  ``gather_factors`` are the final gather's, from points (pixels) to patches;
   ``form_factor_matrix`` builds ``F`` by a method object, ``Contour(...)`` with
   visibility or ``Hemicube(resolution)``, through the geometry stage's ray
   back-ends;
@@ -27,6 +28,7 @@ from ._form_factors import (
     as_form_factor_method,
     form_factor,
     form_factor_matrix,
+    gather_factors,
     point_to_polygon,
 )
 from ._patches import Patches, locate, make_patches, vertex_average
@@ -43,6 +45,7 @@ __all__ = [
     "Hemicube",
     "as_form_factor_method",
     "point_to_polygon",
+    "gather_factors",
     "FormFactorInfo",
     "Patches",
     "make_patches",

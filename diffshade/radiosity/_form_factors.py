@@ -560,6 +560,53 @@ def _far_block(x, n, tris):
     return out
 
 
+def gather_factors(x, n, patches: Patches, *, backend: str = "auto"):
+    """Form factors from points to every patch, times each patch's visibility from the point: the final gather's.
+
+    ``G[m, j]`` is the form factor from a differential area at ``x[m]``
+    (unit normal ``n[m]``) to patch ``j`` (Lambert's contour formula, the far
+    rule's kernel with one point, exact for a planar patch), times 1 if the
+    segment from ``x[m]`` to patch ``j``'s centroid is unblocked and 0 if it is
+    blocked (each end lifted ``visibility.shadow_ray_offset`` along its normal,
+    as the matrix's visibility segments are). Rows are done in blocks, each
+    block's rays cast at once through the geometry stage's ``occluded`` query.
+
+    Args:
+        x, n: (M, 3) float64 points and their unit normals.
+        patches: from ``make_patches``.
+        backend: ray back-end (``"auto"``, ``"jax"``, ``"mitsuba"``).
+
+    Returns:
+        ``(G (M, N) float64 numpy, rays cast)``.
+    """
+    x, n = np.asarray(x, dtype=np.float64), np.asarray(n, dtype=np.float64)
+    M, N = x.shape[0], patches.count
+    G = np.zeros((M, N))
+    if M == 0 or N == 0:
+        return G, 0
+    for lo in range(0, M, _ROW_BLOCK):
+        hi = min(lo + _ROW_BLOCK, M)
+        G[lo:hi] = _far_block(x[lo:hi, None, :], n[lo:hi], patches.corners)
+    np.clip(G, 0.0, None, out=G)
+    vertices, faces = patches.mesh()
+    eps = shadow_ray_offset(vertices)
+    start_all = x + eps * n
+    end_all = patches.centroids + eps * patches.normals
+    caster = ray_backend(backend, vertices, faces, work=float(np.count_nonzero(G)) * faces.shape[0], query="occluded")
+    rows = max(1, _RAY_BATCH // N)
+    rays = 0
+    for lo in range(0, M, rows):
+        hi = min(lo + rows, M)
+        ii, jj = np.nonzero(G[lo:hi])
+        if ii.size == 0:
+            continue
+        ii += lo
+        blocked = _segments_blocked(caster, np.ascontiguousarray(start_all[ii].T), np.ascontiguousarray(end_all[jj].T))
+        G[ii[blocked], jj[blocked]] = 0.0
+        rays += int(ii.size)
+    return G, rays
+
+
 #: Per-patch shifts of the visibility sample pattern: the R2 low-discrepancy
 #: sequence (powers of 1 / the plastic number), ``frac((i + 1) alpha)``.
 _R2_ALPHA = np.array([0.7548776662466927, 0.5698402909980532])

@@ -11,11 +11,20 @@ takes the same ``ShadingParams`` as the local-illumination renderer:
   loads as ``kd = reflectance``);
 - the patches of a shape an ``AreaLight`` is attached to (``AreaLight.shape``)
   emit ``W = pi L_e`` (their front side, as Mitsuba's ``area`` emitter does);
-- ``B = solve(F, rho, W)`` (``_solve.py``; implicit gradients), and each pixel
-  shows the outgoing radiance ``L = B / pi`` of what it sees: constant per patch
-  (``interpolate=False``, flat) or the vertex radiosities (``vertex_average``)
-  interpolated across the patches (``interpolate=True``, Gouraud-style). A
-  visible emitter shows ``L_e`` plus what it reflects, as in Mitsuba.
+- ``B = solve(F, rho, W)`` (``_solve.py``; implicit gradients);
+- by default each pixel is a **final gather** (``gather=True``): the light that
+  arrives straight from the area lights is the local-illumination renderer's
+  (``render.prepare``: Lambert's exact formula times the visible share of the
+  light's samples), and the light reflected once or more arrives from the
+  converged patches, ``L = L_direct + k_d / pi sum_j G_xj (B_j - W_j)``,
+  with ``G_xj`` the form factor from the pixel's own point to patch ``j`` times
+  its visibility (``gather_factors``). The image is then no longer limited by
+  the patch size: shadows and corners are per pixel.
+- with ``gather=False`` each pixel shows the outgoing radiance ``L = B / pi``
+  of the patch it sees: constant per patch (``interpolate=False``, flat) or the
+  vertex radiosities (``vertex_average``) interpolated across the patches
+  (``interpolate=True``, Gouraud-style). A visible emitter shows ``L_e`` plus
+  what it reflects, as in Mitsuba.
 
 How the form factors are computed (``Contour(...)`` or ``Hemicube(resolution)``)
 and how the system is solved (``Direct()``, ``Jacobi(...)``, ...) are objects
@@ -45,11 +54,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._validate import check_memory, positive_int, shading_dtype
-from ..render import Film, cast_floats
+from ..render import Film, Renderer, cast_floats
+from ..render import prepare as prepare_raster
 from ..scene import as_rfilter
 from ..scene import AREA_LIGHTS, Scene
-from ..visibility import GBuffer, gbuffer, scene_geometry, take_samples
-from ._form_factors import AbstractFormFactorMethod, as_form_factor_method, form_factor_matrix
+from ..visibility import GBuffer, gbuffer, scene_geometry, shadow_ray_offset, take_samples
+from ._form_factors import AbstractFormFactorMethod, as_form_factor_method, form_factor_matrix, gather_factors
 from ._patches import locate, make_patches
 from ._solve import AbstractSolver, as_solver, solve
 
@@ -63,7 +73,8 @@ class RadiosityTimings(NamedTuple):
         patches: making the patches.
         form_factors: the unoccluded form factors (``FormFactorInfo.seconds_unoccluded``).
         visibility: their ray casting (``FormFactorInfo.seconds_visibility``).
-        gbuffer: the camera's G-buffer and the pixel-to-patch map.
+        gbuffer: the camera's G-buffer and the pixel-to-patch map, and with the
+            gather its factors, visibility and direct renderer.
     """
 
     patches: float
@@ -91,6 +102,13 @@ class RadiosityRenderer(eqx.Module):
         film: the camera's film (``render.Film``): how the samples become pixels,
             the whole image or, from ``at_pixels``, some pixels (images ``(pixels, 3)``).
         solver: the radiosity solver (an ``AbstractSolver``, static).
+        gather: (Hs, Ws, N) the final gather's form factors from each sample's
+            point to each patch, with visibility (``gather_factors``; 0 where the
+            sample sees nothing or a back face); None without the gather.
+        direct: the local-illumination ``Renderer`` of the light straight from
+            the area lights (the gather's first term); None without the gather,
+            or where a light's polygons are not its shape's surface (then the
+            emitting patches' light is gathered with the rest, ``_lights_are_their_shapes``).
     """
 
     gbuffer: GBuffer
@@ -106,6 +124,8 @@ class RadiosityRenderer(eqx.Module):
     interpolate: bool = eqx.field(static=True)
     film: Film
     solver: AbstractSolver = eqx.field(static=True)
+    gather: jnp.ndarray | None = None
+    direct: Renderer | None = None
 
     @property
     def dtype(self):
@@ -117,12 +137,17 @@ class RadiosityRenderer(eqx.Module):
         On a renderer from ``at_pixels``, ``idx`` index its ``pixels`` (a ``1 x pixels`` image).
         """
         index, film = self.film.at_pixels(idx, self.dtype)
+        gathered = {}
+        if self.gather is not None:
+            gathered = {"gather": take_samples(self.gather, index),
+                        "direct": None if self.direct is None else self.direct.at_pixels(idx)}
         return dataclasses.replace(
             self,
             gbuffer=self.gbuffer.at_samples(index),
             pixel_patch=take_samples(self.pixel_patch, index),
             pixel_bary=take_samples(self.pixel_bary, index),
             film=film,
+            **gathered,
         )
 
     @property
@@ -164,8 +189,26 @@ class RadiosityRenderer(eqx.Module):
             on_unconverged="ignore" if traced else "warn",
         )
 
+    def gathered(self, params, B):
+        """The final gather's image of radiosities ``B`` (N, 3) under ``params``.
+
+        ``L_direct + k_d / pi sum_j G_xj (B_j - W_j)`` per sample: the
+        direct renderer's image (which shows visible emitters' ``L_e``) plus the
+        light the patches reflect, gathered at each sample's own point.
+        """
+        params = cast_floats(params, self.dtype)
+        W = self.emission(params)
+        kd = jnp.stack([jnp.asarray(m.kd) for m in params.materials])[self.gbuffer.material_id]
+        if self.direct is None:  # the patches emit too: gather all of B, and show the emission seen
+            seen = self.pixel_patch >= 0
+            emitted = jnp.where(seen[..., None], W[jnp.where(seen, self.pixel_patch, 0)], 0.0) / jnp.pi
+            return self.film(emitted + kd / jnp.pi * jnp.einsum("hwn,nc->hwc", self.gather, B))
+        reflected = B - W  # what the patches reflect; the direct renderer has the emission
+        indirect = kd / jnp.pi * jnp.einsum("hwn,nc->hwc", self.gather, reflected)
+        return self.direct(params) + self.film(indirect)
+
     def display(self, B):
-        """The image of radiosities ``B`` (N, 3): radiance ``B / pi`` of what each pixel sees."""
+        """The patch image of radiosities ``B`` (N, 3): radiance ``B / pi`` of the patch each pixel sees (no gather)."""
         L = B / jnp.pi
         seen = self.pixel_patch >= 0
         patch = jnp.where(seen, self.pixel_patch, 0)
@@ -180,7 +223,7 @@ class RadiosityRenderer(eqx.Module):
 
     def __call__(self, params):
         B, _ = self.radiosities(params)
-        return self.display(B)
+        return self.display(B) if self.gather is None else self.gathered(params, B)
 
 
 def _check_scene(scene: Scene):
@@ -208,8 +251,50 @@ def _check_scene(scene: Scene):
             )
 
 
+def _gather_points(gbuf, patch, front, patches):
+    """(M, 3) the points the front samples gather at: each hit moved ``shadow_ray_offset`` towards its patch's centroid.
+
+    A hit on the line where two walls meet lies in the plane of the other wall,
+    which it would then not see at all (a point must be strictly in front of a
+    polygon): half of what it gathers lost on the line, and all of it just off
+    it. Moved into its own patch by far less than a pixel, it sees the other
+    wall as its neighbours do, so the gather is continuous across the corner.
+    """
+    x = np.asarray(gbuf.position, dtype=np.float64)[front]
+    towards = patches.centroids[patch[front]] - x
+    length = np.linalg.norm(towards, axis=1, keepdims=True)
+    step = np.minimum(shadow_ray_offset(patches.vertices), 0.5 * length)
+    return x + towards * (step / np.where(length > 0.0, length, 1.0))
+
+
+def _polygon_area(corners):
+    """Areas of (P, k, 3) planar polygons (numpy): half the norm of their vector area."""
+    c = np.asarray(corners, dtype=np.float64)
+    return 0.5 * np.linalg.norm(np.cross(c, np.roll(c, -1, axis=1)).sum(axis=1), axis=-1)
+
+
+def _lights_are_their_shapes(scene: Scene, patches) -> bool:
+    """Whether every area light's polygons cover its shape's surface (areas equal to 1e-6): then the
+    direct light can come from the lights themselves (the local-illumination renderer), exactly.
+
+    A loaded scene's lights are their shapes. A light declared on a shape it
+    covers only part of (one face of a glowing room) is not: its shape's patches
+    emit, so the gather takes their light from the patches.
+    """
+    names = [s.name for s in scene.shapes]
+    for light in scene.lights:
+        shape_area = float(patches.areas[patches.shape == names.index(light.shape)].sum())
+        light_area = float(_polygon_area(light.polygons()[0]).sum())
+        if not abs(light_area - shape_area) <= 1e-6 * shape_area:
+            return False
+    return True
+
+
 #: Bytes per patch pair: the form factors, their visibility and the solve's copy, in float64.
 BYTES_PER_PATCH_PAIR = 3 * 8
+
+#: Bytes per (sample, patch) pair of the final gather: its factors in float64, and the renderer's copy.
+BYTES_PER_GATHER_PAIR = 2 * 8
 
 
 def _check_matrix_memory(n: int):
@@ -232,6 +317,7 @@ def prepare_with_timings(
     tol: float | None = None,
     max_iterations: int | None = None,
     interpolate: bool = True,
+    gather: bool = True,
     supersample: int = 1,
     rfilter=None,
     dtype=None,
@@ -252,7 +338,13 @@ def prepare_with_timings(
         solver: ``Direct()`` (default, ``"direct"``), ``Jacobi(...)``,
             ``GaussSeidel(...)``, ``Progressive(...)`` or ``CG(...)``, or a name.
         tol, max_iterations: with a solver name, its options (``_solve.as_solver``).
-        interpolate: Gouraud-style vertex interpolation (True) or one value per patch.
+        interpolate: without the gather, Gouraud-style vertex interpolation (True)
+            or one value per patch.
+        gather: the per-pixel final gather (default True; module docstring):
+            direct light per pixel, and the patches' reflected light gathered at
+            each pixel's point with its own form factors and visibility. Costs
+            one ray and one form factor per (sample, patch) pair. False shows
+            the patches themselves (``interpolate``).
         supersample: ``s x s`` samples per pixel, made pixels by the film's filter.
         rfilter: that filter (default the camera's; ``render.prepare``'s argument).
         dtype: the solve's float dtype (default JAX's default float).
@@ -278,7 +370,20 @@ def prepare_with_timings(
     gbuf = gbuffer(scene.camera, geometry, supersample=supersample, backend=backend, dtype=dtype)
     face = np.asarray(gbuf.face_id)
     patch, bary = locate(patches, None, face, np.asarray(gbuf.barycentric, dtype=np.float64))
-    patch = np.where(np.asarray(gbuf.front), patch, -1)
+    front = np.asarray(gbuf.front)
+    patch = np.where(front, patch, -1)
+    G, direct = None, None
+    if gather:
+        Hs, Ws = front.shape
+        check_memory(BYTES_PER_GATHER_PAIR * float(Hs * Ws) * patches.count,
+                     f"the final gather over {Hs * Ws:,} samples and {patches.count:,} patches",
+                     "count or supersample, or pass gather=False")
+        G = np.zeros((Hs, Ws, patches.count))
+        G[front], _ = gather_factors(_gather_points(gbuf, patch, front, patches),
+                                     np.asarray(gbuf.geometric_normal, dtype=np.float64)[front], patches, backend=backend)
+        if _lights_are_their_shapes(scene, patches):
+            direct = prepare_raster(scene, supersample=supersample, rfilter=rfilter, fitted=("kd", "intensity"),
+                                    dtype=dtype, backend=backend)
     t3 = time.perf_counter()
 
     names = [s.name for s in scene.shapes]
@@ -304,6 +409,8 @@ def prepare_with_timings(
         interpolate=bool(interpolate),
         film=film,
         solver=solver,
+        gather=None if G is None else f(G),
+        direct=direct,
     )
     timings = RadiosityTimings(t1 - t0, float(info.seconds_unoccluded), float(info.seconds_visibility), t3 - t2)
     return renderer, timings

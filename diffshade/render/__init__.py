@@ -8,9 +8,11 @@ through ``render(method=...)``.
 from ._film import Film as Film, axis_weights as axis_weights
 from ._render import (
     METHODS as METHODS,
+    RADIOSITY_SHADINGS as RADIOSITY_SHADINGS,
     Renderer as Renderer,
     box_filter as box_filter,
     cast_floats as cast_floats,
     prepare as prepare,
+    radiosity_display as radiosity_display,
     render as render,
 )

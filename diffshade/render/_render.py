@@ -43,6 +43,8 @@ __all__ = [
     "render",
     "cast_floats",
     "METHODS",
+    "RADIOSITY_SHADINGS",
+    "radiosity_display",
     "box_filter",
 ]
 
@@ -396,6 +398,21 @@ def prepare(
     )
 
 
+#: Radiosity's displays (``render``'s and ``fit``'s ``shading`` with ``method="radiosity"``).
+RADIOSITY_SHADINGS = ("gather", "gouraud", "flat")
+
+
+def radiosity_display(shading) -> dict:
+    """``radiosity.prepare``'s ``gather`` and ``interpolate`` for a radiosity ``shading`` (None: the gather)."""
+    shading = "gather" if shading is None else shading
+    if shading not in RADIOSITY_SHADINGS:
+        raise ValueError(
+            f"radiosity shading is 'gather' (per-pixel final gather, the default), 'gouraud' (interpolated patches) "
+            f"or 'flat' (one value per patch), got {shading!r}"
+        )
+    return {"gather": shading == "gather", "interpolate": shading != "flat"}
+
+
 def render(
     scene: Scene,
     *,
@@ -413,9 +430,10 @@ def render(
     ``method="raster"`` is the local illumination models over a rasterised
     G-buffer (``shading``: ``"phong"``, the default, ``"gouraud"`` or ``"flat"``).
     ``method="radiosity"`` solves diffuse interreflection between patches
-    (``diffshade.radiosity.prepare``; ``shading``: ``"gouraud"``, the default,
-    interpolates vertex radiosities across patches, ``"flat"`` shows one value per
-    patch; ``options`` such as ``count=``, ``samples=``, ``solver=`` go to it).
+    (``diffshade.radiosity.prepare``; ``shading``: ``"gather"``, the default, is
+    the per-pixel final gather, ``"gouraud"`` interpolates vertex radiosities
+    across patches, ``"flat"`` shows one value per patch; ``options`` such as
+    ``count=``, ``samples=``, ``solver=`` go to it).
     ``"raytrace"`` is reserved for the ray tracer. ``supersample`` samples per
     pixel in x and y are combined by the film's ``rfilter`` (default the
     camera's, as Mitsuba's film does).
@@ -425,13 +443,8 @@ def render(
     if method == "radiosity":
         from ..radiosity import prepare as prepare_radiosity  # noqa: PLC0415 (radiosity imports render)
 
-        shading = "gouraud" if shading is None else shading
-        if shading not in ("flat", "gouraud"):
-            raise ValueError(
-                f"radiosity displays 'flat' (one value per patch) or 'gouraud' (interpolated) shading, got {shading!r}"
-            )
         renderer = prepare_radiosity(
-            scene, interpolate=shading == "gouraud", supersample=supersample, dtype=dtype, backend=backend,
+            scene, **radiosity_display(shading), supersample=supersample, dtype=dtype, backend=backend,
             rfilter=rfilter, **options,
         )  # fmt: skip
         return renderer(scene.params)

@@ -23,7 +23,12 @@ form, used when shadows are not simulated: Lambert's polygon formula
 the angle between them; ``pi`` times the point-to-polygon form factor), with
 the polygon clipped to the receiver's side of its tangent plane and zero
 behind the (one-sided) emitter: ``lambert_polygon``. With shadows the
-diffuse term is the sampled sum weighted by each sample's visibility.
+diffuse term is that exact term times the visible share of the sampled sum
+(``sum_j w_j v_j / sum_j w_j``, ``w_j`` sample ``j``'s unshadowed diffuse
+contribution, ``v_j`` its visibility): exact wherever the light is wholly
+visible or wholly hidden, sampled only in penumbrae. A light with more
+polygons than samples (a sphere emitter's triangles) keeps the sampled sum,
+whose cost does not grow with its triangle count.
 
 ``visibility`` (from the geometry stage, ``diffshade.visibility.shadow_visibility``): one entry per light,
 a scalar for a delta light and ``(S,)`` for an area light, in {0, 1},
@@ -46,7 +51,7 @@ import jax
 import jax.numpy as jnp
 
 from .._lambert import components, projected_solid_angle
-from .._numerics import clamp_min, dot3, safe_norm, safe_normalize, safe_pow
+from .._numerics import clamp_min, dot3, safe_div, safe_norm, safe_normalize, safe_pow
 from ..scene import AREA_LIGHTS
 
 __all__ = ["local_illumination", "specular_lobe", "apply_depth_cue", "lambert_polygon"]
@@ -152,18 +157,24 @@ def _area_light(p, n_hat, v_hat, material, light, vis, effects):
     """Diffuse and specular from one area light (``AREA_LIGHTS``) at ``p``: sampled sums, or the exact diffuse."""
     zero = jnp.zeros(3, dtype=p.dtype)
     diff, spec = zero, zero
-    sampled_diffuse = "diffuse" in effects and "shadows" in effects
-    if "diffuse" in effects and not sampled_diffuse:
-        corners, normals = light.polygons()  # Lambert's formula per polygon, summed
+    shadowed = "diffuse" in effects and "shadows" in effects
+    corners, normals = light.polygons()
+    # the exact diffuse term, unless its polygons cost more than the samples (a sphere's 20480 triangles)
+    exact = "diffuse" in effects and (not shadowed or corners.shape[0] <= light.num_samples)
+    if exact:  # Lambert's formula per polygon, summed
         factor = jnp.sum(jax.vmap(lambda c, n: lambert_polygon(p, n_hat, c, n))(corners, normals))
         diff = light.intensity * material.kd * (factor / jnp.pi)
-    if sampled_diffuse or "specular" in effects:
-        l_hat, intensity = light.illuminate_samples(p)  # (S, 3) each
-        if vis is not None:
-            intensity = intensity * vis[:, None]
+    if shadowed or "specular" in effects:
+        l_hat, unshadowed = light.illuminate_samples(p)  # (S, 3) each
+        intensity = unshadowed if vis is None else unshadowed * vis[:, None]
         cos_theta = dot3(n_hat, l_hat)  # (S,)
-        if sampled_diffuse:
-            diff = material.kd * jnp.sum(intensity * clamp_min(cos_theta, 0.0)[:, None], axis=0)
+        if shadowed:
+            cos_plus = clamp_min(cos_theta, 0.0)[:, None]
+            sampled = jnp.sum(intensity * cos_plus, axis=0)
+            if exact:  # the exact term times the samples' visible share of it (ratio estimator)
+                diff = diff * safe_div(sampled, jnp.sum(unshadowed * cos_plus, axis=0))
+            else:
+                diff = material.kd * sampled
         if "specular" in effects:
             lobe = jax.vmap(lambda l, c: specular_lobe(material.form, n_hat, l, v_hat, c, material.n))(l_hat, cos_theta)
             spec = material.ks * jnp.sum(intensity * lobe[:, None], axis=0)
