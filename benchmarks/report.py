@@ -61,6 +61,7 @@ FILES = {
     "agree": "mitsuba_agreement.json",
     "cold": "cold_start.json",
     "film": "film.json",
+    "rtol": "accuracy_on_request.json",
 }
 
 
@@ -886,6 +887,17 @@ def t_film(R):
                   "samples per fitted pixel", "fitted pixels' render [ms]"], rows)
 
 
+def t_rtol(R):
+    rows = [[f"`{r['scene']}`", f"{r['rtol']:g}", r["supersample"], "–" if r["area_samples"] is None else r["area_samples"],
+             sci(r["estimate"]), sci(r["true"]), "yes" if r["within"] else "**no**",
+             "–" if r["cheapest"] is None else f"{r['cheapest']['supersample']}"
+             + ("" if r["cheapest"]["area_samples"] is None else f" / {r['cheapest']['area_samples']}"),
+             "–" if r["cost_over_cheapest"] is None else f"{r['cost_over_cheapest']:.2f}", r["renders"],
+             sec(r["search_s"])] for r in R["rtol"]["rows"]]
+    return table(["scene", "rtol", "supersample", "area samples", "estimate", "true error", "within rtol",
+                  "cheapest meeting it (ss / samples)", "cost / cheapest", "renders", "search [s]"], rows)
+
+
 def _perf_checks(R):
     """The per-call checks of perf_shading.json's run (float32 or float64) where they cost the largest share."""
     return max((r["call_checks"] for r in R["perf"]["runs"].values()), key=lambda c: c["share"])
@@ -1183,6 +1195,7 @@ TABLES = {
     "mitsuba-spp": t_mitsuba_spp,
     "area-samples": t_area_samples,
     "film": t_film,
+    "rtol": t_rtol,
     "backend-primary": t_backend_primary,
     "backend-shadow": t_backend_shadow,
     "fit-gradient": t_fit_gradient,
@@ -1499,6 +1512,11 @@ VALUES = {
     "rad.total_s_1000": lambda R: f"{_rad_row(R, 1000)['total_s']:.1f}",
     "rad.gather_wall_4000": lambda R: f"{_rad_row(R, 4000)['gather']['wall_max']:.1%}",
     "rad.gather_rmse_4000": lambda R: f"{_rad_row(R, 4000)['gather']['rel_rmse']:.1%}",
+    "rtol.cases": lambda R: str(R["rtol"]["summary"]["cases"]),
+    "rtol.within_share": lambda R: f"{R['rtol']['summary']['within_share']:.0%}",
+    "rtol.cost_within_2x_share": lambda R: f"{R['rtol']['summary']['cost_within_2x_share']:.0%}",
+    "rtol.cost_ratio_max": lambda R: f"{R['rtol']['summary']['cost_ratio_max']:.1f}",
+    "rtol.width": lambda R: str(R["rtol"]["config"]["width"]),
     "acc.level5_phong_rel_rmse": lambda R: short(_tess(R["acc"], "icosphere", "phong", 50.0, _default_level(R["acc"]))[0]["rel_rmse"]),
 }
 

@@ -20,6 +20,7 @@ from . import radiosity as radiosity
 from .fit import FitResult as FitResult, fit as fit
 from .io import images as imageio, metrics as metrics
 from .render import Renderer as Renderer, prepare as prepare, render as render
+from .render import RenderInfo as RenderInfo, RtolNotReachedWarning as RtolNotReachedWarning
 from .scene import (
     AmbientLight as AmbientLight,
     AreaLight as AreaLight,

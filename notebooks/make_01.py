@@ -481,6 +481,28 @@ exponent $n$, spot angles. The fitting module builds on exactly this (`prepare` 
 its Jacobian in a loop).
 """)
 
+md(r"""
+## 6 · Ask for 1 %, get 1 %
+
+Supersampling and the area lights' samples are accuracy knobs; `render(scene, rtol=...)`
+turns them round: it asks for a relative error (RMSE over covered pixels, against the
+converged image) and chooses the cheapest settings whose estimated error meets it, from
+pilot renders (`docs/accuracy.md`). Here it is checked against a converged render
+(supersample 16) of the three-light scene.
+""")
+
+code(r"""
+from diffshade.render._accuracy import relative_rmse
+
+scene_r = ds.scenes.builtin("three_lights", width=64, height=64)
+converged = np.asarray(ds.render(scene_r, supersample=16))
+print(f"{'rtol':>6} {'supersample':>11} {'estimate':>9} {'true error':>10} {'renders':>7} {'seconds':>7}")
+for rtol in (0.05, 0.01):
+    image_r, info = ds.render(scene_r, rtol=rtol, return_info=True)
+    print(f"{rtol:>6.0%} {info.supersample:>11} {info.error_estimate:>9.2%} {relative_rmse(image_r, converged):>10.2%} "
+          f"{info.renders:>7} {info.seconds:>7.1f}")
+""")
+
 code(r"""
 print(f"notebook executed in {time.perf_counter() - T_START:.1f} s")
 """)

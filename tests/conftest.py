@@ -123,6 +123,7 @@ LONGEST_FIRST = (
     "tests/test_radiosity_solve.py",
     "tests/test_area_light.py",
     "tests/test_fits.py",
+    "tests/test_accuracy_on_request.py",
     "tests/test_render.py",
     "tests/test_mitsuba.py",
     "tests/test_geometry.py",

@@ -5,6 +5,7 @@ ray tracer, volumes to come) are siblings of this package and are reached
 through ``render(method=...)``.
 """
 
+from ._accuracy import RenderInfo as RenderInfo, RtolNotReachedWarning as RtolNotReachedWarning
 from ._film import Film as Film, axis_weights as axis_weights
 from ._render import (
     METHODS as METHODS,

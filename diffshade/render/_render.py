@@ -423,9 +423,19 @@ def render(
     backend: str = "auto",
     shadow_backend: str = "auto",
     rfilter: ReconstructionFilter | str | None = None,
+    rtol: float | None = None,
+    return_info: bool = False,
     **options,
 ):
     """Render ``scene`` to a linear-radiance image ``(H, W, 3)`` (row 0 at the top).
+
+    ``rtol`` (raster only) asks for an accuracy instead of settings: the
+    relative RMSE over covered pixels against the converged image. The
+    cheapest ``supersample`` and area-light ``samples`` whose estimated error
+    is within it are chosen from pilot renders (``_accuracy.py``); with
+    ``return_info=True`` the result is ``(image, RenderInfo)``: the settings
+    chosen and the error estimate. A ``rtol`` the finest settings miss is a
+    ``RtolNotReachedWarning`` with the best estimate.
 
     ``method="raster"`` is the local illumination models over a rasterised
     G-buffer (``shading``: ``"phong"``, the default, ``"gouraud"`` or ``"flat"``).
@@ -440,6 +450,12 @@ def render(
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
+    if return_info and rtol is None:
+        raise TypeError("render: return_info=True reports the settings rtol= chose; pass rtol= as well")
+    if rtol is not None and method != "raster":
+        raise NotImplementedError(f"render: rtol= chooses the raster's settings; method={method!r} takes explicit ones")
+    if rtol is not None and supersample != 1:
+        raise TypeError("render: rtol= chooses supersample itself; pass one or the other")
     if method == "radiosity":
         from ..radiosity import prepare as prepare_radiosity  # noqa: PLC0415 (radiosity imports render)
 
@@ -452,13 +468,22 @@ def render(
         raise NotImplementedError(f"method={method!r} is not implemented yet; use method='raster' or 'radiosity'")
     if options:
         raise TypeError(f"render(method='raster') got unexpected options {sorted(options)}")
-    renderer = prepare(
-        scene,
-        shading="phong" if shading is None else shading,
-        supersample=supersample,
-        dtype=dtype,
-        backend=backend,
-        shadow_backend=shadow_backend,
-        rfilter=rfilter,
-    )
-    return renderer(scene.params)
+
+    def render_at(scene, supersample):
+        renderer = prepare(
+            scene,
+            shading="phong" if shading is None else shading,
+            supersample=supersample,
+            dtype=dtype,
+            backend=backend,
+            shadow_backend=shadow_backend,
+            rfilter=rfilter,
+        )
+        return renderer(scene.params)
+
+    if rtol is None:
+        return render_at(scene, supersample)
+    from ._accuracy import render_to_rtol  # noqa: PLC0415
+
+    image, info = render_to_rtol(scene, rtol, render_at)
+    return (image, info) if return_info else image

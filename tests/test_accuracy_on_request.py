@@ -1,0 +1,103 @@
+"""``render(scene, rtol=...)``: the settings it picks reach the error asked for, and it says what it did.
+
+References: a converged render (supersample 16; for the area light,
+supersample 8 and 256 light samples) of the same scene, for the true relative RMSE over covered pixels;
+the closed form of a plane that fills the film under a directional light
+(``k_d I cos(theta)``, the same at every pixel).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+import diffshade as ds
+from diffshade.render._accuracy import AREA_SAMPLES, SUPERSAMPLES, relative_rmse
+from diffshade.scene.mesh import rectangle, rotate, scale, translate
+
+
+def _floor_under(light, width=24, fov=40.0):
+    floor = rectangle(translate((0.0, -1.0, 0.0)) @ rotate((1.0, 0.0, 0.0), -90.0) @ scale(4.0))
+    camera = ds.Camera.look_at((0.0, 1.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0), fov=fov, width=width, height=width)
+    return ds.Scene(camera, [ds.Shape(floor, ds.lambertian(0.5), name="floor")], [light])
+
+
+def test_nothing_to_refine_costs_one_render():
+    """A plane filling the film under a directional light: one render, no pilot, and the closed form."""
+    scene = _floor_under(ds.DirectionalLight(direction=(0.0, -1.0, -1.0), intensity=2.0))
+    image, info = ds.render(scene, rtol=1e-3, return_info=True)
+    assert info.renders == 1 and info.supersample == 1 and info.met and info.steps == ()
+    np.testing.assert_allclose(image, 0.5 * 2.0 * np.cos(np.pi / 4), rtol=1e-6)  # k_d I cos 45 deg
+    assert info.error_estimate == 0.0
+
+
+def test_the_error_reached_is_the_error_asked_for():
+    """A ball and its hard shadow on a floor: the true error against the converged render is within rtol, and so is the estimate.
+
+    The choice is also no dearer than it needs be: the next coarser supersampling
+    misses rtol (or the choice is already the coarsest).
+    """
+    scene = ds.scenes.builtin("three_lights", width=24, height=24)
+    converged = np.asarray(ds.render(scene, supersample=16))
+    for rtol in (0.02,):
+        image, info = ds.render(scene, rtol=rtol, return_info=True)
+        true = relative_rmse(image, converged)
+        assert info.met and info.error_estimate <= rtol
+        assert true <= rtol, (rtol, true, info)
+        k = SUPERSAMPLES.index(info.supersample)
+        if k > 0:
+            coarser = relative_rmse(ds.render(scene, supersample=SUPERSAMPLES[k - 1]), converged)
+            assert coarser > 0.5 * rtol, (rtol, coarser, info)  # within 2x of what the coarser level gets
+
+
+def test_area_light_samples_are_chosen_too():
+    """An area light's penumbra: the light samples are a knob, and the true error is within rtol."""
+    v = np.array([[-0.3, 1.5, -0.3], [0.3, 1.5, -0.3], [0.3, 1.5, 0.3], [-0.3, 1.5, 0.3]])
+    ball = ds.Shape(ds.geometry.icosphere((0.0, -0.6, 0.0), 0.4, level=3), ds.lambertian(0.7), name="ball")
+    scene = _floor_under(ds.AreaLight(v, 20.0), width=16, fov=60.0)
+    scene = ds.Scene(scene.camera, [scene.shapes[0], ball], scene.lights)
+    assert "shadows" in scene.effects and "area" in scene.effects
+    # converged: finer in both knobs than what rtol = 5% reaches (supersample 2 and 16 samples, measured)
+    converged = np.asarray(ds.render(scene.with_light(0, ds.AreaLight(v, 20.0, samples=256)), supersample=4))
+    image, info = ds.render(scene, rtol=0.05, return_info=True)
+    assert info.area_samples in AREA_SAMPLES and info.met
+    assert info.supersample <= 2 and info.area_samples <= 64, info
+    assert relative_rmse(image, converged) <= 0.05, info
+
+
+def test_a_tolerance_out_of_reach_warns_with_the_best_estimate():
+    scene = ds.scenes.builtin("sphere", width=16, height=16)
+    with pytest.warns(ds.RtolNotReachedWarning, match=r"rtol=1e-06 is not reached .* best estimate is a relative RMSE of"):
+        image, info = ds.render(scene, rtol=1e-6, return_info=True)
+    assert not info.met and info.supersample == SUPERSAMPLES[-1] and info.error_estimate > 1e-6
+    assert np.all(np.isfinite(image))
+
+
+def test_a_gaussian_film_and_a_one_pixel_film():
+    scene = ds.scenes.builtin("sphere", width=16, height=16)
+    camera = ds.Camera.look_at((0.0, 0.0, 4.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), fov=10.0, width=1, height=1,
+                               rfilter="gaussian")
+    one = ds.Scene(camera, scene.shapes, scene.lights, ambient=scene.ambient)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        image, info = ds.render(one, rtol=0.01, return_info=True)
+    assert image.shape == (1, 1, 3) and np.all(np.isfinite(np.asarray(image))) and info.met
+    np.testing.assert_allclose(image, ds.render(one, supersample=info.supersample), rtol=1e-12)
+
+
+@pytest.mark.parametrize("rtol", [0.0, -0.01, float("nan"), "1%"])
+def test_bad_rtol_is_an_error(rtol):
+    with pytest.raises(ValueError, match="render: rtol must be a finite number > 0"):
+        ds.render(ds.scenes.builtin("sphere", width=8, height=8), rtol=rtol)
+
+
+def test_rtol_and_explicit_settings_do_not_mix():
+    scene = ds.scenes.builtin("sphere", width=8, height=8)
+    with pytest.raises(TypeError, match="return_info=True reports the settings rtol= chose"):
+        ds.render(scene, return_info=True)
+    with pytest.raises(TypeError, match="rtol= chooses supersample itself"):
+        ds.render(scene, rtol=0.01, supersample=2)
+    with pytest.raises(NotImplementedError, match="rtol= chooses the raster's settings"):
+        ds.render(scene, rtol=0.01, method="radiosity")
