@@ -26,7 +26,6 @@ Writes ``benchmarks/results/accuracy_on_request.json`` (``_quick`` with --quick)
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 import warnings
@@ -39,7 +38,7 @@ from diffshade.render._accuracy import AREA_SAMPLES, SUPERSAMPLES, _with_area_sa
 from diffshade.scene.mesh import rectangle, rotate, scale, translate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import RENDER_PIPELINE, machine_info, write_json  # noqa: E402
+from common import RENDER_PIPELINE, arguments, machine_info, write_json  # noqa: E402
 
 MEASURES = RENDER_PIPELINE
 RTOLS = (0.05, 0.02, 0.01, 0.005)
@@ -138,9 +137,7 @@ def summary(rows):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
+    ap = arguments(__doc__, "16 x 16, two tolerances")
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
     config = dict(width=16, rtols=(0.05, 0.01)) if args.quick else dict(width=24, rtols=RTOLS)

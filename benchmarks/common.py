@@ -17,6 +17,7 @@ what they write and regenerates the docs from it.
 
 from __future__ import annotations
 
+import argparse
 import datetime
 import json
 import os
@@ -40,6 +41,22 @@ GEOMETRY_STAGE = ("diffshade/__init__.py", "diffshade/_numerics.py", "diffshade/
 #: What any render measures: the geometry stage, the shading stage (with Lambert's contour
 #: formula, which radiosity's form factors share) and the renderer.
 RENDER_PIPELINE = (*GEOMETRY_STAGE, "diffshade/_lambert.py", "diffshade/shading", "diffshade/render")
+
+#: Where the full results are written (``--out``'s default).
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def arguments(doc: str, quick_help: str | None = None, **parser_options) -> argparse.ArgumentParser:
+    """The parser every benchmark starts from: ``doc``'s first paragraph, ``--quick`` and ``--out`` (default ``RESULTS``).
+
+    A script adds its own options to it; ``--out`` is a string, as each script
+    has always read it (``Path(args.out) / ...``).
+    """
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0], **parser_options)
+    ap.add_argument("--quick", action="store_true", help=quick_help)
+    ap.add_argument("--out", default=str(RESULTS), help="folder for the results (default: benchmarks/results)")
+    return ap
+
 
 # The scripts import this module first, so this is (near enough) when the run began.
 _STARTED = time.perf_counter()

@@ -26,7 +26,6 @@ Writes ``benchmarks/results/film.json`` (``film_quick.json`` with --quick).
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -44,7 +43,7 @@ import diffshade.mitsuba  # noqa: E402,F401  (registers the phong plugin)
 from diffshade.io.metrics import image_errors, scene_interior_mask  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import RENDER_PIPELINE, machine_info, time_call, write_json  # noqa: E402
+from common import RENDER_PIPELINE, arguments, machine_info, time_call, write_json  # noqa: E402
 
 #: The sources whose change could change these figures (recorded and hashed in the JSON).
 MEASURES = (*RENDER_PIPELINE, "diffshade/mitsuba", "diffshade/io")
@@ -108,9 +107,7 @@ def study(size, spp, supersamples, repeats):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
+    ap = arguments(__doc__, "48 x 48, fewer spp")
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
     config = dict(size=48, spp=256, supersamples=(1, 2), repeats=3) if args.quick else dict(

@@ -37,7 +37,6 @@ report.py (docs/benchmarks.md section 6).
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 import warnings
@@ -57,7 +56,7 @@ from diffshade.fit import fit  # noqa: E402
 from diffshade.io.metrics import scene_interior_mask  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import RENDER_PIPELINE, load_average, machine_info, write_json  # noqa: E402
+from common import RENDER_PIPELINE, arguments, load_average, machine_info, write_json  # noqa: E402
 import fit_vs_mitsuba  # noqa: E402
 from fit_vs_mitsuba import PROBLEMS, VARIANT, mitsuba_target, wait_for_quiet  # noqa: E402
 
@@ -100,10 +99,8 @@ def one_fit(problem, target, size, dtype, mask):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="films 32, 64, 128; Mitsuba targets at 256 spp")
+    ap = arguments(__doc__, "films 32, 64, 128; Mitsuba targets at 256 spp")
     ap.add_argument("--spp", type=int, default=None, help="Mitsuba target samples per pixel (default 1024; 256 with --quick)")
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     ap.add_argument("--wait-load", type=float, default=None,
                     help="before each timed fit, wait until the 1-minute load average is below this (shared machines)")
     ap.add_argument("--wait-max", type=float, default=600.0, help="seconds of waiting allowed over the whole run")

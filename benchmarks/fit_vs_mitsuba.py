@@ -86,7 +86,6 @@ report.py (the tables of docs/benchmarks.md section 6).
 
 from __future__ import annotations
 
-import argparse
 import atexit
 import math
 import os
@@ -130,7 +129,7 @@ from diffshade.fit import fit  # noqa: E402
 from diffshade.io.metrics import scene_interior_mask  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import RENDER_PIPELINE, load_average, machine_info, write_json  # noqa: E402
+from common import RENDER_PIPELINE, arguments, load_average, machine_info, write_json  # noqa: E402
 
 #: The sources whose change could change these figures (recorded and hashed in the JSON).
 MEASURES = (*RENDER_PIPELINE, "diffshade/fit", "diffshade/mitsuba", "diffshade/io")
@@ -682,9 +681,7 @@ def plot(results, path):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="64 x 64, lr 0.02 and 0.05, 100 iterations")
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
+    ap = arguments(__doc__, "64 x 64, lr 0.02 and 0.05, 100 iterations")
     ap.add_argument("--plot", default=None, help="PNG path (default docs/fit_vs_mitsuba.png; with --quick next to the JSON)")
     ap.add_argument("--problems", default="diffuse,phong")
     ap.add_argument("--repeats", type=int, default=3, help="runs of every configuration (medians reported; --quick: 1)")

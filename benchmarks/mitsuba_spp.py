@@ -36,7 +36,6 @@ Writes ``benchmarks/results/mitsuba_spp.json`` (``mitsuba_spp_quick.json`` with 
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 import sys
@@ -58,7 +57,7 @@ from diffshade.io.metrics import image_errors, interior_mask, scene_interior_mas
 from diffshade.visibility import sphere_gbuffer  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import RENDER_PIPELINE, machine_info, time_call, time_once, write_json  # noqa: E402
+from common import RENDER_PIPELINE, arguments, machine_info, time_call, time_once, write_json  # noqa: E402
 
 #: The sources whose change could change these figures (recorded and hashed in the JSON).
 MEASURES = (*RENDER_PIPELINE, "diffshade/mitsuba", "diffshade/io")
@@ -228,9 +227,7 @@ def area_study(size, sample_counts, ref_spp, spps):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
+    ap = arguments(__doc__)
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
     if args.quick:

@@ -63,7 +63,6 @@ notebooks/make_04.py (the narrative version).
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import time
@@ -624,9 +623,10 @@ def run(cfg):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="counts up to 1000 and 256 spp (about a minute)")
-    ap.add_argument("--out", default=str(HERE / "results"), help="folder for the JSON")
+    sys.path.insert(0, str(HERE))
+    from common import arguments  # here, not at the top: report.py loads tables() with the standard library only
+
+    ap = arguments(__doc__, "counts up to 1000 and 256 spp (about a minute)")
     ap.add_argument("--plot", default=None, help="where to save the plot (default docs/radiosity.png; "
                     "with --quick next to the JSON)")
     ap.add_argument("--replot", action="store_true", help="no measurements: redraw the plot and print the "

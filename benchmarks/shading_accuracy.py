@@ -68,7 +68,7 @@ from diffshade.scene import EFFECTS  # noqa: E402
 from diffshade.visibility import sphere_gbuffer  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import RENDER_PIPELINE, load_average, machine_info, time_interleaved, time_once, write_json  # noqa: E402
+from common import RENDER_PIPELINE, arguments, load_average, machine_info, time_interleaved, time_once, write_json  # noqa: E402
 
 #: The sources whose change could change these figures (recorded and hashed in the JSON).
 MEASURES = RENDER_PIPELINE
@@ -471,9 +471,8 @@ def plot(results, path):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="fewer meshes, repeats and supersampling factors (< 1 min)")
-    ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"), help="output folder")
+    ap = arguments(__doc__, "fewer meshes, repeats and supersampling factors (< 1 min)",
+                   formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--size", type=int, default=256, help="film width = height of the accuracy scenes (256)")
     ap.add_argument("--effects-size", type=int, default=512, help="film size of the effects timing (512)")
     ap.add_argument("--repeats", type=int, default=None, help="timed calls per measurement (default 15, quick 5)")
