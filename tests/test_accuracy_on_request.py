@@ -56,7 +56,7 @@ def test_area_light_samples_are_chosen_too():
     """An area light's penumbra: the light samples are a knob, and the true error is within rtol."""
     v = np.array([[-0.3, 1.5, -0.3], [0.3, 1.5, -0.3], [0.3, 1.5, 0.3], [-0.3, 1.5, 0.3]])
     ball = ds.Shape(ds.geometry.icosphere((0.0, -0.6, 0.0), 0.4, level=3), ds.lambertian(0.7), name="ball")
-    scene = _floor_under(ds.AreaLight(v, 20.0), width=16, fov=60.0)
+    scene = _floor_under(ds.AreaLight(v, 20.0), width=12, fov=60.0)
     scene = ds.Scene(scene.camera, [scene.shapes[0], ball], scene.lights)
     assert "shadows" in scene.effects and "area" in scene.effects
     # converged: finer in both knobs than what rtol = 5% reaches (supersample 2 and 16 samples, measured)
