@@ -399,16 +399,20 @@ def test_light_touching_the_floor_is_finite():
         assert all_finite(jax.grad(lambda p: renderer(p).sum())(scene.params))
     # and at the singular points themselves: floor points on the light's lower edge and at its corner
     m = ds.Phong(kd=0.5, ks=0.2, n=10.0)
-    for p in ((0.0, 0.0, 0.0), (0.5, 0.0, 0.0), (0.2, 0.0, 1e-9)):
-        for eff in (frozenset({"diffuse", "specular", "area"}), frozenset({"diffuse", "specular", "area", "shadows"})):
+    for eff in (frozenset({"diffuse", "specular", "area"}), frozenset({"diffuse", "specular", "area", "shadows"})):
 
-            def f(kd, intensity, p=p, eff=eff):
+        @jax.jit  # one compile per effect set, not an eager dispatch of every primitive per point
+        def value_and_grads(kd, intensity, p, eff=eff):
+            def f(kd, intensity):
                 light = eqx.tree_at(lambda l: l.intensity, wall, intensity)
-                a, d, s = local_illumination(jnp.asarray(p), jnp.array([0.0, 1.0, 0.0]), jnp.array([0.0, 2.0, 3.0]),
+                a, d, s = local_illumination(p, jnp.array([0.0, 1.0, 0.0]), jnp.array([0.0, 2.0, 3.0]),
                                              eqx.tree_at(lambda q: q.kd, m, kd), (light,), None, None, eff)
                 return jnp.sum(a + d + s)
 
-            value, grads = jax.value_and_grad(f, argnums=(0, 1))(m.kd, wall.intensity)
+            return jax.value_and_grad(f, argnums=(0, 1))(kd, intensity)
+
+        for p in ((0.0, 0.0, 0.0), (0.5, 0.0, 0.0), (0.2, 0.0, 1e-9)):
+            value, grads = value_and_grads(m.kd, wall.intensity, jnp.asarray(p, dtype=jnp.float64))
             assert np.isfinite(float(value)) and all_finite(grads), (p, eff)
 
 

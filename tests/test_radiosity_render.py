@@ -300,11 +300,13 @@ def test_an_emitting_mesh_emits_from_its_patches():
     cam = ds.Camera.look_at((0.0, 2.5, 3.0), (0.0, 0.0, 0.0), fov=45.0, width=32, height=32)
     scene = ds.Scene(cam, [ds.Shape(lamp, ds.Phong(kd=0.0, ka=0.0), name="lamp"), ds.Shape(floor, ds.lambertian(0.5), name="floor")], [light])
     exact = np.asarray(ds.prepare(scene, effects=scene.effects - {"shadows"})(scene.params), np.float64)
-    image = np.asarray(ds.render(scene, method="radiosity", shading="gouraud"), np.float64)  # the patches themselves
+    renderer = rad.prepare(scene)  # the defaults: 1000 patches and the final gather
+    B, _ = renderer.radiosities(scene.params)
+    image = np.asarray(renderer.display(B), np.float64)  # the patches themselves, Gouraud-style
     floor_px = (exact.sum(-1) > 0) & (exact.sum(-1) < 8.9)  # not the lamp (L_e = 3 per channel), not the background
     assert floor_px.sum() > 500
     assert abs(image[floor_px].mean() / exact[floor_px].mean() - 1) < 1e-2
     assert np.sqrt(np.mean((image[floor_px] / exact[floor_px] - 1) ** 2)) < 4e-2
     # the final gather takes the direct light per pixel, and the black lamp returns none: the exact image
-    gathered = np.asarray(ds.render(scene, method="radiosity", count=300), np.float64)
+    gathered = np.asarray(renderer(scene.params), np.float64)
     np.testing.assert_allclose(gathered[floor_px], exact[floor_px], rtol=1e-5)
