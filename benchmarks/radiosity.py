@@ -29,8 +29,21 @@ a new compiled shape) and ``warm`` (``common.time_call``: median of later calls)
 
 Sweeps (not the full cross product, which would take hours on 2 cores):
 
+0. **default**: what ``ds.render(scene, method="radiosity")`` does, by patch
+   count: hemicube form factors (``HEMICUBE_RESOLUTION``), the final gather,
+   LU; its errors (gather, and the patches shown Gouraud-style and flat) and
+   its seconds (``total_s``: the geometry stage and the first render, which
+   compiles the solve for its N, after one warm-up prepare of the kernels);
+   then, at ``DEFAULT_COUNT``, the form-factor knob: hemicube resolutions and
+   contour visibility samples, each with the gather (``default_method``);
+   and **cbox**: mitsuba-tutorials' ``cbox.xml`` layout (OBJ quads, an OBJ
+   luminaire, a tent film: ``tests/helpers.write_cbox_xml``) loaded by
+   ``ds.load`` and rendered at the defaults, against Mitsuba's path tracer on
+   the same file, with the wall time of ``ds.render`` (first call in the
+   process after the warm-up, and a second call);
 1. **count**: N ~ 100 ... 5000 with contour form factors, 4 visibility samples,
-   the direct solve (LU);
+   the direct solve (LU): the solver and cost study (contour's F is
+   reciprocal, so all five solvers run on it);
 2. **solvers**: all five solvers on each count's F (solve only): iterations,
    residual, ``max |B - B_direct| / max |B_direct|``, times;
 3. **samples**: 1, 4, 16 visibility segments per pair at ``sweep_count`` patches;
@@ -90,6 +103,10 @@ FULL = dict(
     samples=(1, 4, 16),
     hemicube=(32, 64, 128),
     samples_default=4,
+    default_counts=(300, 1000, 2000, 4000),
+    default_hemicube=(16, 32, 64),
+    default_samples=(1, 4),
+    cbox_spp=1024,
 )
 QUICK = dict(
     size=64,
@@ -99,6 +116,10 @@ QUICK = dict(
     samples=(1, 4, 16),
     hemicube=(16, 32),
     samples_default=4,
+    default_counts=(300, 1000),
+    default_hemicube=(16, 32),
+    default_samples=(4,),
+    cbox_spp=256,
 )
 SOLVERS = ("direct", "jacobi", "gauss_seidel", "progressive", "cg")
 
@@ -284,6 +305,75 @@ def run_config(M, scene, truth, *, count, form_factors="contour", samples=4, res
         row["gather_display_s"] = time.perf_counter() - t0
     row["total_s"] = row["prepare_s"] + row["solve_warm_s"]
     return renderer, B, row
+
+
+def default_row(M, scene, truth, count=None, form_factors="hemicube", **options):
+    """One render at radiosity's defaults (but ``count`` / ``form_factors``): errors of the gather and the patches, seconds."""
+    import dataclasses
+
+    np = M.np
+    params = scene.params
+    t0 = time.perf_counter()
+    renderer, timings = M.rad.prepare_with_timings(scene, count=count, form_factors=form_factors, **options)
+    prepare_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    image = np.asarray(renderer(params))  # the solve (compiled for this N) and the gather
+    first_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    image = np.asarray(renderer(params))
+    warm_s = time.perf_counter() - t0
+    B, info = renderer.radiosities(params)
+    F = np.asarray(renderer.F)
+    method = M.rad.as_form_factor_method(form_factors, **options)
+    return {
+        "count_asked": count,
+        "patches": renderer.count,
+        "form_factors": method.name,
+        "samples": getattr(method, "samples", None),
+        "hemicube_resolution": getattr(method, "resolution", None),
+        "prepare_s": prepare_s,
+        "unoccluded_s": timings.form_factors,
+        "visibility_s": timings.visibility,
+        "form_factors_s": timings.form_factors + timings.visibility,
+        "gbuffer_s": timings.gbuffer,
+        "render_first_s": first_s,
+        "render_warm_s": warm_s,
+        "total_s": prepare_s + first_s,
+        "row_sum_max": float(F.sum(axis=1).max()),
+        "solve": _info(info),
+        "gather": truth.errors(image),
+        "gouraud": truth.errors(renderer.display(B)),
+        "flat": truth.errors(dataclasses.replace(renderer, interpolate=False).display(B)),
+        "loadavg_1min": (M.load_average() or [None])[0],
+    }
+
+
+def cbox_row(M, spp):
+    """mitsuba-tutorials' cbox.xml layout at the defaults against Mitsuba's path tracer on the same file."""
+    import importlib.util
+    import tempfile
+
+    np = M.np
+    spec = importlib.util.spec_from_file_location("_test_helpers", ROOT / "tests" / "helpers.py")
+    helpers = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(helpers)
+    with tempfile.TemporaryDirectory() as folder:
+        path = helpers.write_cbox_xml(folder, size=FULL["size"], integrator=True)
+        mi_scene = M.mi.load_file(str(path))
+        refs = [np.asarray(M.mi.render(mi_scene, spp=spp, seed=s), dtype=np.float64)[..., :3] for s in (0, 1)]
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the file's unused dielectric, declared on purpose
+            scene = M.ds.load(path)
+    truth = Truth(M, scene, 0.5 * (refs[0] + refs[1]), *refs)
+    times = []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        image = np.asarray(M.ds.render(scene, method="radiosity"))
+        times.append(time.perf_counter() - t0)
+    return {"spp": spp, "rfilter": scene.camera.rfilter.kind, "first_s": times[0], "second_s": times[1],
+            **truth.errors(image), "reference": truth.summary()}
 
 
 def solver_sweep(M, scene, truth, renderer, B_direct, direct_row):
@@ -477,6 +567,27 @@ def tables(results: dict) -> dict[str, str]:
     reference and its noise).
     """
     out = {}
+    if "default" in results:
+        head = ["patches", "gather: walls", "gather: boxes", "gather: RMSE", "Gouraud: walls", "flat: walls",
+                "form factors s", "G-buffer + gather s", "first render s", "total s", "load (1 min)"]
+
+        def cells(r, first):
+            return [first, _pct(r["gather"]["wall_max"]), _pct(r["gather"]["box_max"]), _pct(r["gather"]["rel_rmse"]),
+                    _pct(r["gouraud"]["wall_max"]), _pct(r["flat"]["wall_max"]), _s(r["form_factors_s"]),
+                    _s(r["gbuffer_s"]), _s(r["render_first_s"]), _s(r["total_s"]),
+                    "–" if r.get("loadavg_1min") is None else f"{r['loadavg_1min']:.1f}"]
+
+        out["radiosity-default"] = _table(head, [cells(r, r["patches"]) for r in results["default"]])
+        out["radiosity-default-method"] = _table(["form factors (patches)"] + head[1:],
+                                                 [cells(r, f"{_config_label(r)} ({r['patches']})")
+                                                  for r in results["default_method"]])
+        c = results["cbox"]
+        out["radiosity-cbox"] = _table(
+            ["scene", "film", "walls max err", "boxes max err", "image rel. RMSE", "reference: walls noise",
+             "reference: image noise", "ds.render s (first / second)"],
+            [["cbox.xml layout (OBJ quads), defaults", c["rfilter"], _pct(c["wall_max"]), _pct(c["box_max"]),
+              _pct(c["rel_rmse"]), _pct(c["reference"]["wall_noise_max"]), _pct(c["reference"]["noise_rel_rmse"]),
+              f"{_s(c['first_s'])} / {_s(c['second_s'])}"]])
     rows = results["count"]
     out["radiosity-count"] = _table(
         ["patches", "walls max err", "walls (flat)", "boxes max err", "image rel. RMSE", "gather: walls",
@@ -574,9 +685,35 @@ def run(cfg):
 
     # the form-factor kernels compile once per padded shape (~1 s): not part of the first row
     warm = time.perf_counter()
-    M.rad.prepare(scene, count=cfg["counts"][0], samples=cfg["samples_default"])
+    M.rad.prepare(scene, count=cfg["counts"][0], form_factors="contour", samples=cfg["samples_default"])
     results["first_prepare_s"] = time.perf_counter() - warm
     log(f"== warm-up: first prepare (kernel compilation) {results['first_prepare_s']:.1f} s ==")
+    M.rad.prepare(scene, count=cfg["counts"][0])  # and the defaults' kernels (hemicube, gather)
+    log("== the defaults (hemicube, final gather, LU) by patch count ==")
+    results["default"] = []
+    for count in cfg["default_counts"]:
+        row = default_row(M, scene, truth, count=count)
+        results["default"].append(row)
+        log(f"  N={row['patches']}: gather walls {row['gather']['wall_max']:.2%}, boxes {row['gather']['box_max']:.2%}, "
+            f"RMSE {row['gather']['rel_rmse']:.2%} (gouraud walls {row['gouraud']['wall_max']:.2%}, flat "
+            f"{row['flat']['wall_max']:.2%}); {row['total_s']:.1f} s (form factors {row['form_factors_s']:.2f} s)")
+    log("== form factors at the default count, with the gather ==")
+    results["default_method"] = []
+    for res in cfg["default_hemicube"]:
+        row = default_row(M, scene, truth, form_factors=M.rad.Hemicube(res))
+        results["default_method"].append(row)
+        log(f"  hemicube {res}: gather walls {row['gather']['wall_max']:.2%}, RMSE {row['gather']['rel_rmse']:.2%}, "
+            f"{row['total_s']:.1f} s")
+    for samples in cfg["default_samples"]:
+        row = default_row(M, scene, truth, form_factors="contour", samples=samples)
+        results["default_method"].append(row)
+        log(f"  contour {samples}: gather walls {row['gather']['wall_max']:.2%}, RMSE {row['gather']['rel_rmse']:.2%}, "
+            f"{row['total_s']:.1f} s")
+    log(f"== mitsuba-tutorials' cbox.xml layout at the defaults ({cfg['cbox_spp']} spp x 2 reference) ==")
+    results["cbox"] = cbox_row(M, cfg["cbox_spp"])
+    c = results["cbox"]
+    log(f"  walls {c['wall_max']:.2%}, RMSE {c['rel_rmse']:.2%} (reference noise {c['reference']['noise_rel_rmse']:.2%}); "
+        f"ds.render {c['first_s']:.1f} s, again {c['second_s']:.1f} s")
     log("== patch count (contour, 4 samples, direct) and the five solvers on each F ==")
     results["count"], results["solvers"] = [], []
     if cfg["sweep_count"] not in cfg["counts"]:

@@ -1079,14 +1079,28 @@ def _rad_row(R, count):
     return R["rad"]["count"][counts.index(count)]
 
 
+def _rad_default(R, count=None, form_factors="hemicube", samples=None, resolution=None):
+    """A row of radiosity.json's defaults: the count sweep (``count``), or the form-factor rows at the default count."""
+    if count is not None:
+        rows = [r for r in R["rad"]["default"] if r["count_asked"] == count]
+    else:
+        rows = [r for r in R["rad"]["default_method"] if r["form_factors"] == form_factors
+                and (samples is None or r["samples"] == samples)
+                and (resolution is None or r["hemicube_resolution"] == resolution)]
+    if not rows:
+        raise KeyError(f"radiosity.json has no default row for count={count}, {form_factors}, samples={samples}, "
+                       f"resolution={resolution}")
+    return rows[0]
+
+
 def t_radiosity_walls(R):
     rows = [[r["patches"], f"{r['gather']['wall_max']:.1%}", f"{r['gather']['box_max']:.1%}",
              f"{r['gather']['rel_rmse']:.1%}", f"{r['gouraud']['wall_max']:.1%}", f"{r['gouraud']['rel_rmse']:.1%}",
-             sec(r["form_factors_s"]), sec(r["gbuffer_s"]), sec(r["solve_warm_s"]), sec(r["total_s"])]
-            for r in R["rad"]["count"]]
+             sec(r["form_factors_s"]), sec(r["gbuffer_s"]), sec(r["render_first_s"]), sec(r["total_s"])]
+            for r in R["rad"]["default"]]
     return table(["patches", "gather: largest wall error", "gather: largest box error", "gather: rel. RMSE",
                   "Gouraud: largest wall error", "Gouraud: rel. RMSE", "form factors [s]", "G-buffer + gather [s]",
-                  "LU solve [s]", "geometry + solve [s]"], rows)
+                  "first render [s]", "total [s]"], rows)
 
 
 # ----------------------------------------------------------------------------------
@@ -1219,7 +1233,8 @@ def _radiosity_tables(R):
     return module.tables(R["rad"])
 
 
-for _name in ("count", "samples", "method", "solvers", "solver-detail", "growth", "reference"):
+for _name in ("default", "default-method", "cbox", "count", "samples", "method", "solvers", "solver-detail", "growth",
+              "reference"):
     TABLES[f"radiosity-{_name}"] = lambda R, _n=_name: _radiosity_tables(R)[f"radiosity-{_n}"].strip("\n")
 
 
@@ -1504,14 +1519,28 @@ VALUES = {
                                                  if k.startswith("solve_") and k != "solve_direct"], 1),
     "rad.minutes": lambda R: f"{R['rad']['total_seconds'] / 60:.1f}",
     # the final gather at the default count (1000 patches)
-    "rad.patches_1000": lambda R: str(_rad_row(R, 1000)["patches"]),
-    "rad.gather_wall_1000": lambda R: f"{_rad_row(R, 1000)['gather']['wall_max']:.1%}",
-    "rad.gather_rmse_1000": lambda R: f"{_rad_row(R, 1000)['gather']['rel_rmse']:.1%}",
-    "rad.gouraud_wall_1000": lambda R: f"{_rad_row(R, 1000)['gouraud']['wall_max']:.1%}",
-    "rad.gouraud_rmse_1000": lambda R: f"{_rad_row(R, 1000)['gouraud']['rel_rmse']:.1%}",
-    "rad.total_s_1000": lambda R: f"{_rad_row(R, 1000)['total_s']:.1f}",
-    "rad.gather_wall_4000": lambda R: f"{_rad_row(R, 4000)['gather']['wall_max']:.1%}",
-    "rad.gather_rmse_4000": lambda R: f"{_rad_row(R, 4000)['gather']['rel_rmse']:.1%}",
+    "rad.patches_1000": lambda R: str(_rad_default(R, 1000)["patches"]),
+    "rad.gather_wall_1000": lambda R: f"{_rad_default(R, 1000)['gather']['wall_max']:.1%}",
+    "rad.gather_rmse_1000": lambda R: f"{_rad_default(R, 1000)['gather']['rel_rmse']:.1%}",
+    "rad.gouraud_wall_1000": lambda R: f"{_rad_default(R, 1000)['gouraud']['wall_max']:.1%}",
+    "rad.gouraud_rmse_1000": lambda R: f"{_rad_default(R, 1000)['gouraud']['rel_rmse']:.1%}",
+    "rad.total_s_1000": lambda R: f"{_rad_default(R, 1000)['total_s']:.1f}",
+    "rad.gather_wall_4000": lambda R: f"{_rad_default(R, 4000)['gather']['wall_max']:.1%}",
+    "rad.gather_rmse_4000": lambda R: f"{_rad_default(R, 4000)['gather']['rel_rmse']:.1%}",
+    "rad.total_s_4000_default": lambda R: f"{_rad_default(R, 4000)['total_s']:.0f}",
+    # the contour form factors (the former default) at the default count, with the gather
+    "rad.contour_gather_wall_1000": lambda R: f"{_rad_default(R, form_factors='contour', samples=4)['gather']['wall_max']:.1%}",
+    "rad.contour_gather_rmse_1000": lambda R: f"{_rad_default(R, form_factors='contour', samples=4)['gather']['rel_rmse']:.1%}",
+    "rad.contour1_gather_wall_1000": lambda R: f"{_rad_default(R, form_factors='contour', samples=1)['gather']['wall_max']:.1%}",
+    "rad.contour_total_s_1000": lambda R: f"{_rad_default(R, form_factors='contour', samples=4)['total_s']:.1f}",
+    "rad.hemicube_64_gather_wall_1000": lambda R: f"{_rad_default(R, resolution=64)['gather']['wall_max']:.1%}",
+    "rad.hemicube_16_gather_wall_1000": lambda R: f"{_rad_default(R, resolution=16)['gather']['wall_max']:.1%}",
+    # mitsuba-tutorials' cbox.xml layout at the defaults
+    "rad.cbox_wall": lambda R: f"{R['rad']['cbox']['wall_max']:.2%}",
+    "rad.cbox_rmse": lambda R: f"{R['rad']['cbox']['rel_rmse']:.1%}",
+    "rad.cbox_noise_rmse": lambda R: f"{R['rad']['cbox']['reference']['noise_rel_rmse']:.1%}",
+    "rad.cbox_first_s": lambda R: f"{R['rad']['cbox']['first_s']:.1f}",
+    "rad.cbox_second_s": lambda R: f"{R['rad']['cbox']['second_s']:.1f}",
     "rtol.cases": lambda R: str(R["rtol"]["summary"]["cases"]),
     "rtol.within_share": lambda R: f"{R['rtol']['summary']['within_share']:.0%}",
     "rtol.cost_within_2x_share": lambda R: f"{R['rtol']['summary']['cost_within_2x_share']:.0%}",

@@ -29,6 +29,7 @@ __all__ = [
     "json_ready",
     "check_memory",
     "available_memory",
+    "flag",
 ]
 
 
@@ -40,6 +41,14 @@ def positive_int(x, name: str, *, where: str | None = None, minimum: int = 1) ->
     if int(x) < minimum:
         raise ValueError(f"{prefix}{name} must be an integer >= {minimum}, got {x!r}")
     return int(x)
+
+
+def flag(x, name: str, *, where: str | None = None) -> bool:
+    """``x`` if it is a bool (numpy's too), else a ``TypeError``: ``gather="no"`` is not silently true."""
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    prefix = f"{where}: " if where else ""
+    raise TypeError(f"{prefix}{name} must be True or False, got {x!r}")
 
 
 def shading_dtype(dtype, where: str):

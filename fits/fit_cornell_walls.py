@@ -6,23 +6,24 @@ Mitsuba's own Cornell box (``mitsuba.cornell_box()``, loaded by
 depth, box filter); that image is the target. diffshade then fits the five
 walls' reflectances (``floor.kd``, ``ceiling.kd``, ``back.kd``,
 ``green-wall.kd``, ``red-wall.kd``: 15 values) from a grey 0.5 start with
-``diffshade.fit(..., method="radiosity")``: the form factors (with visibility)
-are computed once, and each Gauss-Newton step solves the radiosity
-system by conjugate gradients and its forward-mode derivatives (implicit
-differentiation: more solves with the same operator). The boxes and the light keep their true values. The fit uses the
-interior pixels (``metrics.scene_interior_mask``): edges, where the two
+``diffshade.fit(..., method="radiosity")`` at radiosity's defaults: the
+patches, their form factors (hemicubes) and each pixel's final-gather factors
+are computed once, and each Gauss-Newton step solves the radiosity system (LU)
+and its forward-mode derivatives (implicit differentiation: more solves with
+the same factors). The boxes and the light keep their true values. The fit uses
+the interior pixels (``metrics.scene_interior_mask``): edges, where the two
 renderers' pixel filtering differs, are left out.
 
-The display is flat (one radiosity per patch) by default: interpolated
-vertex radiosities average in the floor patches hidden under the boxes, which
-biases the floor's visible edge (measured: flat within 0.94%, gouraud 2.6% at
-4000 patches). What limits the accuracy is the patch count (``--count``): radiosity's
-per-wall radiance converges to the path tracer's as the patches shrink
-(docs/benchmarks.md, section 7); the standard errors reflect only Mitsuba's
-noise, not this discretisation error.
+The display is the final gather (the default): direct light per pixel, the
+patches' reflected light gathered at each pixel's own point. What limits the
+accuracy is the patch count (``--count``, default ``radiosity.DEFAULT_COUNT``):
+radiosity's per-wall radiance converges to the path tracer's as the patches
+shrink (docs/radiosity.md); the standard errors reflect only Mitsuba's noise,
+not this discretisation error. ``--shading flat`` or ``gouraud`` fits the
+patches' own display instead (with ``--count 4000``, as before the gather).
 
 Usage:
-    python fits/fit_cornell_walls.py              # 64 x 64, 1024 spp, 4000 patches, flat display
+    python fits/fit_cornell_walls.py              # 64 x 64, 1024 spp, radiosity's defaults
     python fits/fit_cornell_walls.py --quick      # 32 x 32, 512 spp (tests)
 
 Writes ``fit.json`` (FitResult.as_dict(), the truth, the errors) and
@@ -57,13 +58,8 @@ ATOL = 1e-6
 #: Gauss-Newton: the reflectances enter the image almost linearly, so undamped steps reach
 #: the optimum's loss in 5 steps (7 with the stopping test), where Levenberg-Marquardt's
 #: damping took 27 to the same loss and values (each step is one radiosity solve and its
-#: forward-mode derivatives at 4000 patches).
+#: forward-mode derivatives).
 SOLVER = "gauss_newton"
-#: The radiosity solve inside the fit: conjugate gradients on the symmetrised system. In the
-#: Cornell box rho F is far from 1, so CG converges in a few dozen O(N^2) sweeps where LU
-#: costs O(N^3) a factorisation (measured with --quick, 4000 patches: the fit's solve phase
-#: 2.9 s against LU's 25.9 s, the same largest error 1.71%).
-RADIOSITY_SOLVER = "cg"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -75,8 +71,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="32 x 32, 512 spp (for tests)")
     p.add_argument("--size", type=_positive_int, default=None, help="film N x N (default 64; 32 with --quick)")
     p.add_argument("--spp", type=_positive_int, default=None, help="Mitsuba samples per pixel (default 1024; 512 with --quick)")
-    p.add_argument("--count", type=_positive_int, default=4000, help="radiosity patches (default 4000)")
-    p.add_argument("--shading", choices=("flat", "gouraud"), default="flat", help="radiosity display (default flat)")
+    p.add_argument("--count", type=_positive_int, default=None, help="radiosity patches (default radiosity.DEFAULT_COUNT)")
+    p.add_argument("--shading", choices=("gather", "flat", "gouraud"), default="gather",
+                   help="radiosity display (default gather)")
     p.add_argument("--seed", type=int, default=0, help="Mitsuba's seed (default 0)")
     return p
 
@@ -122,7 +119,8 @@ def main(argv=None) -> dict:
     for w in WALLS:
         start = start.with_material(w, ds.lambertian(0.5))
     mask = ds.metrics.scene_interior_mask(scene)
-    print(f"{NAME}: {size}x{size}, Mitsuba path tracer {spp} spp ({t_mitsuba:.1f} s), radiosity with {count} patches")
+    print(f"{NAME}: {size}x{size}, Mitsuba path tracer {spp} spp ({t_mitsuba:.1f} s), "
+          f"radiosity with {count or ds.radiosity.DEFAULT_COUNT} patches asked, {args.shading} display")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         result = ds.fit(
@@ -130,7 +128,7 @@ def main(argv=None) -> dict:
             target,
             list(truth),
             method="radiosity",
-            method_options={"count": count, "solver": RADIOSITY_SOLVER},
+            method_options={"count": count},
             shading=args.shading,
             mask=mask,
             rtol=RTOL,
@@ -147,11 +145,11 @@ def main(argv=None) -> dict:
     print(f"largest relative error over the 15 reflectances: {worst:.2%}")
 
     renders = result.images()
-    fitplots.residual_figure([target], renders, os.path.join(args.out, "residuals.png"), masks=[mask], title=f"{NAME}: {count} patches")
+    fitplots.residual_figure([target], renders, os.path.join(args.out, "residuals.png"), masks=[mask], title=f"{NAME}: {result.renderers[0].count} patches")
     out = {
         "size": size,
         "spp": spp,
-        "count": count,
+        "count": result.renderers[0].count,
         "truth": {k: v.tolist() for k, v in truth.items()},
         "errors": {k: v.tolist() for k, v in errors.items()},
         "largest_error": worst,

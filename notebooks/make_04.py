@@ -4,9 +4,9 @@
     .venv/bin/python notebooks/make_04.py --no-run   # build only (no outputs)
 
 The harness is ``_nbbuild.py``; the API the notebook teaches is
-``diffshade.radiosity`` (patches, form factors, the five solvers, ``prepare``)
-and ``diffshade.fit(..., method="radiosity")``. Neighbours: make_02.py (Mitsuba
-cross-validation of the local models), make_03.py (fitting),
+``diffshade.radiosity`` (patches, form factors by hemicube and by contour, the
+five solvers, ``prepare``) and ``diffshade.fit(..., method="radiosity")``.
+Neighbours: make_02.py (Mitsuba cross-validation of the local models), make_03.py (fitting),
 benchmarks/radiosity.py (the full accuracy-vs-time sweep this notebook samples).
 """
 
@@ -39,7 +39,8 @@ differentiable by implicit differentiation, so reflectances can be fitted to ima
 
 1. the furnace: a closed room where the answer is known, for every solver;
 2. form factors against Howell's closed forms;
-3. Mitsuba's Cornell box by radiosity (flat and Gouraud display) next to Mitsuba's path tracer;
+3. Mitsuba's Cornell box by radiosity (final gather, flat and Gouraud display) next to Mitsuba's
+   path tracer, and why the form factors are hemicubes by default;
 4. convergence with the patch count, and what each stage costs;
 5. the five solvers on one $F$;
 6. gradients of the image with respect to a wall's reflectance;
@@ -247,14 +248,24 @@ unlimited depth (`max_depth = -1`) solves the same light transport by Monte Carl
 so it is an independent reference; two renders with different seeds give its
 noise. Films are 64 x 64 with a box filter.
 
-`rad.prepare(scene, count=...)` makes the patches, the form factors with
-visibility (4 shadow segments per pair by default) and the pixel-to-patch map;
-calling the renderer with `scene.params` solves and displays. `interpolate=True`
-(Gouraud-style, the default) interpolates vertex radiosities across patches;
-`interpolate=False` (flat) shows one value per patch. Per-wall errors are the
-relative errors of the mean radiance over each wall's *interior* pixels
-(`ds.metrics.scene_interior_mask`: away from edges, where a box-filtered Mitsuba
-pixel mixes two surfaces).
+`rad.prepare(scene)` makes the patches (`rad.DEFAULT_COUNT` of them by default;
+`count=` or `size=` change that), their form factors, the pixel-to-patch map and
+the final gather's per-pixel factors; calling the renderer with `scene.params`
+solves and displays. The form factors are **hemicubes** by default
+(`form_factors="hemicube"`, i.e. `rad.Hemicube(32)`): at each patch's centroid, one
+hemicube of $R = 32$ pixels across a full face, $3R^2$ rays (the top face $R^2$,
+four half faces $R^2/2$ each), every pixel crediting its delta form factor to the
+patch it sees; visibility is built in. The alternative, `form_factors="contour"`
+(`rad.Contour(samples=4)`), integrates section 2's contour formula over each pair
+and multiplies it by the fraction of a few shadow segments between the two patches
+that get through; a cell below compares the two.
+
+The default display is the final gather; the renderer can also show the patches
+themselves: `interpolate=True` (Gouraud-style) interpolates vertex radiosities
+across patches, `interpolate=False` (flat) shows one value per patch. Per-wall
+errors are the relative errors of the mean radiance over each wall's *interior*
+pixels (`ds.metrics.scene_interior_mask`: away from edges, where a box-filtered
+Mitsuba pixel mixes two surfaces).
 """)
 
 code(r"""
@@ -298,22 +309,29 @@ def wall_max(image):
     return max(float(np.max(np.abs(e))) for n, e in shape_errors(image).items() if n in WALLS)
 """)
 
+
 code(r"""
-COUNT = 2000
-(renderer, tm), t_prep = timed(rad.prepare_with_timings, scene, count=COUNT)
-(image_gather, t_first) = timed(renderer, scene.params)  # the default: the per-pixel final gather
+(renderer, tm), t_prep = timed(rad.prepare_with_timings, scene)  # radiosity's defaults: hemicube, final gather
+(image_gather, t_first) = timed(renderer, scene.params)  # the default display: the per-pixel final gather
 (image_gather, t_warm) = timed(renderer, scene.params)
 B = renderer.radiosities(scene.params)[0]
 image_gouraud = np.asarray(renderer.display(B))  # the patches themselves, interpolated
 image_flat = np.asarray(dataclasses.replace(renderer, interpolate=False).display(B))
-print(f"{renderer.count} patches: prepare {t_prep:.1f} s (patches {tm.patches:.2f}, unoccluded form factors "
-      f"{tm.form_factors:.2f}, visibility {tm.visibility:.2f}, G-buffer and gather {tm.gbuffer:.2f}); "
+R = rad.Hemicube().resolution  # the default hemicube's resolution
+print(f"{renderer.count} patches (rad.DEFAULT_COUNT = {rad.DEFAULT_COUNT} asked); hemicubes of {R} pixels across: "
+      f"{3 * R * R} rays a patch, {3 * R * R * renderer.count:,} in all")
+print(f"prepare {t_prep:.1f} s (patches {tm.patches:.2f}, hemicube set-up and accumulation {tm.form_factors:.2f}, "
+      f"its rays {tm.visibility:.2f}, G-buffer and gather {tm.gbuffer:.2f}); "
       f"solve + gather {t_warm:.2f} s ({t_first:.1f} s the first time, compiling)")
+
+
+def fmt(e):
+    return " ".join(f"{100 * x:+6.2f}%" for x in e)
+
 
 errs_g, errs_f, errs_x = shape_errors(image_gouraud), shape_errors(image_flat), shape_errors(image_gather)
 print(f"\n{'shape':<11} {'flat (R, G, B)':>24} {'gouraud (R, G, B)':>24} {'gather (R, G, B)':>24} {'ref. noise':>10}")
 for n in SHAPES:
-    fmt = lambda e: " ".join(f"{100 * x:+6.2f}%" for x in e)  # noqa: E731
     print(f"{n:<11} {fmt(errs_f[n]):>24} {fmt(errs_g[n]):>24} {fmt(errs_x[n]):>24} {100 * noise[n].max():>9.2f}%")
 print(f"\nlargest wall error: flat {wall_max(image_flat):.2%}, gouraud {wall_max(image_gouraud):.2%}, "
       f"gather {wall_max(np.asarray(image_gather)):.2%}")
@@ -343,77 +361,154 @@ md(r"""
 The final gather (the default) computes each pixel's light from the lights directly
 and gathers the patches' reflected light at the pixel's own point, with its own form
 factors and visibility: shadows, corners and contact lines are per pixel, and its
-errors are a fraction of the displays'. What it keeps is the patches' error in light
-reflected twice or more: still negative, about 2% on the walls at 1000 patches.
+errors are a fraction of the displays' (the table above). What it keeps is the
+patches' error in light reflected twice or more.
 
 Flat display shows the patches; Gouraud display hides them, but it averages each
 vertex over all the patches around it, including floor patches hidden under the
-boxes (dark) next to visible ones, so it darkens the floor near the contact lines
-a little: compare the floor's two columns above. Almost every error above is
-negative: radiosity is darker than the path tracer. Patches of finite size
-average away the bright falloff near the light, and the visibility estimate (4
-segments a pair) is coarse for partly hidden pairs. The next section shows the
-error shrinking with the patch count. (The black pixels along the room's corner
-edges are pixel rays of the geometry stage slipping through the seams between
-the wall rectangles, in the raster as well; they lie outside the interior mask
-and do not enter any error here.)
+boxes (dark) next to visible ones, so it darkens the floor near the contact lines:
+compare the floor's two columns above (Gouraud is the darker of the two on every
+wall there). The next section shows the patch displays' error shrinking with the
+patch count. (The black pixels along the room's corner edges are pixel rays of
+the geometry stage slipping through the seams between the wall rectangles, in
+the raster as well; they lie outside the interior mask and do not enter any
+error here.)
+
+### Why hemicubes: the same patches with contour form factors
+
+The cell below prepares the same box with `form_factors="contour"` at the same
+patch count and compares the two final-gather images with Mitsuba's, wall by
+wall; then the same for the box without its two boxes (`small-box` and
+`large-box` removed from Mitsuba's scene), against a path-traced reference of
+that scene.
+""")
+
+code(r"""
+(renderer_contour, tm_c), t_prep_c = timed(rad.prepare_with_timings, scene, form_factors="contour")
+image_contour = np.asarray(renderer_contour(scene.params))
+errs_c = shape_errors(image_contour)
+print(f"contour: {renderer_contour.count} patches, prepare {t_prep_c:.1f} s (unoccluded factors {tm_c.form_factors:.2f}, "
+      f"visibility {tm_c.visibility:.2f}, G-buffer and gather {tm_c.gbuffer:.2f}); hemicube: {t_prep:.1f} s")
+
+# the same box without its two boxes: Mitsuba's reference and both form factors again
+d_empty = {k: v for k, v in d.items() if k not in ("small-box", "large-box")}
+empty_scene, mi_empty = ds.load(d_empty), mi.load_dict(d_empty)
+refs_e = [np.asarray(mi.render(mi_empty, spp=SPP, seed=seed), dtype=np.float64)[..., :3] for seed in (0, 1)]
+reference_e = 0.5 * (refs_e[0] + refs_e[1])
+mask_e, names_e = ds.metrics.scene_interior_mask(empty_scene), [s.name for s in empty_scene.shapes]
+material_e = np.asarray(ds.prepare(empty_scene).gbuffer.material_id)
+select_e = {w: mask_e & (material_e == names_e.index(w)) for w in WALLS}
+noise_e = {w: np.abs(refs_e[0][s].mean(0) - refs_e[1][s].mean(0)) / (refs_e[0][s].mean(0) + refs_e[1][s].mean(0))
+           for w, s in select_e.items()}
+errs_e = {}
+for ff in ("hemicube", "contour"):
+    image = np.asarray(rad.prepare(empty_scene, form_factors=ff)(empty_scene.params))
+    errs_e[ff] = {w: image[s].mean(0) / reference_e[s].mean(0) - 1.0 for w, s in select_e.items()}
+
+print(f"\nfinal gather / Mitsuba - 1, per shape, {renderer.count} patches")
+print(f"{'':<11} {'the Cornell box':^50} {'the empty box':^50}")
+print(f"{'shape':<11} {'hemicube (R, G, B)':>24} {'contour (R, G, B)':>24} {'hemicube (R, G, B)':>24} "
+      f"{'contour (R, G, B)':>24} {'its noise':>10}")
+for n in SHAPES:
+    empty_cols = (f"{fmt(errs_e['hemicube'][n]):>24} {fmt(errs_e['contour'][n]):>24} {100 * noise_e[n].max():>9.2f}%"
+                  if n in WALLS else "")
+    print(f"{n:<11} {fmt(errs_x[n]):>24} {fmt(errs_c[n]):>24} {empty_cols}")
+
+
+def largest(errs):
+    return max(float(np.max(np.abs(errs[w]))) for w in WALLS)
+
+
+print(f"largest wall error, Cornell box: hemicube {largest(errs_x):.2%}, contour {largest(errs_c):.2%} "
+      f"(mean over walls and channels: hemicube {np.mean([errs_x[w] for w in WALLS]):+.2%}, "
+      f"contour {np.mean([errs_c[w] for w in WALLS]):+.2%})")
+print(f"largest wall error, empty box:   hemicube {largest(errs_e['hemicube']):.2%}, contour "
+      f"{largest(errs_e['contour']):.2%} (the reference's noise up to {max(noise_e[w].max() for w in WALLS):.2%})")
+""")
+
+md(r"""
+With the same patches, contour form factors make every wall of the Cornell box
+darker than the path tracer, where the hemicube's errors are smaller on every
+wall and of either sign. In the empty box, with nothing but the light to hide
+anything, contour's errors shrink to the hemicube's size (the table's last
+columns and its last line). So the darkening comes from occlusion, and from how
+`Contour` treats it: it multiplies a pair's *unoccluded* factor (exact, as
+section 2 checked) by the *mean* visibility of a few segments between the two
+patches. For
+a partly hidden pair (a floor patch and a wall patch with a box partly between
+them) the near parts of the two patches have both the larger kernel
+$\cos\theta_i \cos\theta_j / \pi r^2$ and the lesser chance of being blocked, so
+kernel and visibility are correlated and the product of their averages
+underestimates $F_{ij}$, the average of their product. Likewise a patch partly
+covered by a box, or partly hidden behind the light that hangs just under the
+ceiling, is treated as uniformly lit and as seeing uniformly. Every bounce loses
+a little light, and the losses compound over the bounces. The hemicube is a
+collocation at each patch's centroid: it sees a partly hidden pair as it is from
+there, with no such bias. Its price is reciprocity: its rows are not reciprocal
+($A_i F_{ij} \ne A_j F_{ji}$), which matters for one solver (section 5).
 
 ## 4 · Convergence with the patch count, and what it costs
 
-The patch count is radiosity's main accuracy knob. The form factors are $O(N^2)$
-work (every pair; visibility by 4 shadow segments per pair that can exchange
-light), the direct solve $O(N^3)$. At these counts the form-factor *time* still
-grows more slowly than the pair count: per-pair work is cheap, and the costs that
-grow as $N$ (the near pairs' adaptive quadrature, one kernel call per block of
-rows) are a large part of it. Likewise LU's time grows more slowly than its
-$\tfrac{2}{3} N^3$ flops per channel, because the BLAS runs larger matrices
-closer to its peak speed (`benchmarks/radiosity.py` tabulates the GFLOP/s up to
-5000 patches). The cell prints the growth rates.
+The patch count is radiosity's main accuracy knob; the study shows the patches
+alone (Gouraud and flat display, no gather), with the default hemicubes. The
+hemicube casts $3R^2$ rays from each patch whatever $N$ is: $O(N)$ rays (each a
+little dearer as the patches it can hit multiply), against $O(N^2)$ entries of
+$F$ to accumulate and store ($O(N^2)$ quadratures and shadow segments for
+`Contour`, every pair); the direct solve is $O(N^3)$. LU's time can grow more
+slowly than its $\tfrac{2}{3} N^3$ flops per channel at these sizes, because the
+BLAS runs larger matrices closer to its peak speed (`benchmarks/radiosity.py`
+tabulates the GFLOP/s up to 5000 patches), and at these small counts fixed costs
+per call and per block of rays weigh in too. The cell prints the measured growth
+rates.
 """)
 
 code(r"""
 study = []
-renderers = {COUNT: (renderer, tm, t_prep)}
-for count in (300, 1000):
+renderers = {rad.DEFAULT_COUNT: (renderer, tm, t_prep)}  # section 3's renderer (its gather is dropped below)
+for count in (300, 2000):
+    assert count not in renderers
     (r, tm_r), t = timed(rad.prepare_with_timings, scene, count=count, gather=False)  # the patches alone
     renderers[count] = (r, tm_r, t)
-for count in (300, 1000, COUNT):
+for count in sorted(renderers):
     r, tm_r, t = renderers[count]
     r = dataclasses.replace(r, gather=None, direct=None)  # the Gouraud display of the patches
     image = np.asarray(r(scene.params))
     B, t_solve = timed(lambda: r.radiosities(scene.params)[0])  # warm (compiled by the call above)
     study.append(dict(count=r.count, walls=wall_max(image), flat=wall_max(dataclasses.replace(r, interpolate=False)(scene.params)),
                       boxes=max(float(np.max(np.abs(shape_errors(image)[b]))) for b in SHAPES[5:]),
-                      unoccluded=tm_r.form_factors, visibility=tm_r.visibility, solve=t_solve, prepare=t,
-                      pairs=int(np.count_nonzero(np.asarray(r.F))) // 2))
-print(f"{'patches':>8} {'walls max':>10} {'(flat)':>8} {'boxes max':>10} {'pairs F > 0':>12} {'unoccluded s':>13} "
-      f"{'visibility s':>13} {'LU solve s':>11} {'prepare s':>10}")
+                      accumulate=tm_r.form_factors, rays=tm_r.visibility, solve=t_solve,
+                      entries=int(np.count_nonzero(np.asarray(r.F)))))
+print(f"{'patches':>8} {'walls max':>10} {'(flat)':>8} {'boxes max':>10} {'rays':>11} {'F entries > 0':>14} "
+      f"{'rays s':>7} {'accumulate s':>13} {'LU solve s':>11}")
 for s in study:
-    print(f"{s['count']:>8} {s['walls']:>10.2%} {s['flat']:>8.2%} {s['boxes']:>10.2%} {s['pairs']:>12} "
-          f"{s['unoccluded']:>13.2f} {s['visibility']:>13.2f} {s['solve']:>11.3f} {s['prepare']:>10.2f}")
+    print(f"{s['count']:>8} {s['walls']:>10.2%} {s['flat']:>8.2%} {s['boxes']:>10.2%} {3 * R * R * s['count']:>11,} "
+          f"{s['entries']:>14,} {s['rays']:>7.2f} {s['accumulate']:>13.2f} {s['solve']:>11.3f}")
 
 fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(10, 3.4))
 n = [s["count"] for s in study]
 ax0.loglog(n, [s["walls"] for s in study], "o-", label="walls (gouraud)")
 ax0.loglog(n, [s["flat"] for s in study], "o--", label="walls (flat)")
 ax0.loglog(n, [s["boxes"] for s in study], "s-", label="boxes (gouraud)")
-ax0.axhline(0.03, color="red", lw=0.8, ls="-.", label="3%")
+ax0.axhline(0.02, color="red", lw=0.8, ls="-.", label="2%")
 ax0.set_xlabel("patches"), ax0.set_ylabel("max |mean radiance rel. error|"), ax0.legend(fontsize=8)
-ax1.loglog(n, [s["unoccluded"] + s["visibility"] for s in study], "o-", label="form factors")
+ax1.loglog(n, [s["rays"] + s["accumulate"] for s in study], "o-", label="form factors (hemicube)")
 ax1.loglog(n, [s["solve"] for s in study], "s-", label="direct solve (warm)")
 ax1.set_xlabel("patches"), ax1.set_ylabel("seconds"), ax1.legend(fontsize=8)
 for ax in (ax0, ax1):
     ax.grid(alpha=0.3, which="both")
 fig.tight_layout()
 plt.show()
+
+
 def growth(key):
     # log-log slope between the two largest counts
     values = [s[key] if isinstance(key, str) else key(s) for s in study]
     return math.log(values[2] / values[1]) / math.log(n[2] / n[1])
 
 
-print(f"from {n[1]} to {n[2]} patches: pairs grow as N^{growth('pairs'):.2f}, form-factor time as "
-      f"N^{growth(lambda s: s['unoccluded'] + s['visibility']):.2f}, the LU solve as N^{growth('solve'):.2f}")
+print(f"from {n[1]} to {n[2]} patches: nonzero entries of F grow as N^{growth('entries'):.2f}, the hemicubes' "
+      f"ray time as N^{growth('rays'):.2f}, their accumulation as N^{growth('accumulate'):.2f}, "
+      f"the LU solve as N^{growth('solve'):.2f}")
 """)
 
 # ------------------------------------------------------------------------------------
@@ -429,19 +524,36 @@ md(r"""
 - `cg`: conjugate gradients on the symmetrised system $\operatorname{diag}(A/\rho) - \operatorname{diag}(A) F$
   (symmetric by reciprocity $A_i F_{ij} = A_j F_{ji}$).
 
-Each reports its iterations, its residual and whether it converged (for
-progressive refinement the stopping criterion is the unshot power fraction). The
-times below are the second call (the first compiles).
+CG is the one that needs reciprocity. `Contour` has it by construction (it computes
+each pair once and sets $F_{ji} = A_i F_{ij} / A_j$); the hemicube does not (each
+row comes from its own patch's hemicube), so CG refuses the default renderer's
+$F$, as the first lines below show, and the five solvers run on the contour $F$ of
+section 3 (the same patches). Each reports its iterations, its residual and
+whether it converged (for progressive refinement the stopping criterion is the
+unshot power fraction). The times below are the second call (the first compiles).
 """)
 
 code(r"""
-rho_c, W_c = renderer.reflectance(scene.params), renderer.emission(scene.params)
-B_lu = np.asarray(rad.solve(renderer.F, rho_c, W_c, method="direct")[0])
-print(f"{renderer.count} patches, tol 1e-6")
+for what, call in (
+    ("rad.solve(hemicube F, method='cg')",
+     lambda: rad.solve(renderer.F, renderer.reflectance(scene.params), renderer.emission(scene.params),
+                       areas=renderer.areas, method="cg")),
+    ("rad.prepare(scene, solver='cg')", lambda: rad.prepare(scene, solver="cg")),
+):
+    try:
+        call()
+        print(f"{what}: no error")
+    except ValueError as err:
+        print(f"{what}: ValueError: {err}")
+
+rc = renderer_contour
+rho_c, W_c = rc.reflectance(scene.params), rc.emission(scene.params)
+B_lu = np.asarray(rad.solve(rc.F, rho_c, W_c, method="direct")[0])
+print(f"\ncontour F, {rc.count} patches, tol 1e-6")
 print(f"{'solver':<13} {'iterations':>10} {'criterion':>10} {'residual':>10} {'converged':>10} {'|B - B_LU|/max B':>17} "
       f"{'first s':>8} {'warm s':>8}")
 for method in SOLVERS:
-    solve = lambda: rad.solve(renderer.F, rho_c, W_c, areas=renderer.areas, method=method)  # noqa: E731
+    solve = lambda: rad.solve(rc.F, rho_c, W_c, areas=rc.areas, method=method)  # noqa: E731
     _, t_first = timed(solve)
     (B, sinfo), t_warm = timed(solve)
     diff = float(np.max(np.abs(np.asarray(B) - B_lu)) / np.max(np.abs(B_lu)))
@@ -452,32 +564,34 @@ for method in SOLVERS:
 md(r"""
 In the Cornell box $\rho \sum_j F_{ij}$ is well below 1 (the box is open at the
 front and the walls absorb), so every iterative solver needs only a few dozen
-sweeps whatever $N$ is, at $O(N^2)$ each, against LU's $O(N^3)$: the table shows
-them well ahead at this $N$, and `benchmarks/radiosity.py` measures how the gap
-grows. Their answers
+sweeps whatever $N$ is, at $O(N^2)$ each, against LU's $O(N^3)$;
+`benchmarks/radiosity.py` measures how the gap grows with $N$. Their answers
 differ from LU's by about their tolerance, far below the discretisation error of
-section 4, so for rendering any of them will do; LU stays the reference, and the
-only choice for rooms near $\rho = 1$ where iterations crawl.
+section 4, so for rendering any of them will do; LU stays the reference (and the
+default), and the only choice for rooms near $\rho = 1$ where iterations crawl.
+LU, Jacobi and Gauss-Seidel take the hemicube's $F$ as it is (as the error
+message above says).
 
 ## 6 · Gradients with respect to a wall's reflectance
 
 The renderer is differentiable in `scene.params`. The gradient of $B = (I -
 \operatorname{diag}(\rho) F)^{-1} W$ comes from implicit differentiation, one more
 (transposed) solve, never from unrolling iterations. The test quantity: the total
-radiance of the back wall's interior pixels, as a function of the red wall's
-reflectance (RGB): the back wall sees the red wall, so its colour bleeds. The
-reference is a float64 central difference of the LU renderer (step $10^{-5}$: the
-truncation error is $\sim h^2 f'''$, about $10^{-10}$ of the value, and LU is
-exact to rounding). CG's `jax.grad` is compared with the same reference: its
-gradient is that of the exact solution, evaluated at CG's answer, so it should
-agree to about the solver's tolerance ($10^{-6}$). A finite difference of CG's own
-output is less trustworthy: its iteration count jumps with the input, which puts an error of
-order tol / h (0.1 here) into a difference quotient whenever the count changes
-between the two evaluations.
+radiance of the back wall's interior pixels in the final-gather image, as a
+function of the red wall's reflectance (RGB): the back wall sees the red wall, so
+its colour bleeds. It runs on both renderers of section 3: the default one
+(hemicube) with LU, and the contour one with LU and with CG. Each renderer's
+reference is a float64 central difference of its own LU version (step $10^{-5}$:
+the truncation error is $\sim h^2 f'''$, about $10^{-10}$ of the value, and LU is
+exact to rounding); the two renderers' derivatives themselves differ by a few
+per cent, as their $F$ do. CG's `jax.grad` is the gradient of the exact solution, evaluated at
+CG's answer, so it should agree to about the solver's tolerance ($10^{-6}$). A
+finite difference of CG's own output is less trustworthy: its iteration count
+jumps with the input, which puts an error of order tol / h (0.1 here) into a
+difference quotient whenever the count changes between the two evaluations.
 """)
 
 code(r"""
-r1000 = renderers[1000][0]
 k_red = names.index("red-wall")
 back = jnp.asarray(select["back"])
 
@@ -489,14 +603,15 @@ def back_wall(kd_red, r):
 
 kd0 = jnp.asarray(scene.params.materials[k_red].kd)
 h = 1e-5
-lu = dataclasses.replace(r1000, solver=rad.Direct())
-fd = np.array([(back_wall(kd0.at[c].add(h), lu) - back_wall(kd0.at[c].add(-h), lu)) / (2 * h) for c in range(3)])
-print(f"central difference (LU)  {np.array2string(fd, precision=6)}")
-for solver in (rad.Direct(), rad.CG()):
-    g, t_grad = timed(jax.grad(back_wall), kd0, dataclasses.replace(r1000, solver=solver))
-    rel = np.max(np.abs(np.asarray(g) - fd)) / np.max(np.abs(fd))
-    print(f"jax.grad, {solver.name:<14} {np.array2string(np.asarray(g), precision=6)}  max rel. difference {rel:.1e} "
-          f"({t_grad:.1f} s incl. compilation)")
+for label, r, solvers in (("hemicube", renderer, (rad.Direct(),)), ("contour", renderer_contour, (rad.Direct(), rad.CG()))):
+    lu = dataclasses.replace(r, solver=rad.Direct())
+    fd = np.array([(back_wall(kd0.at[c].add(h), lu) - back_wall(kd0.at[c].add(-h), lu)) / (2 * h) for c in range(3)])
+    print(f"{label + ':':<10} central difference (LU)  {np.array2string(fd, precision=6)}")
+    for solver in solvers:
+        g, t_grad = timed(jax.grad(back_wall), kd0, dataclasses.replace(r, solver=solver))
+        rel = np.max(np.abs(np.asarray(g) - fd)) / np.max(np.abs(fd))
+        print(f"{'':<10} jax.grad, {solver.name:<14} {np.array2string(np.asarray(g), precision=6)}  "
+              f"max rel. difference {rel:.1e} ({t_grad:.1f} s incl. compilation)")
 """)
 
 md(r"""
@@ -508,22 +623,21 @@ finite difference to the difference's own error, CG's to about its tolerance.
 ## 7 · Fitting the wall reflectances to the path-traced image
 
 `ds.fit(..., method="radiosity")` fits reflectances through the radiosity
-renderer: the geometry stage (patches, form factors) runs once, and
-Levenberg-Marquardt iterates on the solve and its exact Jacobian. Target: the
-Mitsuba path-traced image above; unknowns: the RGB reflectances of the five walls
-(15 values), starting from grey; the boxes and the light keep their values.
-
-The solve inside the fit is CG (`method_options={"solver": "cg"}`), the fastest
-solver in section 5 and the one whose gradients section 6 checked; the default LU
-solver gives the same fit, a few times slower at these sizes.
+renderer: the geometry stage (patches, form factors, the gather's factors) runs
+once, and each Gauss-Newton step solves the system and its exact Jacobian (by
+implicit differentiation: more solves with the same matrix). Target: the Mitsuba
+path-traced image above; unknowns: the RGB reflectances of the five walls (15
+values), starting from grey; the boxes and the light keep their values. The solve
+inside the fit is the default LU (CG would need contour form factors, section 5).
 
 A fit can only be as right as its forward model: the fitted reflectances absorb
-the renderer's error against Mitsuba (sections 3 and 4), mostly by coming out
-too high where radiosity is too dark. So the fit is run twice: at 1000 patches
-with the default (Gouraud) display, and at 2000 with the flat one (the more
-accurate for wall means, section 3). The largest error should follow the forward
-model's wall errors; `fits/fit_cornell_walls.py` runs the same fit at 4000
-patches, where it comes within 2%.
+the renderer's error against Mitsuba (sections 3 and 4). A wall that radiosity
+renders too dark tends to come out too bright, but the walls light each other, so
+the errors are shared out among them rather than simply mirrored. So the fit is run
+twice: at radiosity's defaults (`rad.DEFAULT_COUNT` patches, hemicubes, the final
+gather: no `method_options` at all), and at 2000 patches with the flat display of
+the patches alone. The largest error should follow the forward model's wall errors;
+`fits/fit_cornell_walls.py` runs the same fit at the defaults.
 """)
 
 code(r"""
@@ -534,17 +648,17 @@ for w in WALLS:
 
 
 def fit_walls(count, shading):
-    # (FitResult or None, warnings); a failure is printed, not hidden
+    # (FitResult or None, warnings); a failure is printed, not hidden. count None: radiosity's default
     t0 = time.perf_counter()
     try:
         # Gauss-Newton, stopping at 1e-4 of a value (far below the standard errors): the
         # reflectances enter the image almost linearly, so undamped steps converge in a few
         return caught_warnings(ds.fit, start, reference, list(truth), method="radiosity", shading=shading,
-                               method_options={"count": count, "solver": "cg"}, mask=mask,
+                               method_options={} if count is None else {"count": count}, mask=mask,
                                solver="gauss_newton", rtol=1e-4, atol=1e-6)
     except Exception as err:
-        print(f"ds.fit(method='radiosity', count={count}) failed after {time.perf_counter() - t0:.1f} s: "
-              f"{type(err).__name__}: {str(err).splitlines()[0][:300]}")
+        print(f"ds.fit(method='radiosity', count={count}, shading={shading!r}) failed after "
+              f"{time.perf_counter() - t0:.1f} s: {type(err).__name__}: {str(err).splitlines()[0][:300]}")
         return None, []
 
 
@@ -552,22 +666,21 @@ def largest_error(result):
     return max(float(np.max(np.abs(np.asarray(result.params[k]) / v - 1.0))) for k, v in truth.items())
 
 
+CONFIGS = ((None, "gather"), (2000, "flat"))
+label = {c: f"{c[0] or rad.DEFAULT_COUNT} patches{' (the default)' if c[0] is None else ''}, {c[1]}" for c in CONFIGS}
 fits = {}
-for count, shading in ((1000, "gouraud"), (2000, "flat")):
-    result, msgs = fit_walls(count, shading)
+for config in CONFIGS:
+    result, msgs = fit_walls(*config)
     for m in msgs:
-        print(f"{count} {shading}: warning: {m}")
+        print(f"{label[config]}: warning: {m}")
     if result is not None:
-        fits[count, shading] = result
-        print(f"{count} patches, {shading}: converged {result.converged} after {result.iterations} steps in "
+        fits[config] = result
+        print(f"{label[config]}: converged {result.converged} after {result.iterations} steps in "
               f"{result.seconds['total']:.1f} s (geometry {result.seconds['geometry']:.1f} s, compile "
               f"{result.seconds['compile']:.1f} s); largest relative error {largest_error(result):.2%}")
 
-for key in ((1000, "gouraud"), (2000, "flat")):
-    if key not in fits:
-        continue
-    result = fits[key]
-    print(f"\n{key[0]} patches, {key[1]}:\n{'value':<16} {'fitted':>26} {'truth':>26} {'rel. error':>24}")
+for config, result in fits.items():
+    print(f"\n{label[config]}:\n{'value':<16} {'fitted':>26} {'truth':>26} {'rel. error':>24}")
     for name, value in truth.items():
         got = np.asarray(result.params[name])
         err = got / value - 1.0
@@ -576,11 +689,15 @@ for key in ((1000, "gouraud"), (2000, "flat")):
 """)
 
 md(r"""
-The fit converges in a handful of Gauss-Newton steps; what limits its accuracy is
-the patch count and the display, as for the forward render (section 4), not the
-optimisation. Compare the two largest errors above with the 2% goal: the flat
-display at the larger count is the configuration to use for recovering
-reflectances, and its cost is mostly the geometry stage, paid once.
+The fit converges in a handful of Gauss-Newton steps in both configurations;
+what limits its accuracy is the forward model (the patch count, the form factors
+and the display, sections 3 and 4), not the optimisation. At radiosity's
+defaults (hemicubes, the final gather) every fitted reflectance is well within a
+2% goal; the patches' flat display misses it even at twice the patch count, its
+fitted values absorbing the flat display's errors (the ceiling, too dark in
+section 3's flat display, comes out too bright; the floor, too bright there, too
+dark).
+For recovering reflectances, use the defaults: the geometry stage is paid once.
 """)
 
 code(r"""

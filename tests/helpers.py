@@ -145,3 +145,55 @@ def mc_agreement(a, b, mask, a2=None, b2=None) -> Agreement:
         excess_se=float(np.sqrt(np.sum((d - d.mean()) ** 2))) / total_sq,
         pixels=int(mask.sum()),
     )
+
+
+def _obj_of(shape, path) -> str:
+    """Mitsuba's mesh buffers of an instantiated shape (world space), as an OBJ with its vertex normals."""
+    v = np.asarray(shape.vertex_positions_buffer(), np.float64).reshape(-1, 3)
+    n = np.asarray(shape.vertex_normals_buffer(), np.float64).reshape(-1, 3)
+    f = np.asarray(shape.faces_buffer(), np.int64).reshape(-1, 3) + 1
+    lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in v.tolist()] + [f"vn {x!r} {y!r} {z!r}" for x, y, z in n.tolist()]
+    lines += ["f " + " ".join(f"{i}//{i}" for i in face) for face in f.tolist()]
+    path.write_text("\n".join(lines) + "\n")
+    return path.name
+
+
+def write_cbox_xml(folder, size: int = 32, integrator: bool = False) -> Path:
+    """Mitsuba's Cornell box written as mitsuba-tutorials' ``cbox.xml`` lays it out; the file's path.
+
+    Every wall and box an ``obj`` (Mitsuba's own buffers of
+    ``mi.cornell_box()``'s shapes), the luminaire an obj quad just under the
+    ceiling carrying the ``area`` emitter, the BSDFs declared at the top level
+    by id and referenced, one (a ``dielectric``) declared and never used, and a
+    ``size`` x ``size`` ``tent`` film. With ``integrator``, an unbiased path
+    tracer (``max_depth`` -1) for Mitsuba's reference renders.
+    """
+    import mitsuba as mi
+
+    folder = Path(folder)
+    d = mi.cornell_box()
+    mi_scene = mi.load_dict(d, optimize=False)
+    names = {s.id(): _obj_of(s, folder / f"{s.id()}.obj") for s in mi_scene.shapes()}
+    colours = {k: d[k]["reflectance"]["value"] for k in ("white", "green", "red")}
+    bsdf_of = {k: v["bsdf"]["id"] for k, v in d.items() if isinstance(v, dict) and "bsdf" in v}
+    to_world = np.asarray(d["sensor"]["to_world"].matrix, np.float64)
+    sensor = d["sensor"]
+    xml = ['<scene version="3.0.0">']
+    if integrator:
+        xml += ['<integrator type="path"><integer name="max_depth" value="-1"/></integrator>']
+    xml += [f'<bsdf type="diffuse" id="{k}"><rgb name="reflectance" value="{", ".join(map(repr, map(float, c)))}"/></bsdf>'
+            for k, c in colours.items()]
+    xml += ['<bsdf type="dielectric" id="glass"/>']
+    xml += [f'<sensor type="perspective"><string name="fov_axis" value="smaller"/><float name="fov" value="{sensor["fov"]!r}"/>',
+            f'<transform name="to_world"><matrix value="{" ".join(map(repr, to_world.ravel().tolist()))}"/></transform>',
+            f'<film type="hdrfilm"><integer name="width" value="{int(size)}"/><integer name="height" value="{int(size)}"/>'
+            '<rfilter type="tent"/></film>',
+            '</sensor>']
+    radiance = ", ".join(map(repr, map(float, d["light"]["emitter"]["radiance"]["value"])))
+    for name, filename in names.items():
+        emitter = f'<emitter type="area"><rgb name="radiance" value="{radiance}"/></emitter>' if name == "light" else ""
+        xml.append(f'<shape type="obj" id="{name}"><string name="filename" value="{filename}"/><ref id="{bsdf_of[name]}"/>{emitter}</shape>')
+    xml.append("</scene>")
+    path = folder / "cbox.xml"
+    path.write_text("\n".join(xml))
+    return path

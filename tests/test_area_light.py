@@ -389,6 +389,10 @@ def test_gradients_match_central_differences():
 def test_light_touching_the_floor_is_finite():
     # An area light standing on the floor (its lower edge in the floor's plane): floor points on
     # that edge see it at r -> 0. Values and gradients stay finite, with and without shadows.
+    # The whole image and its gradient with every parameter: Gouraud (the floor's vertices on
+    # the light's edge and corners are shaded) without shadows, flat with them; the gradient
+    # once, with shadows (one compile of the full renderer's gradient takes ~10 s; the point
+    # checks below take both effect sets to the singular points themselves).
     floor = geometry.rectangle(geometry.rotate((1, 0, 0), -90.0) @ geometry.scale(2.0), resolution=8)
     wall = ds.AreaLight([(-0.5, 0.0, 0.0), (0.5, 0.0, 0.0), (0.5, 1.0, 0.0), (-0.5, 1.0, 0.0)], intensity=2.0)  # faces +z
     cam = ds.Camera.look_at((0.0, 2.0, 3.0), (0.0, 0.0, 0.0), fov=50.0, width=16, height=16)
@@ -396,7 +400,7 @@ def test_light_touching_the_floor_is_finite():
     for effects, shading in ((scene.effects, "gouraud"), (scene.effects | {"shadows"}, "flat")):
         renderer = ds.prepare(scene, effects=effects, shading=shading)
         assert all_finite(renderer(scene.params))
-        assert all_finite(jax.grad(lambda p: renderer(p).sum())(scene.params))
+    assert all_finite(jax.grad(lambda p: renderer(p).sum())(scene.params))
     # and at the singular points themselves: floor points on the light's lower edge and at its corner
     m = ds.Phong(kd=0.5, ks=0.2, n=10.0)
     for eff in (frozenset({"diffuse", "specular", "area"}), frozenset({"diffuse", "specular", "area", "shadows"})):

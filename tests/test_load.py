@@ -26,7 +26,7 @@ import pytest
 import diffshade as ds
 from diffshade.scene.mesh import look_at_matrix, rotate, scale, translate
 
-from helpers import tree_allclose
+from helpers import tree_allclose, write_cbox_xml
 
 DATA = Path(__file__).parent / "data"
 RTOL = 1e-6
@@ -816,17 +816,6 @@ def test_a_dict_made_for_inverse_rendering_loads():
     np.testing.assert_array_equal(np.asarray(with_prb.shapes[1].mesh.vertices), np.asarray(with_path.shapes[1].mesh.vertices))
 
 
-def _obj_of(shape, path):
-    """Mitsuba's mesh buffers of an instantiated shape (world space), as an OBJ with its vertex normals."""
-    v = np.asarray(shape.vertex_positions_buffer(), np.float64).reshape(-1, 3)
-    n = np.asarray(shape.vertex_normals_buffer(), np.float64).reshape(-1, 3)
-    f = np.asarray(shape.faces_buffer(), np.int64).reshape(-1, 3) + 1
-    lines = [f"v {x!r} {y!r} {z!r}" for x, y, z in v.tolist()] + [f"vn {x!r} {y!r} {z!r}" for x, y, z in n.tolist()]
-    lines += ["f " + " ".join(f"{i}//{i}" for i in face) for face in f.tolist()]
-    path.write_text("\n".join(lines) + "\n")
-    return path.name
-
-
 def test_a_cornell_box_of_obj_quads_loads_as_its_rectangles_do(tmp_path):
     """Mitsuba's Cornell box written as mitsuba-tutorials' cbox.xml writes it, against the same box as ``mi.cornell_box()`` builds it.
 
@@ -841,27 +830,7 @@ def test_a_cornell_box_of_obj_quads_loads_as_its_rectangles_do(tmp_path):
     d = mi.cornell_box()
     d["sensor"]["film"].update(width=32, height=32, rfilter={"type": "box"})
     reference = ds.load(d)
-    mi_scene = mi.load_dict(d, optimize=False)
-    names = {s.id(): _obj_of(s, tmp_path / f"{s.id()}.obj") for s in mi_scene.shapes()}
-    colours = {k: d[k]["reflectance"]["value"] for k in ("white", "green", "red")}
-    bsdf_of = {k: v["bsdf"]["id"] for k, v in d.items() if isinstance(v, dict) and "bsdf" in v}
-    to_world = np.asarray(d["sensor"]["to_world"].matrix, np.float64)
-    sensor = d["sensor"]
-    xml = ['<scene version="3.0.0">']
-    xml += [f'<bsdf type="diffuse" id="{k}"><rgb name="reflectance" value="{", ".join(map(repr, map(float, c)))}"/></bsdf>'
-            for k, c in colours.items()]
-    xml += ['<bsdf type="dielectric" id="glass"/>']
-    xml += [f'<sensor type="perspective"><string name="fov_axis" value="smaller"/><float name="fov" value="{sensor["fov"]!r}"/>',
-            f'<transform name="to_world"><matrix value="{" ".join(map(repr, to_world.ravel().tolist()))}"/></transform>',
-            '<film type="hdrfilm"><integer name="width" value="32"/><integer name="height" value="32"/><rfilter type="tent"/></film>',
-            '</sensor>']
-    radiance = ", ".join(map(repr, map(float, d["light"]["emitter"]["radiance"]["value"])))
-    for name, filename in names.items():
-        emitter = f'<emitter type="area"><rgb name="radiance" value="{radiance}"/></emitter>' if name == "light" else ""
-        xml.append(f'<shape type="obj" id="{name}"><string name="filename" value="{filename}"/><ref id="{bsdf_of[name]}"/>{emitter}</shape>')
-    xml.append("</scene>")
-    path = tmp_path / "cbox.xml"
-    path.write_text("\n".join(xml))
+    path = write_cbox_xml(tmp_path, size=32)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         scene = ds.load(path)

@@ -20,7 +20,7 @@ import diffshade as ds
 from diffshade import radiosity as rad
 from diffshade.render import Film
 from diffshade.scene.mesh import box, scale
-from helpers import fits_script
+from helpers import fits_script, write_cbox_xml
 
 WALLS = ("floor", "ceiling", "back", "green-wall", "red-wall")
 
@@ -44,7 +44,7 @@ def test_furnace_image(shading, rho):
     of the wall it meets: ``_gather_points`` moves it into its own patch).
     """
     scene = _furnace(rho)
-    image = np.asarray(ds.render(scene, method="radiosity", shading=shading, count=300, samples=1))
+    image = np.asarray(ds.render(scene, method="radiosity", shading=shading, count=300))
     expected = 2.0 / (1.0 - rho)
     # closure error 1e-5 amplified by 1 / (1 - rho) <= 10: 1e-4 relative; 1e-3 leaves margin
     np.testing.assert_allclose(image, expected, rtol=1e-3)
@@ -84,52 +84,77 @@ def _wall_errors(scene, image, refs):
 
 @pytest.fixture(scope="module")
 def cornell_script(tmp_path_factory):
-    """fits/fit_cornell_walls.py run once (``--quick``: 32 x 32, 512 spp; its 4000 patches, flat display).
+    """fits/fit_cornell_walls.py run once (``--quick``: 32 x 32, 512 spp; radiosity's defaults).
 
-    Its output holds the ``FitResult``, whose renderer (the 4000-patch form
-    factors, the costly part) also serves the forward check against Mitsuba.
+    Its output holds the ``FitResult``, whose renderer (radiosity's defaults:
+    1000 patches, hemicube form factors, the final gather) also serves the
+    forward checks against Mitsuba: its form factors and gather do not depend
+    on the reflectances it was made with.
     """
     return fits_script("fit_cornell_walls").main(["--quick", "--out", str(tmp_path_factory.mktemp("fit_cornell_walls"))])
 
 
-def test_cornell_box_walls_match_mitsuba_and_converge(cornell, cornell_500, cornell_script):
-    """Each wall's mean radiance within 3% of Mitsuba's path tracer at 4000 patches, and closer than at 500.
+@pytest.fixture(scope="module")
+def cornell_default(cornell_script):
+    """The Cornell box's radiosity renderer at the defaults (1000 patches, hemicubes, the final gather)."""
+    renderer = cornell_script["result"].renderers[0]
+    assert isinstance(renderer, rad.RadiosityRenderer) and renderer.gather is not None
+    assert abs(renderer.count - rad.DEFAULT_COUNT) < 0.1 * rad.DEFAULT_COUNT
+    return renderer
 
-    Both displays are flat (one radiosity per patch), the fit script's default;
-    the 4000-patch renderer is the one the script's fit prepared (its form
-    factors do not depend on the reflectances it was made with; it solves by
-    conjugate gradients to 1e-6, far below the 3% bound).
+
+def test_cornell_box_patches_match_mitsuba_and_converge(cornell, cornell_500, cornell_default):
+    """The patches' own flat display: each wall's mean within 3% of Mitsuba's path tracer at 1000 patches, and closer than at 500.
+
+    One radiosity per patch, no gather: the discretisation error falls with the
+    patch size (measured, 32^2, hemicubes: worst wall 6.2% at 500 patches, 1.2%
+    at 1000; the reference's noise 0.6%).
     """
     scene, refs = cornell
-    fine_renderer = cornell_script["result"].renderers[0]
-    assert fine_renderer.count > 3500 and not fine_renderer.interpolate
-    coarse = np.asarray(dataclasses.replace(cornell_500, interpolate=False).display(cornell_500.radiosities(scene.params)[0]))
-    fine = np.asarray(fine_renderer(scene.params))
-    e_coarse, noise = _wall_errors(scene, coarse, refs)
-    e_fine, _ = _wall_errors(scene, fine, refs)
-    assert max(noise.values()) < 1e-2  # the reference's own noise (measured <= 0.8%, the dim ceiling) is below the bound
+    e = {}
+    for name, r in (("500", cornell_500), ("1000", cornell_default)):
+        flat = dataclasses.replace(r, interpolate=False)
+        e[name], noise = _wall_errors(scene, np.asarray(flat.display(r.radiosities(scene.params)[0])), refs)
+    assert max(noise.values()) < 1e-2  # the reference's own noise (measured <= 0.6%, the dim ceiling) is below the bound
     for w in WALLS:
-        assert e_fine[w] < 0.03, (w, e_fine[w])
-    # discretisation error falls with patch size (measured, flat: worst wall 4.6% at 500, 0.91% at 4000;
-    # the reference's noise 0.6%)
-    assert max(e_fine.values()) < 0.5 * max(e_coarse.values()), (e_fine, e_coarse)
+        assert e["1000"][w] < 0.03, (w, e["1000"][w])
+    assert max(e["1000"].values()) < 0.5 * max(e["500"].values()), e
 
 
-@pytest.fixture(scope="module")
-def cornell_default(cornell):
-    """The Cornell box's radiosity renderer at the defaults (1000 patches, the final gather)."""
-    return rad.prepare(cornell[0])
+def test_a_cbox_xml_cornell_box_meets_the_radiosity_targets_at_the_defaults(tmp_path):
+    """mitsuba-tutorials' cbox.xml layout (OBJ quads, an OBJ luminaire, a tent film), ``ds.render(ds.load(xml), method="radiosity")``.
+
+    Issue 11's targets against Mitsuba's path tracer on the same file: every
+    wall's mean within 1% and the image's relative RMSE (interior pixels)
+    under 3%, at radiosity's defaults (1000 patches, hemicubes, the final
+    gather, the file's tent film). Measured (64^2, 2 x 1024 spp): worst wall
+    0.76% (the green wall), RMSE 1.65% of which the reference's noise is 1.30%;
+    each wall's mean is known to 0.22% (the two seeds' difference). The time
+    (under 10 s) is benchmarks/radiosity.py's.
+    """
+    mi.set_variant("llvm_ad_rgb")
+    path = write_cbox_xml(tmp_path, size=64, integrator=True)
+    mi_scene = mi.load_file(str(path))
+    refs = [np.asarray(mi.render(mi_scene, spp=1024, seed=s), dtype=np.float64)[..., :3] for s in (0, 1)]
+    with pytest.warns(Warning, match=r"no shape, emitter or sensor uses: bsdf type 'dielectric' \(id 'glass'"):
+        scene = ds.load(path)
+    assert scene.camera.rfilter == ds.ReconstructionFilter("tent") and scene.camera.width == 64
+    image = np.asarray(ds.render(scene, method="radiosity"))
+    errors, noise = _wall_errors(scene, image, refs)
+    assert max(noise.values()) < 4e-3, noise  # the means' noise, well below the 1% bound
+    assert max(errors.values()) < 0.01, errors
+    mask = ds.metrics.scene_interior_mask(scene)
+    assert ds.metrics.image_errors(image, refs[0], mask, reference2=refs[1]).rel_rmse < 0.03
 
 
 def test_final_gather_matches_mitsuba_far_better_than_the_patches(cornell, cornell_default):
     """At the defaults, the final gather against Mitsuba's path tracer: walls within 2%, relative RMSE under 3%.
 
-    Measured (32^2, 1000 patches): worst wall 1.6% and RMSE 2.4% with the
-    gather, against 4.9% and 6.5% for the same solve shown Gouraud-style; the
-    reference's noise is under 1% (asserted in the test above). Every wall is
-    low: what is left is the patches' own error in the light reflected twice or
-    more (the one-bounce gather alone is within 0.9% of Mitsuba's depth-3 minus
-    depth-2 render on every wall). The issue's 1% on the walls is not met.
+    Measured (32^2, 1000 patches, hemicubes): worst wall 1.2% and RMSE 2.1%
+    with the gather, against 3.5% on the walls for the same solve shown
+    Gouraud-style. At 32^2 and 1024 spp a wall's mean is known to 0.6% only
+    (asserted in the test above) and a pixel's to ~2%: the issue's 1% is
+    checked at 64^2 (the cbox.xml test above).
     """
     scene, refs = cornell
     B, _ = cornell_default.radiosities(scene.params)
@@ -214,14 +239,14 @@ def test_fit_cornell_walls_script_within_two_percent(cornell_script):
 def test_renderers_of_one_structure_share_a_treedef():
     # A fit's compile cache keys on the renderer's treedef: measurement data (the
     # geometry stage's seconds) must not be in it, or no two renderers would match.
-    a, timings_a = rad.prepare_with_timings(_furnace(0.5), count=50, samples=1)
-    b, timings_b = rad.prepare_with_timings(_furnace(0.9, le=3.0), count=50, samples=1)
+    a, timings_a = rad.prepare_with_timings(_furnace(0.5), count=50, form_factors="contour", samples=1)
+    b, timings_b = rad.prepare_with_timings(_furnace(0.9, le=3.0), count=50, form_factors="contour", samples=1)
     assert isinstance(timings_a, rad.RadiosityTimings) and not hasattr(a, "timings")
     assert all(t >= 0.0 for t in (*timings_a, *timings_b)) and timings_a.form_factors > 0.0
     assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
     np.testing.assert_array_equal(np.asarray(a.F), np.asarray(b.F))  # same geometry, same form factors
     # the solver is structure: another solver is another program
-    c = rad.prepare(_furnace(0.5), count=50, samples=1, solver=rad.CG(tol=1e-10))
+    c = rad.prepare(_furnace(0.5), count=50, form_factors="contour", samples=1, solver=rad.CG(tol=1e-10))
     assert jax.tree_util.tree_structure(c) != jax.tree_util.tree_structure(a)
     assert c.solver == rad.as_solver("cg", tol=1e-10)
     params = _furnace(0.5).params
@@ -231,11 +256,17 @@ def test_renderers_of_one_structure_share_a_treedef():
 def test_form_factor_and_solver_objects_and_their_shorthands():
     scene = _furnace(0.5)
     by_name = rad.prepare(scene, count=50, form_factors="hemicube", solver="jacobi", tol=1e-10)
-    by_object = rad.prepare(scene, count=50, form_factors=rad.Hemicube(64), solver=rad.Jacobi(tol=1e-10))
-    np.testing.assert_array_equal(np.asarray(by_name.F), np.asarray(by_object.F))
+    by_object = rad.prepare(scene, count=50, form_factors=rad.Hemicube(32), solver=rad.Jacobi(tol=1e-10))
+    by_default = rad.prepare(scene, count=50, solver="jacobi", tol=1e-10)  # the hemicube is the default
+    for r in (by_object, by_default):
+        np.testing.assert_array_equal(np.asarray(by_name.F), np.asarray(r.F))
     assert by_name.solver == by_object.solver
-    with pytest.raises(ValueError, match=r"method 'hemicube' \(Hemicube\) has no option samples"):
-        rad.prepare(scene, count=50, form_factors="hemicube", samples=4)
+    with pytest.raises(ValueError, match=r"method 'hemicube' \(Hemicube\) has no option samples .*form_factors='contour'"):
+        rad.prepare(scene, count=50, samples=4)
+    # CG needs reciprocal form factors, which the hemicube's rows (one centroid each) are not
+    with pytest.raises(ValueError, match=r"solver 'cg' needs reciprocal form factors.*form_factors='hemicube'"):
+        rad.prepare(scene, count=50, solver="cg")
+    assert rad.prepare(scene, count=50, form_factors="contour", samples=1, solver="cg").solver.name == "cg"
     with pytest.raises(ValueError, match=r"CG given with options \['tol'\]"):
         rad.prepare(scene, count=50, solver=rad.CG(), tol=1e-8)
 

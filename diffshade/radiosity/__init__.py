@@ -8,8 +8,8 @@ The energy balance ``B_i = W_i + rho_i sum_j F_ij B_j``, i.e.
   contour formula (``diffshade/_lambert.py``, shared with area lights);
   ``gather_factors`` are the final gather's, from points (pixels) to patches;
   ``form_factor_matrix`` builds ``F`` by a method object, ``Contour(...)`` with
-  visibility or ``Hemicube(resolution)``, through the geometry stage's ray
-  back-ends;
+  visibility or ``Hemicube(resolution)`` (``prepare``'s default), through the
+  geometry stage's ray back-ends;
 - ``solve`` runs one of five solver objects (``Direct``, ``Jacobi``, ``GaussSeidel``,
   ``Progressive``, ``CG``; their names are shorthands), differentiable by implicit
   differentiation;
@@ -31,7 +31,7 @@ from ._form_factors import (
     gather_factors,
     point_to_polygon,
 )
-from ._patches import Patches, locate, make_patches, vertex_average
+from ._patches import DEFAULT_COUNT, Patches, locate, make_patches, vertex_average
 from ._render import RadiosityRenderer, RadiosityTimings, prepare, prepare_with_timings
 from ._solve import CG, AbstractSolver, Direct, GaussSeidel, Jacobi, Progressive, as_solver
 from ._solve import METHODS as SOLVER_METHODS
@@ -49,6 +49,7 @@ __all__ = [
     "FormFactorInfo",
     "Patches",
     "make_patches",
+    "DEFAULT_COUNT",
     "locate",
     "vertex_average",
     "solve",

@@ -49,8 +49,14 @@ Three layers, each exact where the layer below is:
    approximation, exact when a pair is fully visible or fully hidden; for a
    partly hidden pair the product of the averages is not the average of the
    product, so a row can exceed 1 by a little (measured up to 0.5 % with 16
-   samples, behind the Cornell box's large box). This is ``Contour(...)``;
-   ``Hemicube(resolution)`` (_hemicube.py) is the alternative. Each method is
+   samples, behind the Cornell box's large box). The product is also biased low
+   where it matters more: the near points of a partly hidden pair have both the
+   larger kernel and the clearer view, and a patch partly under a box counts as
+   uniformly lit, so each bounce between partly hidden patches loses light (2 %
+   on the Cornell box's walls at 1000 patches, more with more samples; none
+   without occluders). This is ``Contour(...)``; ``Hemicube(resolution)``
+   (_hemicube.py), a collocation at each centroid without that bias, is the
+   renderer's default. Each method is
    an object holding only its own options, and ``"contour"`` / ``"hemicube"``
    are shorthands for the defaults (``as_form_factor_method``).
 
@@ -100,6 +106,7 @@ __all__ = [
     "PLANARITY_RTOL",
     "POLYGON_TURN_RTOL",
     "MAX_DEPTH",
+    "HEMICUBE_RESOLUTION",
 ]
 
 #: ``form_factor_matrix``'s method shorthands (``as_form_factor_method``).
@@ -128,6 +135,13 @@ PLANARITY_RTOL = 1e-6
 #: scene's ``CONVEXITY_RTOL`` is another measure: a length, relative to a mesh's
 #: bounding-box diagonal, for whether a mesh can shadow itself.)
 POLYGON_TURN_RTOL = 1e-9
+
+#: ``Hemicube``'s default pixels across a full face (3 R^2 = 3072 rays a patch). On
+#: Mitsuba's Cornell box at the default 1000 patches, with the final gather, 32, 48
+#: and 64 put every wall within 0.53 %, 0.49 % and 0.46 % of Mitsuba's path tracer
+#: (the floor's -0.4 % is the direct light's, the same at any resolution), at 2000
+#: patches 32 was as good as 64 and 128 (docs/radiosity.md), in 40 % of 64's time.
+HEMICUBE_RESOLUTION = 32
 
 #: Refinement levels of the adaptive rule before it gives up with a warning:
 #: ``4^-MAX_DEPTH`` of a patch (~1e-12 at 20) is far below any accuracy asked for.
@@ -672,6 +686,8 @@ class AbstractFormFactorMethod(eqx.Module):
     """
 
     name: eqx.AbstractClassVar[str]
+    #: Whether its ``F`` is reciprocal (``A_i F_ij = A_j F_ji``), as ``CG`` needs.
+    reciprocal: eqx.AbstractClassVar[bool]
 
     @abc.abstractmethod
     def matrix(self, patches, backend, progress):
@@ -704,6 +720,7 @@ class Contour(AbstractFormFactorMethod):
     """
 
     name: ClassVar[str] = "contour"
+    reciprocal: ClassVar[bool] = True
     samples: int = eqx.field(static=True, default=4, converter=lambda x: positive_int(x, "samples", where="Contour"))
     visibility: bool = eqx.field(static=True, default=True)
     tol: float = eqx.field(static=True, default=MATRIX_TOL, converter=lambda x: _positive_number(x, "tol", "Contour"))
@@ -727,14 +744,19 @@ class Hemicube(AbstractFormFactorMethod):
 
     Each row from a hemicube of ``resolution`` pixels across a full face;
     visibility is inherent (the hemicube sees only what is visible), and
-    reciprocity is not imposed.
+    reciprocity is not imposed. It is ``radiosity.prepare``'s default: as a
+    collocation at each centroid it sees a partly hidden pair, and a patch
+    partly under a box, as they are, where ``Contour``'s product of averaged
+    visibility and unoccluded factor darkens every bounce (docs/radiosity.md).
 
     Attributes:
-        resolution: pixels across a full hemicube face, even (default 64).
+        resolution: pixels across a full hemicube face, even (default
+            ``HEMICUBE_RESOLUTION``).
     """
 
     name: ClassVar[str] = "hemicube"
-    resolution: int = eqx.field(static=True, default=64,
+    reciprocal: ClassVar[bool] = False
+    resolution: int = eqx.field(static=True, default=HEMICUBE_RESOLUTION,
                                 converter=lambda x: positive_int(x, "resolution", where="Hemicube", minimum=2))
 
     def __check_init__(self):
@@ -756,7 +778,11 @@ def as_form_factor_method(method, **options) -> AbstractFormFactorMethod:
     or that the named method does not have (``samples`` for ``"hemicube"``),
     are an error.
     """
-    hints = {"visibility": "the hemicube sees only what is visible"} if method == "hemicube" else None
+    hints = None
+    if method == "hemicube":
+        hints = {"visibility": "the hemicube sees only what is visible",
+                 "samples": "visibility samples are Contour's: pass form_factors='contour' with them; "
+                            "the hemicube's knob is its resolution"}
     return from_shorthand(method, _FORM_FACTOR_METHODS, AbstractFormFactorMethod, "form factors", options, hints)
 
 

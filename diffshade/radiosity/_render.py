@@ -26,8 +26,8 @@ takes the same ``ShadingParams`` as the local-illumination renderer:
   (``interpolate=True``, Gouraud-style). A visible emitter shows ``L_e`` plus
   what it reflects, as in Mitsuba.
 
-How the form factors are computed (``Contour(...)`` or ``Hemicube(resolution)``)
-and how the system is solved (``Direct()``, ``Jacobi(...)``, ...) are objects
+How the form factors are computed (``Hemicube(resolution)``, the default, or
+``Contour(...)``) and how the system is solved (``Direct()``, ``Jacobi(...)``, ...) are objects
 holding their own options; their names are shorthands. The seconds the
 geometry stage took are measurement data, so they are not part of the
 renderer (whose treedef a fit's compile cache keys on): ``prepare_with_timings``
@@ -53,13 +53,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._validate import check_memory, positive_int, shading_dtype
+from .._validate import check_memory, flag, positive_int, shading_dtype
 from ..render import Film, Renderer, cast_floats
 from ..render import prepare as prepare_raster
 from ..scene import as_rfilter
 from ..scene import AREA_LIGHTS, Scene
 from ..visibility import GBuffer, gbuffer, scene_geometry, shadow_ray_offset, take_samples
-from ._form_factors import AbstractFormFactorMethod, as_form_factor_method, form_factor_matrix, gather_factors
+from ._form_factors import AbstractFormFactorMethod, _newell, as_form_factor_method, form_factor_matrix, gather_factors
 from ._patches import locate, make_patches
 from ._solve import AbstractSolver, as_solver, solve
 
@@ -267,12 +267,6 @@ def _gather_points(gbuf, patch, front, patches):
     return x + towards * (step / np.where(length > 0.0, length, 1.0))
 
 
-def _polygon_area(corners):
-    """Areas of (P, k, 3) planar polygons (numpy): half the norm of their vector area."""
-    c = np.asarray(corners, dtype=np.float64)
-    return 0.5 * np.linalg.norm(np.cross(c, np.roll(c, -1, axis=1)).sum(axis=1), axis=-1)
-
-
 def _lights_are_their_shapes(scene: Scene, patches) -> bool:
     """Whether every area light's polygons cover its shape's surface (areas equal to 1e-6): then the
     direct light can come from the lights themselves (the local-illumination renderer), exactly.
@@ -284,7 +278,8 @@ def _lights_are_their_shapes(scene: Scene, patches) -> bool:
     names = [s.name for s in scene.shapes]
     for light in scene.lights:
         shape_area = float(patches.areas[patches.shape == names.index(light.shape)].sum())
-        light_area = float(_polygon_area(light.polygons()[0]).sum())
+        # half the norm of each polygon's vector area (Newell's normal)
+        light_area = float(0.5 * np.linalg.norm(_newell(np.asarray(light.polygons()[0], dtype=np.float64)), axis=-1).sum())
         if not abs(light_area - shape_area) <= 1e-6 * shape_area:
             return False
     return True
@@ -311,7 +306,7 @@ def prepare_with_timings(
     *,
     count: int | None = None,
     size: float | None = None,
-    form_factors: str | AbstractFormFactorMethod = "contour",
+    form_factors: str | AbstractFormFactorMethod = "hemicube",
     samples: int | None = None,
     solver: str | AbstractSolver = "direct",
     tol: float | None = None,
@@ -330,9 +325,11 @@ def prepare_with_timings(
         scene: Lambertian shapes (``ks = 0``) and area lights attached to shapes.
         count, size: patch count or patch edge length (``make_patches``; default
             ``DEFAULT_COUNT`` patches): the main accuracy knob.
-        form_factors: ``Contour(...)`` (default, ``"contour"``: quadrature of
-            Lambert's formula, sampled visibility) or ``Hemicube(resolution)``
-            (``"hemicube"``).
+        form_factors: ``Hemicube(resolution)`` (default, ``"hemicube"``: one
+            hemicube of ``HEMICUBE_RESOLUTION`` pixels across at each patch's
+            centroid) or ``Contour(...)`` (``"contour"``: quadrature of Lambert's
+            formula, sampled visibility; reciprocal, as ``CG`` needs, but
+            darker by a few % in a room with occluders: docs/radiosity.md).
         samples: with ``form_factors="contour"``, its visibility segments per
             patch pair (``Contour.samples``, default 4).
         solver: ``Direct()`` (default, ``"direct"``), ``Jacobi(...)``,
@@ -355,8 +352,16 @@ def prepare_with_timings(
         ``(RadiosityRenderer, RadiosityTimings)``.
     """
     _check_scene(scene)
+    gather = flag(gather, "gather", where="radiosity.prepare")
+    interpolate = flag(interpolate, "interpolate", where="radiosity.prepare")
     method = as_form_factor_method(form_factors, samples=samples)
     solver = as_solver(solver, tol=tol, max_iterations=max_iterations)
+    if solver.needs_reciprocity and not method.reciprocal:
+        raise ValueError(
+            f"radiosity.prepare: solver {solver.name!r} needs reciprocal form factors (A_i F_ij = A_j F_ji), which "
+            f"form_factors={method.name!r} does not give; use solver='direct', 'jacobi' or 'gauss_seidel', "
+            "or form_factors='contour'"
+        )
     dtype = shading_dtype(dtype, "radiosity.prepare")
     supersample = positive_int(supersample, "supersample", where="radiosity.prepare")
     rfilter = scene.camera.rfilter if rfilter is None else as_rfilter(rfilter, "radiosity.prepare")
@@ -406,7 +411,7 @@ def prepare_with_timings(
         vertex_index=jnp.asarray(patches.vertex_index, dtype=jnp.int32),
         vertex_weight=f(vertex_weight),
         num_vertices=int(V),
-        interpolate=bool(interpolate),
+        interpolate=interpolate,
         film=film,
         solver=solver,
         gather=None if G is None else f(G),
