@@ -262,8 +262,6 @@ def run_config(M, scene, truth, *, count, form_factors="contour", samples=4, res
     With ``gather``, the renderer also makes the final gather (the default
     display), and the row has its errors and the seconds it added.
     """
-    import dataclasses
-
     np = M.np
     t0 = time.perf_counter()
     method = M.rad.Contour(samples=samples) if form_factors == "contour" else M.rad.Hemicube(resolution)
@@ -272,8 +270,6 @@ def run_config(M, scene, truth, *, count, form_factors="contour", samples=4, res
     params = scene.params
     rho, W = renderer.reflectance(params), renderer.emission(params)
     B, info, t_solve = _timed_solve(M, renderer.F, rho, W, renderer.areas, "direct", repeats)
-    gouraud = renderer.display(B)
-    flat = dataclasses.replace(renderer, interpolate=False).display(B)
     F = np.asarray(renderer.F)
     row = {
         "count_asked": count,
@@ -295,8 +291,7 @@ def run_config(M, scene, truth, *, count, form_factors="contour", samples=4, res
         # LU of (I - rho_c F) per channel: 2/3 N^3 flops each (and 2 N^2 per solve, negligible)
         "lu_gflops": 3 * (2 / 3) * renderer.count**3 / t_solve["warm_s"] / 1e9,
         "solve": _info(info),
-        "gouraud": truth.errors(gouraud),
-        "flat": truth.errors(flat),
+        **_patch_display_errors(renderer, B, truth),
     }
     if gather:
         t0 = time.perf_counter()
@@ -307,10 +302,16 @@ def run_config(M, scene, truth, *, count, form_factors="contour", samples=4, res
     return renderer, B, row
 
 
-def default_row(M, scene, truth, count=None, form_factors="hemicube", **options):
-    """One render at radiosity's defaults (but ``count`` / ``form_factors``): errors of the gather and the patches, seconds."""
+def _patch_display_errors(renderer, B, truth) -> dict:
+    """The errors of the two patch displays of radiosities ``B``: ``{"gouraud": ..., "flat": ...}``."""
     import dataclasses
 
+    return {"gouraud": truth.errors(renderer.display(B)),
+            "flat": truth.errors(dataclasses.replace(renderer, interpolate=False).display(B))}
+
+
+def default_row(M, scene, truth, count=None, form_factors="hemicube", **options):
+    """One render at radiosity's defaults (but ``count`` / ``form_factors``): errors of the gather and the patches, seconds."""
     np = M.np
     params = scene.params
     t0 = time.perf_counter()
@@ -342,8 +343,7 @@ def default_row(M, scene, truth, count=None, form_factors="hemicube", **options)
         "row_sum_max": float(F.sum(axis=1).max()),
         "solve": _info(info),
         "gather": truth.errors(image),
-        "gouraud": truth.errors(renderer.display(B)),
-        "flat": truth.errors(dataclasses.replace(renderer, interpolate=False).display(B)),
+        **_patch_display_errors(renderer, B, truth),
         "loadavg_1min": (M.load_average() or [None])[0],
     }
 

@@ -62,6 +62,7 @@ FILES = {
     "cold": "cold_start.json",
     "film": "film.json",
     "rtol": "accuracy_on_request.json",
+    "default": "default_render.json",
 }
 
 
@@ -898,6 +899,33 @@ def t_rtol(R):
                   "cheapest meeting it (ss / samples)", "cost / cheapest", "renders", "search [s]"], rows)
 
 
+# default_render.json
+# ----------------------------------------------------------------------------------
+
+_DEFAULT_SETTINGS = ("one_sample", "default", "everywhere")
+
+
+def _pct(x):
+    return f"{100.0 * x:.2f}%"
+
+
+def t_default_render(R):
+    rows = [[r["light"], f"`{r['filter']}`", *(_pct(r[k]["rel_rmse"]) for k in _DEFAULT_SETTINGS), _pct(r["noise_rel_rmse"]),
+             f"{r['refined_share']:.0%}", *(sec(r[k]["seconds"]) for k in _DEFAULT_SETTINGS)]
+            for r in R["default"]["rows"]]
+    s = R["default"]["config"]["edge_supersample"]
+    return table(["light", "film", "1 sample: rel. RMSE", "**default**", f"{s} x {s}", "Mitsuba's noise", "pixels refined",
+                  "1 sample [s]", "default [s]", f"{s} x {s} [s]"], rows)
+
+
+def t_default_render_cost(R):
+    rows = [[f"{r['size']}²", f"{r['refined_share']:.0%}",
+             *(f"{_pct(r[k]['rel_rmse'])} in {sec(r[k]['seconds'])} s" for k in _DEFAULT_SETTINGS)]
+            for r in R["default"]["cost"]]
+    s = R["default"]["config"]["edge_supersample"]
+    return table(["film", "pixels refined", "1 sample", "**default**", f"{s} x {s} everywhere"], rows)
+
+
 def _perf_checks(R):
     """The per-call checks of perf_shading.json's run (float32 or float64) where they cost the largest share."""
     return max((r["call_checks"] for r in R["perf"]["runs"].values()), key=lambda c: c["share"])
@@ -1079,6 +1107,18 @@ def _rad_row(R, count):
     return R["rad"]["count"][counts.index(count)]
 
 
+def _rad_default_value(path, fmt, **selector):
+    """A ``VALUES`` entry: the field ``path`` (``"gather.wall_max"``) of the ``_rad_default`` row ``selector`` picks, formatted."""
+
+    def value(R):
+        x = _rad_default(R, **selector)
+        for key in path.split("."):
+            x = x[key]
+        return format(x, fmt)
+
+    return value
+
+
 def _rad_default(R, count=None, form_factors="hemicube", samples=None, resolution=None):
     """A row of radiosity.json's defaults: the count sweep (``count``), or the form-factor rows at the default count."""
     if count is not None:
@@ -1210,6 +1250,8 @@ TABLES = {
     "area-samples": t_area_samples,
     "film": t_film,
     "rtol": t_rtol,
+    "default-render": t_default_render,
+    "default-render-cost": t_default_render_cost,
     "backend-primary": t_backend_primary,
     "backend-shadow": t_backend_shadow,
     "fit-gradient": t_fit_gradient,
@@ -1520,27 +1562,33 @@ VALUES = {
     "rad.minutes": lambda R: f"{R['rad']['total_seconds'] / 60:.1f}",
     # the final gather at the default count (1000 patches)
     "rad.patches_1000": lambda R: str(_rad_default(R, 1000)["patches"]),
-    "rad.gather_wall_1000": lambda R: f"{_rad_default(R, 1000)['gather']['wall_max']:.1%}",
-    "rad.gather_rmse_1000": lambda R: f"{_rad_default(R, 1000)['gather']['rel_rmse']:.1%}",
-    "rad.gouraud_wall_1000": lambda R: f"{_rad_default(R, 1000)['gouraud']['wall_max']:.1%}",
-    "rad.gouraud_rmse_1000": lambda R: f"{_rad_default(R, 1000)['gouraud']['rel_rmse']:.1%}",
-    "rad.total_s_1000": lambda R: f"{_rad_default(R, 1000)['total_s']:.1f}",
-    "rad.gather_wall_4000": lambda R: f"{_rad_default(R, 4000)['gather']['wall_max']:.1%}",
-    "rad.gather_rmse_4000": lambda R: f"{_rad_default(R, 4000)['gather']['rel_rmse']:.1%}",
-    "rad.total_s_4000_default": lambda R: f"{_rad_default(R, 4000)['total_s']:.0f}",
+    "rad.gather_wall_1000": _rad_default_value("gather.wall_max", ".1%", count=1000),
+    "rad.gather_rmse_1000": _rad_default_value("gather.rel_rmse", ".1%", count=1000),
+    "rad.gouraud_wall_1000": _rad_default_value("gouraud.wall_max", ".1%", count=1000),
+    "rad.gouraud_rmse_1000": _rad_default_value("gouraud.rel_rmse", ".1%", count=1000),
+    "rad.total_s_1000": _rad_default_value("total_s", ".1f", count=1000),
+    "rad.gather_wall_4000": _rad_default_value("gather.wall_max", ".1%", count=4000),
+    "rad.gather_rmse_4000": _rad_default_value("gather.rel_rmse", ".1%", count=4000),
+    "rad.total_s_4000_default": _rad_default_value("total_s", ".0f", count=4000),
     # the contour form factors (the former default) at the default count, with the gather
-    "rad.contour_gather_wall_1000": lambda R: f"{_rad_default(R, form_factors='contour', samples=4)['gather']['wall_max']:.1%}",
-    "rad.contour_gather_rmse_1000": lambda R: f"{_rad_default(R, form_factors='contour', samples=4)['gather']['rel_rmse']:.1%}",
-    "rad.contour1_gather_wall_1000": lambda R: f"{_rad_default(R, form_factors='contour', samples=1)['gather']['wall_max']:.1%}",
-    "rad.contour_total_s_1000": lambda R: f"{_rad_default(R, form_factors='contour', samples=4)['total_s']:.1f}",
-    "rad.hemicube_64_gather_wall_1000": lambda R: f"{_rad_default(R, resolution=64)['gather']['wall_max']:.1%}",
-    "rad.hemicube_16_gather_wall_1000": lambda R: f"{_rad_default(R, resolution=16)['gather']['wall_max']:.1%}",
+    "rad.contour_gather_wall_1000": _rad_default_value("gather.wall_max", ".1%", form_factors="contour", samples=4),
+    "rad.contour_gather_rmse_1000": _rad_default_value("gather.rel_rmse", ".1%", form_factors="contour", samples=4),
+    "rad.contour1_gather_wall_1000": _rad_default_value("gather.wall_max", ".1%", form_factors="contour", samples=1),
+    "rad.contour_total_s_1000": _rad_default_value("total_s", ".1f", form_factors="contour", samples=4),
+    "rad.hemicube_64_gather_wall_1000": _rad_default_value("gather.wall_max", ".1%", resolution=64),
+    "rad.hemicube_16_gather_wall_1000": _rad_default_value("gather.wall_max", ".1%", resolution=16),
     # mitsuba-tutorials' cbox.xml layout at the defaults
     "rad.cbox_wall": lambda R: f"{R['rad']['cbox']['wall_max']:.2%}",
     "rad.cbox_rmse": lambda R: f"{R['rad']['cbox']['rel_rmse']:.1%}",
     "rad.cbox_noise_rmse": lambda R: f"{R['rad']['cbox']['reference']['noise_rel_rmse']:.1%}",
     "rad.cbox_first_s": lambda R: f"{R['rad']['cbox']['first_s']:.1f}",
     "rad.cbox_second_s": lambda R: f"{R['rad']['cbox']['second_s']:.1f}",
+    "default.cases": lambda R: str(R["default"]["summary"]["cases"]),
+    "default.within": lambda R: str(R["default"]["summary"]["within_bound"]),
+    "default.worst": lambda R: _pct(R["default"]["summary"]["worst_default"]),
+    "default.worst_one_sample": lambda R: _pct(R["default"]["summary"]["worst_one_sample"]),
+    "default.noise_max": lambda R: _pct(R["default"]["summary"]["noise_max"]),
+    "default.threshold": lambda R: f"{R['default']['config']['edge_threshold']:g}",
     "rtol.cases": lambda R: str(R["rtol"]["summary"]["cases"]),
     "rtol.within_share": lambda R: f"{R['rtol']['summary']['within_share']:.0%}",
     "rtol.cost_within_2x_share": lambda R: f"{R['rtol']['summary']['cost_within_2x_share']:.0%}",

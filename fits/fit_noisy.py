@@ -171,7 +171,7 @@ def main(argv=None) -> dict:
     truth = {"ka": np.asarray(m.ka, float), "kd": np.asarray(m.kd, float), "ks": np.asarray(m.ks, float), "n": float(m.n)}
     start_material = ds.Phong(ka=START["ka"], kd=START["kd"], ks=START["ks"], n=START["n"], form=m.form)
     start_scene = truth_scene.with_params(truth_scene.params._replace(materials=(start_material,)))
-    clean = np.asarray(ds.render(truth_scene), np.float64)
+    clean = np.asarray(ds.render(truth_scene, supersample=1), np.float64)  # the fit's model: its one sample per pixel
     # inverse variances of x (1 + sigma e), up to sigma^2; the background is black and carries nothing
     weights = np.where(clean > 0, 1.0 / np.where(clean > 0, clean, 1.0) ** 2, 0.0)
     print(
@@ -221,7 +221,7 @@ def main(argv=None) -> dict:
     )
 
     _z_figure(os.path.join(args.out, "z_scores.png"), z, labels, coverage, draws, args.sigma, size)
-    fitted_image = np.asarray(ds.render(first.scene), np.float64)
+    fitted_image = np.asarray(ds.render(first.scene, supersample=1), np.float64)
     fitplots.residual_figure(first_target, fitted_image, os.path.join(args.out, "residuals.png"), masks=clean[..., 0] > 0,
                              titles=["target (draw 0)"], title=f"{NAME}: draw 0 of {draws}")
     fitplots.convergence_figure(first, os.path.join(args.out, "convergence.png"), reference=truth)

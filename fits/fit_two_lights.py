@@ -133,7 +133,7 @@ def main(argv=None) -> dict:
     truth = {"kd": np.asarray(m.kd, float), "ks": np.asarray(m.ks, float), "n": float(m.n)}
 
     rng = np.random.default_rng(args.seed)
-    clean = [np.asarray(ds.render(s), np.float64) for s in (scene_a, scene_b)]
+    clean = [np.asarray(ds.render(s, supersample=1), np.float64) for s in (scene_a, scene_b)]  # the fit's model
     targets, weights = zip(*(noisy(c, args.sigma, rng) for c in clean))
 
     start_material = ds.Phong(ka=m.ka, kd=START["kd"], ks=START["ks"], n=START["n"], form=m.form)
@@ -173,7 +173,7 @@ def main(argv=None) -> dict:
         print(f"fit {label}: {'converged' if r.converged else 'NOT converged'} in {r.iterations} steps, {s['total']:.2f} s "
               f"(compile {s['compile']:.2f}, solve {s['solve']:.3f})")
 
-    renders = [np.asarray(ds.render(s), np.float64) for s in joint.scenes]
+    renders = [np.asarray(ds.render(s, supersample=1), np.float64) for s in joint.scenes]
     fitplots.residual_figure(
         list(targets), renders, os.path.join(args.out, "residuals.png"),
         masks=[w[..., 0] > 0 for w in weights], titles=["target A", "target B"],

@@ -390,7 +390,7 @@ DTYPES = {32: ("float64", "float32"), 64: ("float64",), 128: ("float64", "float3
 for size in SIZES:
     scene = ds.scenes.builtin("sphere", width=size, height=size)
     size_mask = scene_interior_mask(scene)
-    targets = {"mitsuba": ds.mitsuba.reference(scene, spp=64), "diffshade": np.asarray(ds.render(scene, dtype="float64"))}
+    targets = {"mitsuba": ds.mitsuba.reference(scene, spp=64), "diffshade": np.asarray(ds.render(scene, dtype="float64", supersample=1))}
     start_s = with_material(scene, ds.Phong(ka=0.5, kd=0.5, ks=0.1, n=10.0))
     for dtype in DTYPES[size]:
         for kind, tgt in targets.items():
@@ -459,7 +459,7 @@ that was added.
 
 code(r"""
 scene = ds.scenes.builtin("sphere", width=64, height=64)
-clean = np.asarray(ds.render(scene, dtype="float64"))
+clean = np.asarray(ds.render(scene, dtype="float64", supersample=1))
 noise_mask = scene_interior_mask(scene)
 sigma = 0.01 * float(clean[noise_mask].mean())
 noisy_start = with_material(scene, ds.Phong(ka=0.5, kd=0.5, ks=0.1, n=10.0))

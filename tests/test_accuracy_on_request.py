@@ -8,13 +8,15 @@ the closed form of a plane that fills the film under a directional light
 
 from __future__ import annotations
 
+import dataclasses
+import importlib
 import warnings
 
 import numpy as np
 import pytest
 
 import diffshade as ds
-from diffshade.render._accuracy import AREA_SAMPLES, SUPERSAMPLES, relative_rmse
+from diffshade.render._accuracy import AREA_SAMPLES, EDGE_SUPERSAMPLE, SUPERSAMPLES, edge_pixels, relative_rmse
 from diffshade.scene.mesh import rectangle, rotate, scale, translate
 
 
@@ -101,3 +103,65 @@ def test_rtol_and_explicit_settings_do_not_mix():
         ds.render(scene, rtol=0.01, supersample=2)
     with pytest.raises(NotImplementedError, match="rtol= chooses the raster's settings"):
         ds.render(scene, rtol=0.01, method="radiosity")
+
+
+# --------------------------------------------------------------------------- the default render: edges refined
+
+
+def _with_film(scene, rfilter):
+    return dataclasses.replace(scene, camera=dataclasses.replace(scene.camera, rfilter=ds.scene.as_rfilter(rfilter, "test")))
+
+
+@pytest.mark.parametrize("rfilter", ["box", "tent"])
+def test_the_default_render_refines_its_edge_pixels_only(rfilter):
+    """One sample per pixel where the image is smooth, the 4 x 4 render (of the whole film) at its edges.
+
+    The silhouette of a sphere against the black background and its highlight are the edges.
+    Against the converged render (supersample 16) the default is as close as
+    supersample 4, and at most half as far as one sample per pixel.
+    """
+    scene = _with_film(ds.scenes.builtin("sphere", width=48, height=48), rfilter)
+    one, four = (np.asarray(ds.render(scene, supersample=s)) for s in (1, EDGE_SUPERSAMPLE))
+    default = np.asarray(ds.render(scene))
+    refined = np.any(default != one, axis=-1)
+    assert 0 < refined.sum() < 0.5 * refined.size
+    np.testing.assert_allclose(default[refined], four[refined], rtol=1e-6, atol=1e-9)
+    converged = np.asarray(ds.render(scene, supersample=16))
+    e_default, e_four, e_one = (relative_rmse(x, converged) for x in (default, four, one))
+    assert e_default < 1.05 * e_four and e_default < 0.5 * e_one, (e_default, e_four, e_one)
+
+
+def test_a_smooth_image_costs_the_default_render_one_pass(monkeypatch):
+    """A plane filling the film under a directional light has no edge: one prepare, and the closed form."""
+    R = importlib.import_module("diffshade.render._render")  # (ds.render is the function, not the package)
+    calls = []
+    prepare = R.prepare
+    monkeypatch.setattr(R, "prepare", lambda *a, **k: calls.append(k) or prepare(*a, **k))
+    scene = _floor_under(ds.DirectionalLight(direction=(0.0, -1.0, -1.0), intensity=2.0))
+    np.testing.assert_allclose(ds.render(scene), 0.5 * 2.0 * np.cos(np.pi / 4), rtol=1e-6)  # k_d I cos 45 deg
+    assert [k["supersample"] for k in calls] == [1]
+
+
+def test_edge_pixels_finds_steps_not_gradients():
+    """A linear ramp has no second difference; a step is found on both of its sides, and ``reach`` grows the set."""
+    ramp = np.broadcast_to(np.linspace(1.0, 2.0, 16)[None, :, None], (8, 16, 3))
+    assert edge_pixels(ramp).size == 0
+    step = ramp.copy()
+    step[:, 8:] += 1.0
+    cols = np.unique(np.divmod(edge_pixels(step), 16)[1])
+    assert cols.tolist() == [7, 8]
+    cols = np.unique(np.divmod(edge_pixels(step, reach=2), 16)[1])
+    assert cols.tolist() == [5, 6, 7, 8, 9, 10]
+
+
+@pytest.mark.parametrize("rfilter", ["box", "gaussian"])
+def test_prepare_of_some_pixels_is_the_whole_renderer_at_those_pixels(rfilter):
+    """``prepare(pixels=)`` traces shadow rays from those pixels' samples only, and renders what ``at_pixels`` does."""
+    scene = _with_film(ds.scenes.builtin("three_lights", width=16, height=16), rfilter)
+    assert "shadows" in scene.effects
+    idx = np.array([5, 77, 130, 131, 255, 40])
+    some = ds.prepare(scene, supersample=2, pixels=idx)
+    whole = ds.prepare(scene, supersample=2)
+    assert some.gbuffer.face_id.size < whole.gbuffer.face_id.size
+    np.testing.assert_allclose(some(scene.params), whole.at_pixels(idx)(scene.params), rtol=1e-12)
+    np.testing.assert_allclose(some(scene.params), np.asarray(whole(scene.params)).reshape(-1, 3)[idx], rtol=1e-6, atol=1e-12)

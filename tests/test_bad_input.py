@@ -28,7 +28,7 @@ from diffshade.cli import main
 @pytest.fixture(scope="module")
 def sphere():
     scene = ds.scenes.builtin("sphere", width=16, height=16)
-    return scene, np.asarray(ds.render(scene))
+    return scene, np.asarray(ds.render(scene, supersample=1))
 
 
 def _counts(image, dtype):
@@ -91,6 +91,12 @@ CASES = [
      r"radiosity solver: unknown method 'nope'; choose one of \('direct', 'jacobi'"),
     ("radiosity gather not a bool", lambda s, t: ds.radiosity.prepare(_furnace(), count=50, gather="no"), TypeError,
      r"radiosity.prepare: gather must be True or False, got 'no'"),
+    ("contour visibility not a bool", lambda s, t: ds.radiosity.Contour(visibility="yes"), TypeError,
+     r"Contour: visibility must be True or False, got 'yes'"),
+    ("render return_info not a bool", lambda s, t: ds.render(s, rtol=0.01, return_info="yes"), TypeError,
+     r"render: return_info must be True or False, got 'yes'"),
+    ("render supersample zero", lambda s, t: ds.render(s, supersample=0), ValueError,
+     r"render: supersample must be"),
     ("radiosity cg with hemicubes", lambda s, t: ds.radiosity.prepare(_furnace(), count=50, solver="cg"), ValueError,
      r"solver 'cg' needs reciprocal form factors .*form_factors='hemicube' does not give; use solver='direct'"),
     ("one light too many", lambda s, t: _TWO.with_light(3, ds.DirectionalLight()), ValueError, r"with_light: light index 3 is out of range \(the scene has 3 lights\)"),
@@ -312,7 +318,7 @@ def test_a_renderer_refuses_what_it_was_not_prepared_for(three_lights):
     with pytest.raises(TypeError, match=r"takes a ShadingParams \(scene.params\), got NoneType"):
         renderer(None)
     brighter = scene.with_light(0, ds.PointLight(position=point.position, intensity=2.0 * np.asarray(point.intensity)))
-    np.testing.assert_allclose(np.asarray(renderer(brighter.params)), np.asarray(ds.render(brighter)), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(renderer(brighter.params)), np.asarray(ds.render(brighter, supersample=1)), rtol=1e-6, atol=1e-7)
 
 
 def test_without_shadows_a_moved_light_renders_right(three_lights):
@@ -338,13 +344,13 @@ def test_a_term_the_renderer_was_compiled_without_is_an_error_not_dropped():
     with pytest.raises(ValueError, match=r"call for specular \(ks\), which this renderer was compiled without"):
         ds.prepare(scene)(shiny.params)
     kept = ds.prepare(scene, fitted=("ks",))
-    np.testing.assert_allclose(np.asarray(kept(shiny.params)), np.asarray(ds.render(shiny)), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(kept(shiny.params)), np.asarray(ds.render(shiny, supersample=1)), rtol=1e-6, atol=1e-7)
     lit = shiny.with_params(shiny.params._replace(ambient=ds.AmbientLight(0.2)))
     with pytest.raises(ValueError, match=r"ambient \(ka\)"):
         kept(lit.params)
     # a renderer given its effects explicitly is taken at its word: the term is left out, as asked
     chosen = ds.prepare(scene, effects=scene.effects)
-    np.testing.assert_allclose(np.asarray(chosen(shiny.params)), np.asarray(ds.render(scene)), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(chosen(shiny.params)), np.asarray(ds.render(scene, supersample=1)), rtol=1e-6, atol=1e-7)
 
 
 def test_a_value_that_ends_on_its_bound_is_named(sphere):
@@ -383,7 +389,7 @@ def test_update_traces_the_shadows_of_a_moved_light_again(three_lights):
     scene, renderer = three_lights
     point = scene.lights[0]
     moved = scene.with_light(0, ds.PointLight(position=np.asarray(point.position) + 1.0, intensity=point.intensity))
-    reference = np.asarray(ds.render(moved))
+    reference = np.asarray(ds.render(moved, supersample=1))
     assert np.abs(reference - np.asarray(renderer(scene.params))).max() > 1e-2  # the move shows
     updated = renderer.update(moved.params)
     np.testing.assert_allclose(np.asarray(updated(moved.params)), reference, rtol=1e-6, atol=1e-7)

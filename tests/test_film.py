@@ -138,7 +138,7 @@ def test_a_1x1_film_with_a_gaussian_filter_is_the_weighted_mean_of_its_samples()
     s = 3
     got = np.asarray(ds.render(one, supersample=s, dtype=jnp.float64))
     # the 3 x 3 samples of the 1 x 1 film are the pixel centres of a 3 x 3 film of the same view
-    samples = np.asarray(ds.render(_with_filter(one, ds.ReconstructionFilter("box"), (s, s)), dtype=jnp.float64))
+    samples = np.asarray(ds.render(_with_filter(one, ds.ReconstructionFilter("box"), (s, s)), dtype=jnp.float64, supersample=1))
     w = np.array([_integral(f, t / s - 0.5, (t + 1) / s - 0.5) for t in range(s)])
     expected = np.einsum("i,j,ijc->c", w, w, samples) / w.sum() ** 2
     assert got.shape == (1, 1, 3) and np.all(np.isfinite(got))
@@ -218,11 +218,12 @@ def _phong_sphere_dict(mi, rfilter):
 def test_a_default_render_of_a_loaded_film_matches_mitsubas(rfilter):
     """``ds.render(ds.load(d))`` against Mitsuba rendering ``d``: relative RMSE on interior pixels.
 
-    Measured at 512 spp: 0.09 % to 0.27 % (mostly the highlight's point samples
-    against Mitsuba's area integral), Mitsuba's own noise 0.04 % to 0.08 %. The
-    box model's error against a wider film is 2.1 (tent) to 5.7 (tent of radius
-    1.5) times that, so the ratio, not the 0.35 % bound, is what shows the
-    filter modelled.
+    Measured at 512 spp with one sample per pixel: 0.09 % to 0.27 % (mostly the
+    highlight's point samples against Mitsuba's area integral), Mitsuba's own
+    noise 0.04 % to 0.08 %; the default render refines the edges and highlight
+    and is closer. At one sample per pixel the box model's error against a
+    wider film is 2.1 (tent) to 5.7 (tent of radius 1.5) times the modelled
+    film's, so that ratio, not the 0.35 % bound, is what shows the filter modelled.
     """
     mi = pytest.importorskip("mitsuba")
     import diffshade.mitsuba  # noqa: F401  (the phong BSDF)
@@ -235,9 +236,10 @@ def test_a_default_render_of_a_loaded_film_matches_mitsubas(rfilter):
     modelled = image_errors(np.asarray(ds.render(scene)), a, mask, b)
     assert modelled.noise_rel_rmse < 0.0015
     assert modelled.rel_rmse < 0.0035
-    if rfilter["type"] != "box":
-        box = image_errors(np.asarray(ds.render(scene, rfilter="box")), a, mask, b)
-        assert box.rel_rmse > 1.8 * modelled.rel_rmse, (box.rel_rmse, modelled.rel_rmse)
+    if rfilter["type"] != "box":  # at one sample per pixel, where the film decides most (refined edges hide it)
+        one = image_errors(np.asarray(ds.render(scene, supersample=1)), a, mask, b)
+        box = image_errors(np.asarray(ds.render(scene, rfilter="box", supersample=1)), a, mask, b)
+        assert box.rel_rmse > 1.8 * one.rel_rmse, (box.rel_rmse, one.rel_rmse)
 
 
 @pytest.mark.parametrize("rfilter", [ds.ReconstructionFilter("tent", radius=1.5), ds.ReconstructionFilter("gaussian", stddev=0.3)])

@@ -43,7 +43,7 @@ def _rel(a, b):
 
 
 def _render(scene):
-    return np.asarray(ds.render(scene))
+    return np.asarray(ds.render(scene, supersample=1))  # the fit's own model (one sample per pixel): reproducible exactly
 
 
 @pytest.fixture(scope="module")

@@ -399,12 +399,20 @@ HARD_SHADOW_ALLOWANCE = Allowance(bias=5e-4, rmse=1.2e-2)
 SOFT_SHADOW_ALLOWANCE = Allowance(bias=1e-3, rmse=5e-3)
 
 
-@pytest.mark.parametrize("light", ("point", "spot", "directional"))
-def test_hard_shadows(light):
+def _shadow_case(light):
+    """The floor-and-sphere scene with one light casting a shadow in view: hard (delta lights) or soft (area)."""
     d = _shadow_scene(light)
     if light == "spot":
         d["light"] = {"type": "spot", "to_world": _look_at((1.5, 3.0, 1.0), (0.0, -1.0, 0.0)),
                       "intensity": _rgb(60.0), "cutoff_angle": 40.0, "beam_width": 30.0}
+    if light == "area":
+        d["light"]["to_world"] = _T(ds.geometry.look_at_matrix((1.0, 3.0, 1.0), (0, -1, 0), (0, 1, 0)) @ ds.geometry.scale(0.6))
+    return d
+
+
+@pytest.mark.parametrize("light", ("point", "spot", "directional"))
+def test_hard_shadows(light):
+    d = _shadow_case(light)
     scene = ds.load(d)
     assert "shadows" in scene.effects
     ref_a, ref_b = (mitsuba_render(d, seed=s) for s in (0, 7))
@@ -413,12 +421,40 @@ def test_hard_shadows(light):
 
 @pytest.mark.slow
 def test_soft_shadows_under_an_area_light():
-    d = _shadow_scene("area")
-    d["light"]["to_world"] = _T(ds.geometry.look_at_matrix((1.0, 3.0, 1.0), (0, -1, 0), (0, 1, 0)) @ ds.geometry.scale(0.6))
+    d = _shadow_case("area")
     scene = load(d, area_samples=AREA_SAMPLES)
     assert {"shadows", "area"} <= scene.effects
     ref_a, ref_b = (mitsuba_render(d, spp=AREA_SPP, seed=s) for s in (0, 7))
     _check(scene, ref_a, ref_b, SOFT_SHADOW_ALLOWANCE, label="soft shadows")
+
+
+# What a user gets from ``ds.render(ds.load(d))``: no supersample, no light-sample
+# count, the film's own filter. The default render refines its edge pixels 4 x 4
+# (render/_accuracy.py); at one sample per pixel these cases are 1.4-4.7 % off
+# with the box film (0.7-2.8 % with a gaussian), at the defaults 0.19-0.74 %
+# (interior pixels, shadow edges included; Mitsuba's noise 0.08-0.48 %).
+DEFAULT_BOUND = 0.01
+DEFAULT_SPP = {"area": 1024}
+
+
+# Every light under the box film (where one sample per pixel errs most), the wider films
+# under the spot (the worst case) and the area light; benchmarks/default_render.py
+# measures all twelve pairs (docs/benchmarks.md, section 9).
+DEFAULT_CASES = [*((light, "box") for light in ("point", "spot", "directional", "area")),
+                 ("spot", "tent"), ("area", "tent"), ("spot", "gaussian"), ("area", "gaussian")]
+
+
+@pytest.mark.parametrize("light, rfilter", DEFAULT_CASES)
+def test_a_default_render_matches_mitsuba_within_one_percent(light, rfilter):
+    d = _shadow_case(light)
+    d["sensor"]["film"]["rfilter"] = {"type": rfilter}
+    ref_a, ref_b = (mitsuba_render(d, spp=DEFAULT_SPP.get(light, 256), seed=s) for s in (0, 7))
+    scene = ds.load(d)
+    assert "shadows" in scene.effects and scene.camera.rfilter.kind == rfilter
+    e = image_errors(np.asarray(ds.render(scene), np.float64), ref_a, scene_interior_mask(scene), reference2=ref_b)
+    print(f"default render, {light}, {rfilter}: {e}")
+    assert e.noise_rel_rmse < DEFAULT_BOUND / 2, e  # the reference resolves the bound
+    assert e.rel_rmse < DEFAULT_BOUND, e
 
 
 DATA = __import__("pathlib").Path(__file__).resolve().parent / "data"

@@ -74,7 +74,7 @@ class TestAgainstExactSphere:
         # sphere to < 0.1% relative RMSE on interior pixels (silhouette band N.V < 0.2 excluded,
         # where the faceted outline differs from the circle by construction).
         scene = sphere_scene(width=128, height=128)
-        image = np.asarray(ds.render(scene, shading="phong"))
+        image = np.asarray(ds.render(scene, shading="phong", supersample=1))  # the closed form is at pixel centres
         hit, p, n = exact_sphere_hits(scene.camera)
         m = scene.materials[0]
         ref = np_phong(p, n, np.array(scene.camera.origin), m.ka, m.kd, m.ks, 50.0, [(np.array([3.0, 4.0, 5.0]), 40.0)], 0.05)
@@ -98,7 +98,7 @@ class TestAgainstExactSphere:
         # Lambert sphere under a directional light: I = k_d E max(N.L, 0), N exact.
         light = ds.DirectionalLight(direction=(-1.0, -0.5, -1.0), intensity=1.3)
         scene = sphere_scene(width=96, height=96, ks=0.0, lights=[light], ambient=0.0)
-        image = np.asarray(ds.render(scene))
+        image = np.asarray(ds.render(scene, supersample=1))
         _, _, n = exact_sphere_hits(scene.camera)
         l = -np.array([-1.0, -0.5, -1.0]) / np.linalg.norm([-1.0, -0.5, -1.0])
         ref = 1.3 * np.asarray(scene.materials[0].kd) * np.clip(n @ l, 0, None)[..., None]
@@ -110,7 +110,7 @@ class TestAgainstExactSphere:
         errs = []
         for level in (1, 2, 3, 4):
             scene = sphere_scene(width=96, height=96, level=level, n=10.0)
-            image = np.asarray(ds.render(scene, shading=shading))
+            image = np.asarray(ds.render(scene, shading=shading, supersample=1))
             hit, p, n = exact_sphere_hits(scene.camera)
             m = scene.materials[0]
             ref = np_phong(p, n, np.array(scene.camera.origin), m.ka, m.kd, m.ks, 10.0, [(np.array([3.0, 4.0, 5.0]), 40.0)], 0.05)
@@ -177,7 +177,7 @@ class TestShadingAlgorithms:
         phong = ds.prepare(scene, shading="phong")
         for shading in ("flat", "gouraud"):
             np.testing.assert_array_equal(
-                np.asarray(phong.with_shading(shading)(scene.params)), np.asarray(ds.render(scene, shading=shading))
+                np.asarray(phong.with_shading(shading)(scene.params)), np.asarray(ds.render(scene, shading=shading, supersample=1))
             )
         with pytest.raises(ValueError, match="shading"):
             phong.with_shading("toon")
@@ -195,7 +195,7 @@ class TestSupersampling:
         scene = sphere_scene(width=32, height=24, level=3)
         s2 = np.asarray(ds.render(scene, supersample=2))
         fine_cam = scene.camera.with_film(64, 48)
-        fine = np.asarray(ds.render(eqx.tree_at(lambda sc: sc.camera, scene, fine_cam)))
+        fine = np.asarray(ds.render(eqx.tree_at(lambda sc: sc.camera, scene, fine_cam), supersample=1))
         expected = fine.reshape(24, 2, 32, 2, 3).mean(axis=(1, 3))
         np.testing.assert_allclose(s2, expected, rtol=1e-12, atol=1e-15)
 
@@ -255,7 +255,7 @@ class TestEffects:
         # term: forced onto a lone tessellated sphere it darkens the terminator band where the
         # face (geometric) normal already faces away from the light (tests/test_shadows.py).
         scene = sphere_scene(32, 32, ks=0.0)
-        lean = np.asarray(ds.render(scene))
+        lean = np.asarray(ds.render(scene, supersample=1))
         full = np.asarray(ds.prepare(scene, effects=ds.scene.EFFECTS - {"shadows"})(scene.params))
         np.testing.assert_array_equal(lean, full)
 

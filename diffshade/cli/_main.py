@@ -81,7 +81,7 @@ from ..io import (
     write_image,
     write_json,
 )
-from ..render import prepare
+from ..render import EDGE_SUPERSAMPLE, prepare, render as render_scene
 from ..scene import Phong, Scene
 from ..scene import builtin as scenes
 
@@ -202,22 +202,24 @@ def _cmd_render(args) -> int:
     _make_folder(os.path.dirname(args.output))
 
     t0 = time.perf_counter()
-    renderer = _block(prepare(scene, shading=args.shading, supersample=args.supersample))
-    t1 = time.perf_counter()
-    image = _block(renderer(scene.params))
-    t2 = time.perf_counter()
+    if args.supersample is None:  # the default render: its edges refined (render/_accuracy.py)
+        image = _block(render_scene(scene, shading=args.shading))
+        t1 = t2 = time.perf_counter()
+        samples = f"1 sample/pixel, {EDGE_SUPERSAMPLE}x{EDGE_SUPERSAMPLE} at edges"
+        timing = "geometry and shading stages incl. compilation"
+    else:
+        renderer = _block(prepare(scene, shading=args.shading, supersample=args.supersample))
+        t1 = time.perf_counter()
+        image = _block(renderer(scene.params))
+        t2 = time.perf_counter()
+        samples = f"{args.supersample}x{args.supersample} samples/pixel"
+        timing = f"geometry stage {t1 - t0:.2f} s, shading stage incl. compilation {t2 - t1:.2f} s"
     _write(args.output, image)
     t3 = time.perf_counter()
 
     H, W = image.shape[:2]
-    print(
-        f"wrote {args.output}: {args.name}, {W}x{H}, {args.shading} shading, "
-        f"{args.supersample}x{args.supersample} samples/pixel"
-    )
-    print(
-        f"render time {t2 - t0:.2f} s (geometry stage {t1 - t0:.2f} s, "
-        f"shading stage incl. compilation {t2 - t1:.2f} s); writing {t3 - t2:.2f} s"
-    )
+    print(f"wrote {args.output}: {args.name}, {W}x{H}, {args.shading} shading, {samples}")
+    print(f"render time {t2 - t0:.2f} s ({timing}); writing {t3 - t2:.2f} s")
     return 0
 
 
@@ -779,14 +781,17 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"diffshade {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    size = argparse.ArgumentParser(add_help=False)
-    size.add_argument("--width", type=positive_int_arg, default=None, help="film width in pixels (scene default: 256)")
-    size.add_argument("--height", type=positive_int_arg, default=None, help="film height in pixels (scene default: 256)")
-    size.add_argument(
-        "--supersample", type=positive_int_arg, default=1, metavar="S", help="S x S samples per pixel, combined by the film's reconstruction filter"
-    )
+    def size(supersample, also):
+        """The film options (a parser to inherit); each command its own, as argparse shares a parent's actions."""
+        parent = argparse.ArgumentParser(add_help=False)
+        parent.add_argument("--width", type=positive_int_arg, default=None, help="film width in pixels (scene default: 256)")
+        parent.add_argument("--height", type=positive_int_arg, default=None, help="film height in pixels (scene default: 256)")
+        parent.add_argument("--supersample", type=positive_int_arg, default=supersample, metavar="S",
+                            help=f"S x S samples per pixel, combined by the film's reconstruction filter{also}")
+        return parent
 
-    p = sub.add_parser("render", parents=[size], help="render a scene to .png, .exr or .npy")
+    p = sub.add_parser("render", parents=[size(None, " (default: 1, and 4 x 4 at the image's edges)")],
+                       help="render a scene to .png, .exr or .npy")
     p.add_argument("name", metavar="SCENE", help="a built-in scene (see `diffshade scenes`) or a Mitsuba scene file (.xml)")
     p.add_argument("-o", "--output", required=True, metavar="OUT", help="output file: .png (sRGB), .exr or .npy (linear)")
     p.add_argument("--shading", choices=SHADINGS, default="phong", help="shading algorithm (default: phong)")
@@ -820,7 +825,7 @@ def _parser() -> argparse.ArgumentParser:
     p.set_defaults(run=_cmd_scenes)
 
     p = sub.add_parser(
-        "compare", parents=[size], help="diffshade vs Mitsuba on the same scene: error table and side-by-side figure"
+        "compare", parents=[size(1, "")], help="diffshade vs Mitsuba on the same scene: error table and side-by-side figure"
     )
     p.add_argument("scene", metavar="SCENE", help="a built-in scene or a Mitsuba scene file (.xml)")
     p.add_argument("--spp", type=positive_int_arg, default=256, help="Mitsuba samples per pixel, per render (default: 256)")

@@ -83,7 +83,7 @@ import numpy as np
 
 from .._lambert import components, projected_solid_angle
 from .._numerics import safe_normalize
-from .._validate import positive_int
+from .._validate import flag, positive_int
 from ..visibility import GEOMETRY_BACKENDS, SHADOW_TMAX_SHRINK, ray_backend, shadow_ray_offset
 from ._hemicube import hemicube_matrix
 from ._patches import Patches, _cells
@@ -729,8 +729,7 @@ class Contour(AbstractFormFactorMethod):
     far: float = eqx.field(static=True, default=FAR_DISTANCE, converter=lambda x: _positive_number(x, "far", "Contour"))
 
     def __check_init__(self):
-        if not isinstance(self.visibility, (bool, np.bool_)):
-            raise ValueError(f"Contour: visibility must be True or False, got {self.visibility!r}")
+        flag(self.visibility, "visibility", where="Contour")
         if not self.far >= self.near:
             raise ValueError(f"Contour: far ({self.far}) must be at least near ({self.near})")
 

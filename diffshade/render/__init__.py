@@ -5,7 +5,13 @@ ray tracer, volumes to come) are siblings of this package and are reached
 through ``render(method=...)``.
 """
 
-from ._accuracy import RenderInfo as RenderInfo, RtolNotReachedWarning as RtolNotReachedWarning
+from ._accuracy import (
+    EDGE_SUPERSAMPLE as EDGE_SUPERSAMPLE,
+    EDGE_THRESHOLD as EDGE_THRESHOLD,
+    RenderInfo as RenderInfo,
+    RtolNotReachedWarning as RtolNotReachedWarning,
+    edge_pixels as edge_pixels,
+)
 from ._film import Film as Film, axis_weights as axis_weights
 from ._render import (
     METHODS as METHODS,

@@ -10,17 +10,19 @@ limit of infinitely many samples per pixel and per area light:
 - the area lights' ``samples`` (16, 64, 256, 1024): their penumbrae and
   highlights (the diffuse term is exact outside penumbrae).
 
-**How it chooses.** Each knob's error at a level is estimated by the
-difference to the next level, ``e(level k) ~ d_k = relative RMSE(I_k, I_{k+1})``.
+**How it chooses.** Each knob's error at a level is estimated from the
+difference to the next level, ``d_k = relative RMSE(I_k, I_{k+1})``.
 The next level's samples are not nested in this level's (a 2 x 2 grid of pixel
 samples is not part of the 4 x 4 one, nor a 4 x 4 grid of light samples of the
 8 x 8), so their errors add roughly in quadrature: ``d_k ~ sqrt(e_k^2 + e_{k+1}^2)``,
 with ``e_{k+1} ~ e_k / 2`` (both knobs converge at first order in the spacing of
 their samples: an edge crossing a pixel is found to ``1/s`` of it, a penumbra to
-``1/k`` for ``k^2`` light samples), so ``d_k`` is about 1.1 ``e_k``: a slightly
-high estimate. Where the errors of the two levels have the same sign, ``d_k``
-can be as low as ``e_k / 2``; ``benchmarks/accuracy_on_request.py`` measures
-how the estimate compares with the true error on a matrix of scenes. The
+``1/k`` for ``k^2`` light samples), so ``d_k`` is ``sqrt(1 + 1/4) = 1.12`` times
+``e_k``, and the estimate is ``e_k ~ d_k / 1.12``. (Taking ``d_k`` itself, a
+20-30 % high estimate, chose a level 4x too dear in 4 of 24 cases.) Where the
+errors of the two levels have the same sign, ``d_k`` can be as low as
+``e_k / 2``; ``benchmarks/accuracy_on_request.py`` measures how the estimate
+compares with the true error on a matrix of scenes. The
 finest level's own error is estimated as ``d / sqrt(1 + 2^2)``. The area
 samples are chosen first, at supersample 1, to a share ``1/sqrt(2)`` of
 ``rtol``; then the supersampling to what is left, ``sqrt(rtol^2 - e_area^2)``.
@@ -40,6 +42,21 @@ returned.
 Measured in ``benchmarks/accuracy_on_request.py`` (docs/benchmarks.md): the
 estimate against the true error, and the chosen settings against the cheapest.
 
+**The default render** (``render(scene)``, no ``supersample``, no ``rtol``)
+refines without pilots: one sample per pixel, then ``EDGE_SUPERSAMPLE x
+EDGE_SUPERSAMPLE`` samples at the pixels where that image has an edge
+(``edge_pixels``). A pixel's point sample errs at first order only where the
+image is not smooth across the pixel: a silhouette, a shadow edge, a spot's
+cone, a highlight a pixel wide. Where it is smooth the point sample is the
+midpoint rule, whose error is the image's second difference over 24. So a
+pixel is refined where a second difference of the one-sample image (along
+rows, columns or either diagonal, any colour channel) exceeds
+``EDGE_THRESHOLD`` times the image's RMS over covered pixels; both pixels of
+a step see it. A filter wider than the pixel reads its neighbours' samples,
+so the refined set grows by the filter's reach. Measured against Mitsuba in
+``tests/test_mitsuba.py`` (every delta light and an area light, hard and soft
+shadows, box, tent and gaussian films) and in ``benchmarks/mitsuba_agreement.py``.
+
 Neighbours: _render.py (``render``, ``prepare``: what is called per level).
 """
 
@@ -54,9 +71,13 @@ from typing import NamedTuple
 import numpy as np
 
 from .._validate import positive_number
+from ..io.metrics import image_errors
 from ..scene import AREA_LIGHTS, Scene
 
-__all__ = ["RenderInfo", "RtolNotReachedWarning", "SUPERSAMPLES", "AREA_SAMPLES", "render_to_rtol", "relative_rmse"]
+__all__ = [
+    "RenderInfo", "RtolNotReachedWarning", "SUPERSAMPLES", "AREA_SAMPLES", "render_to_rtol", "relative_rmse",
+    "EDGE_SUPERSAMPLE", "EDGE_THRESHOLD", "edge_pixels", "render_refining_edges",
+]  # fmt: skip
 
 #: The supersampling levels ``render(rtol=)`` tries, in order.
 SUPERSAMPLES = (1, 2, 4, 8)
@@ -64,6 +85,16 @@ SUPERSAMPLES = (1, 2, 4, 8)
 AREA_SAMPLES = (16, 64, 256, 1024)
 #: What one step of either knob divides the error by (first-order convergence, a doubled sample spacing).
 STEP_FACTOR = 2.0
+#: ``d_k / e_k`` for errors that add in quadrature, the finer one ``1 / STEP_FACTOR`` of the coarser.
+_QUADRATURE = math.sqrt(1.0 + 1.0 / STEP_FACTOR**2)
+
+
+#: The default render's supersampling at the pixels ``edge_pixels`` finds (4 x 4: a shadow edge to a quarter pixel).
+EDGE_SUPERSAMPLE = 4
+#: A pixel is an edge where a second difference of the one-sample image exceeds this times its RMS.
+EDGE_THRESHOLD = 0.05
+#: Above this share of refined pixels the whole image is rendered at ``EDGE_SUPERSAMPLE`` (one film, no gather).
+_WHOLE_IMAGE_SHARE = 0.5
 
 
 class RtolNotReachedWarning(UserWarning):
@@ -99,12 +130,11 @@ class RenderInfo(NamedTuple):
 
 def relative_rmse(image, reference) -> float:
     """``sqrt(mean |image - reference|^2) / sqrt(mean |reference|^2)`` over pixels where either is non-zero."""
-    a, b = np.asarray(image, dtype=np.float64), np.asarray(reference, dtype=np.float64)
+    a, b = np.asarray(image), np.asarray(reference)
     covered = np.any(a != 0.0, axis=-1) | np.any(b != 0.0, axis=-1)
     if not covered.any():
         return 0.0
-    den = math.sqrt(float(np.mean(b[covered] ** 2)))
-    return math.sqrt(float(np.mean((a[covered] - b[covered]) ** 2))) / den if den > 0.0 else math.inf
+    return image_errors(a, b, covered).rel_rmse  # which checks both images (a NaN pilot is an error)
 
 
 def _largest_neighbour_step(image) -> float:
@@ -116,6 +146,55 @@ def _largest_neighbour_step(image) -> float:
     rms = math.sqrt(float(np.mean(a[covered] ** 2)))
     steps = [np.abs(np.diff(a, axis=axis)).max(initial=0.0) for axis in (0, 1)]
     return float(max(steps)) / rms
+
+
+def edge_pixels(image, reach: int = 0, threshold: float = EDGE_THRESHOLD) -> np.ndarray:
+    """Flat indices of the pixels of ``image`` ``(H, W, C)`` to refine: the module docstring's default render.
+
+    A pixel is an edge where ``|I[p - d] - 2 I[p] + I[p + d]|`` for ``d`` a step
+    along a row, a column or a diagonal, in any channel, exceeds ``threshold``
+    times the RMS of the covered pixels (the image border repeats its last
+    pixel); then every pixel within ``reach`` pixels (a square) of an edge.
+    """
+    a = np.asarray(image, dtype=np.float64)
+    covered = np.any(a != 0.0, axis=-1)
+    if not covered.any():
+        return np.zeros(0, np.int64)
+    rms = math.sqrt(float(np.mean(a[covered] ** 2)))
+    H, W = a.shape[:2]
+    p = np.pad(a, ((1, 1), (1, 1), (0, 0)), mode="edge")
+    centre = p[1 : H + 1, 1 : W + 1]
+    second = np.zeros((H, W))
+    for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        before = p[1 - dy : H + 1 - dy, 1 - dx : W + 1 - dx]
+        after = p[1 + dy : H + 1 + dy, 1 + dx : W + 1 + dx]
+        second = np.maximum(second, np.abs(before + after - 2.0 * centre).max(axis=-1))
+    edge = second > threshold * rms
+    if reach > 0:
+        grown = np.pad(edge, reach)
+        edge = np.zeros_like(edge)
+        for dy in range(2 * reach + 1):
+            for dx in range(2 * reach + 1):
+                edge |= grown[dy : dy + H, dx : dx + W]
+    return np.flatnonzero(edge)
+
+
+def render_refining_edges(scene: Scene, render_at, rfilter):
+    """The default render (module docstring): ``render_at(scene, 1)``, its ``edge_pixels`` rendered again finer.
+
+    ``render_at(scene, supersample, pixels=None)`` renders the whole image, or
+    the pixels ``pixels`` alone as ``(P, C)``. ``rfilter``'s reach beyond the
+    pixel (``ceil(radius - 1/2)`` pixels) grows the refined set.
+    """
+    image = render_at(scene, 1)
+    idx = edge_pixels(image, reach=max(0, math.ceil(rfilter.radius - 0.5)))
+    if idx.size == 0:
+        return image
+    if idx.size > _WHOLE_IMAGE_SHARE * image.shape[0] * image.shape[1]:
+        return render_at(scene, EDGE_SUPERSAMPLE)
+    fine = render_at(scene, EDGE_SUPERSAMPLE, pixels=idx)
+    flat = image.reshape(-1, image.shape[-1])
+    return flat.at[idx].set(fine.astype(flat.dtype)).reshape(image.shape)
 
 
 def _with_area_samples(scene: Scene, samples: int) -> Scene:
@@ -153,8 +232,8 @@ def render_to_rtol(scene: Scene, rtol, render_at, *, max_supersample: int = SUPE
             finer = at(levels[k + 1])
             d = relative_rmse(current, finer)
             steps.append((levels[k], d))
-            if d <= share:
-                return levels[k], current, d
+            if d / _QUADRATURE <= share:
+                return levels[k], current, d / _QUADRATURE
             current = finer
         if len(levels) == 1:
             return levels[0], current, math.inf

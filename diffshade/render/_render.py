@@ -5,8 +5,11 @@ when the scene calls for ``"shadows"``, shadow rays from every shading point to
 every light or light sample) and returns a ``Renderer``: a pure, differentiable
 function of the shading parameters (``scene.params``) that is jit-compiled once
 per effect set, shading algorithm and supersampling factor and cached.
-``render(scene)`` is ``prepare(scene)(scene.params)``. A material fit calls
-``prepare`` once and the renderer (and its Jacobian) in a loop.
+``render(scene, supersample=s)`` is ``prepare(scene, supersample=s)(scene.params)``;
+the default ``render(scene)`` also renders the image's edge pixels again at
+4 x 4 samples (``_accuracy.py``), the cheap way to what Mitsuba's film gives.
+A material fit calls ``prepare`` once (one sample per pixel unless told) and
+the renderer (and its Jacobian) in a loop.
 
 Shadow visibility is a geometry-stage result: it is computed for the light
 positions (and area-light corners) of the scene given to ``prepare`` and
@@ -29,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._validate import positive_int, shading_dtype
+from .._validate import flag, positive_int, shading_dtype
 from .._xla import device_array, enable_compilation_cache
 from ..scene import AREA_LIGHTS, ReconstructionFilter, as_rfilter
 from ..scene import EFFECTS, TERM_COEFFICIENTS, Scene, ShadingParams, effects as scene_effects, shading_terms
@@ -325,6 +328,7 @@ def prepare(
     backend: str = "auto",
     shadow_backend: str = "auto",
     rfilter: ReconstructionFilter | str | None = None,
+    pixels=None,
 ) -> Renderer:
     """Run the geometry stage for ``scene`` and return its compiled shading stage.
 
@@ -348,10 +352,13 @@ def prepare(
         shadow_backend: shadow-ray back-end, ``"auto"`` (default: brute-force JAX
             for small scenes, Mitsuba's BVH beyond ``visibility.JAX_RAY_LIMIT``),
             ``"jax"`` or ``"mitsuba"``. Used only with ``"shadows"``.
+        pixels: None for the whole image; else flat indices into the ``(H, W)``
+            image of the pixels to shade, the renderer's images ``(len(pixels), 3)``
+            in their order: ``prepare(...).at_pixels(pixels)``, but with shadow
+            rays traced from those pixels' samples alone (Phong shading).
     """
     enable_compilation_cache()  # lazily, at the first prepare of a process (diffshade/_xla.py)
-    if not isinstance(scene, Scene):
-        raise TypeError(f"prepare/render take a diffshade Scene, got {type(scene).__name__}")
+    _check_scene(scene)
     if shading not in SHADING_ALGORITHMS:
         raise ValueError(f"unknown shading algorithm {shading!r}; choose one of {SHADING_ALGORITHMS}")
     effects_given = effects is not None
@@ -370,6 +377,9 @@ def prepare(
     film = Film.whole(rfilter, supersample, scene.camera.height, scene.camera.width)
     geometry = scene_geometry(scene.shapes)
     gbuf = gbuffer(scene.camera, geometry, supersample=supersample, backend=backend, dtype=dtype)
+    if pixels is not None:  # before the shadow rays: they are traced from the kept samples only
+        index, film = film.at_pixels(pixels, dtype)
+        gbuf = gbuf.at_samples(index)
     geometry_j = jax.tree_util.tree_map(lambda a: device_array(a, dtype if np.issubdtype(a.dtype, np.floating) else None), geometry)
     visibility = shadow_lights = None
     if "shadows" in effects and scene.lights:
@@ -398,6 +408,11 @@ def prepare(
     )
 
 
+def _check_scene(scene):
+    if not isinstance(scene, Scene):
+        raise TypeError(f"prepare/render take a diffshade Scene, got {type(scene).__name__}")
+
+
 #: Radiosity's displays (``render``'s and ``fit``'s ``shading`` with ``method="radiosity"``).
 RADIOSITY_SHADINGS = ("gather", "gouraud", "flat")
 
@@ -418,7 +433,7 @@ def render(
     *,
     shading: str | None = None,
     method: str = "raster",
-    supersample: int = 1,
+    supersample: int | None = None,
     dtype=None,
     backend: str = "auto",
     shadow_backend: str = "auto",
@@ -447,20 +462,30 @@ def render(
     ``"raytrace"`` is reserved for the ray tracer. ``supersample`` samples per
     pixel in x and y are combined by the film's ``rfilter`` (default the
     camera's, as Mitsuba's film does).
+
+    The default ``supersample=None`` refines where it matters: one sample per
+    pixel, then ``EDGE_SUPERSAMPLE x EDGE_SUPERSAMPLE`` at the pixels where that
+    image has an edge (silhouettes, shadow edges, a spot's cone, a sharp
+    highlight: ``edge_pixels``) and at the neighbours a wide filter reads
+    them from. A scene with no edge costs one render. Radiosity's default is
+    one sample per pixel (its final gather).
     """
+    _check_scene(scene)
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {METHODS}")
+    return_info = flag(return_info, "return_info", where="render")
     if return_info and rtol is None:
         raise TypeError("render: return_info=True reports the settings rtol= chose; pass rtol= as well")
     if rtol is not None and method != "raster":
         raise NotImplementedError(f"render: rtol= chooses the raster's settings; method={method!r} takes explicit ones")
-    if rtol is not None and supersample != 1:
+    if rtol is not None and supersample is not None:
         raise TypeError("render: rtol= chooses supersample itself; pass one or the other")
     if method == "radiosity":
         from ..radiosity import prepare as prepare_radiosity  # noqa: PLC0415 (radiosity imports render)
 
         renderer = prepare_radiosity(
-            scene, **radiosity_display(shading), supersample=supersample, dtype=dtype, backend=backend,
+            scene, **radiosity_display(shading), supersample=1 if supersample is None else supersample, dtype=dtype,
+            backend=backend,
             rfilter=rfilter, **options,
         )  # fmt: skip
         return renderer(scene.params)
@@ -469,7 +494,7 @@ def render(
     if options:
         raise TypeError(f"render(method='raster') got unexpected options {sorted(options)}")
 
-    def render_at(scene, supersample):
+    def render_at(scene, supersample, pixels=None):
         renderer = prepare(
             scene,
             shading="phong" if shading is None else shading,
@@ -478,12 +503,16 @@ def render(
             backend=backend,
             shadow_backend=shadow_backend,
             rfilter=rfilter,
+            pixels=pixels,
         )
         return renderer(scene.params)
 
+    from ._accuracy import render_refining_edges, render_to_rtol  # noqa: PLC0415
+
     if rtol is None:
-        return render_at(scene, supersample)
-    from ._accuracy import render_to_rtol  # noqa: PLC0415
+        if supersample is not None:
+            return render_at(scene, positive_int(supersample, "supersample", where="render"))
+        return render_refining_edges(scene, render_at, scene.camera.rfilter if rfilter is None else as_rfilter(rfilter, "render"))
 
     image, info = render_to_rtol(scene, rtol, render_at)
     return (image, info) if return_info else image
