@@ -503,6 +503,33 @@ for rtol in (0.05, 0.01):
           f"{info.renders:>7} {info.seconds:>7.1f}")
 """)
 
+md(r"""
+### The default render: edges refined
+
+Without `rtol` or `supersample`, `ds.render(scene)` shades one sample per pixel and then
+the pixels where that image has an edge again at 4 x 4 (silhouettes, shadow edges, the
+spot's cone, the highlight; `docs/accuracy.md`). Below: the pixels it refines, and the
+error of each choice against the same converged render.
+""")
+
+code(r"""
+from diffshade.render import EDGE_SUPERSAMPLE, edge_pixels
+
+one_r = np.asarray(ds.render(scene_r, supersample=1))
+refined = np.zeros(one_r.shape[:2], bool).reshape(-1)
+refined[edge_pixels(one_r)] = True
+refined = refined.reshape(one_r.shape[:2])
+rows_r = {}
+for name, kw in {"one sample": {"supersample": 1}, "default": {}, "4 x 4 everywhere": {"supersample": EDGE_SUPERSAMPLE}}.items():
+    ds.render(scene_r, **kw)  # compiled once; the second call is timed
+    t0 = time.perf_counter()
+    rows_r[name] = np.asarray(ds.render(scene_r, **kw))
+    print(f"{name:>17}: {relative_rmse(rows_r[name], converged):.2%} in {time.perf_counter() - t0:.2f} s")
+print(f"{refined.mean():.0%} of the pixels refined")
+show([one_r, np.where(refined[..., None], [1.0, 0.2, 0.1], one_r), rows_r["default"]],
+     ["one sample per pixel", "the pixels refined (red)", "the default render"], size=3.0)
+""")
+
 code(r"""
 print(f"notebook executed in {time.perf_counter() - T_START:.1f} s")
 """)

@@ -165,3 +165,11 @@ def test_prepare_of_some_pixels_is_the_whole_renderer_at_those_pixels(rfilter):
     assert some.gbuffer.face_id.size < whole.gbuffer.face_id.size
     np.testing.assert_allclose(some(scene.params), whole.at_pixels(idx)(scene.params), rtol=1e-12)
     np.testing.assert_allclose(some(scene.params), np.asarray(whole(scene.params)).reshape(-1, 3)[idx], rtol=1e-6, atol=1e-12)
+
+
+def test_an_image_mostly_edges_is_rendered_4x4_whole():
+    """Above half of the pixels refined, the default is the whole film at 4 x 4 (one film, no gather of pixels)."""
+    scene = ds.scenes.builtin("three_lights", width=12, height=12)
+    one = np.asarray(ds.render(scene, supersample=1))
+    assert edge_pixels(one).size > 0.5 * 12 * 12
+    np.testing.assert_array_equal(np.asarray(ds.render(scene)), np.asarray(ds.render(scene, supersample=EDGE_SUPERSAMPLE)))

@@ -97,6 +97,8 @@ CASES = [
      r"render: return_info must be True or False, got 'yes'"),
     ("render supersample zero", lambda s, t: ds.render(s, supersample=0), ValueError,
      r"render: supersample must be"),
+    ("prepare pixels outside the film", lambda s, t: ds.prepare(s, pixels=[0, 16 * 16]), ValueError,
+     r"pixel indices must be 1 or more integers from 0 to 255 \(a 16 x 16 image\), got 2 of dtype int64 from 0 to 256"),
     ("radiosity cg with hemicubes", lambda s, t: ds.radiosity.prepare(_furnace(), count=50, solver="cg"), ValueError,
      r"solver 'cg' needs reciprocal form factors .*form_factors='hemicube' does not give; use solver='direct'"),
     ("one light too many", lambda s, t: _TWO.with_light(3, ds.DirectionalLight()), ValueError, r"with_light: light index 3 is out of range \(the scene has 3 lights\)"),
