@@ -60,7 +60,7 @@ def test_gbuffers_agree():
 def test_renders_with_shadows_agree_across_backends():
     scene = _scene()
     images = {
-        (p, s): np.asarray(ds.render(scene, backend=p, shadow_backend=s)) for p, s in (("jax", "jax"), ("mitsuba", "mitsuba"))
+        (p, s): np.asarray(ds.render(scene, backend=p, shadow_backend=s, supersample=1)) for p, s in (("jax", "jax"), ("mitsuba", "mitsuba"))
     }
     a, b = images[("jax", "jax")], images[("mitsuba", "mitsuba")]
     assert "shadows" in scene.effects

@@ -183,9 +183,9 @@ class TestShadingAlgorithms:
             phong.with_shading("toon")
 
     def test_algorithms_differ_on_coarse_mesh_agree_on_fine(self):
-        coarse = [np.asarray(ds.render(sphere_scene(48, 48, level=1), shading=s)) for s in ("flat", "gouraud", "phong")]
+        coarse = [np.asarray(ds.render(sphere_scene(48, 48, level=1), shading=s, supersample=1)) for s in ("flat", "gouraud", "phong")]
         assert np.abs(coarse[0] - coarse[2]).max() > 0.05
-        fine = [np.asarray(ds.render(sphere_scene(48, 48, level=5, n=10.0), shading=s)) for s in ("flat", "gouraud", "phong")]
+        fine = [np.asarray(ds.render(sphere_scene(48, 48, level=5, n=10.0), shading=s, supersample=1)) for s in ("flat", "gouraud", "phong")]
         mask = interior(sphere_scene(48, 48).camera)
         assert rel_rmse(fine[1], fine[2], mask) < 2e-3
 
