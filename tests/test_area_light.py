@@ -4,6 +4,8 @@ convergence rate, per-sample units against point lights, Mitsuba's rectangle
 orientation, visible emitters, gradients against float64 central differences, and
 bad input. The singular helper of the edge formula is checked at its singular point."""
 
+import itertools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -401,23 +403,31 @@ def test_light_touching_the_floor_is_finite():
         renderer = ds.prepare(scene, effects=effects, shading=shading)
         assert all_finite(renderer(scene.params))
     assert all_finite(jax.grad(lambda p: renderer(p).sum())(scene.params))
-    # and at the singular points themselves: floor points on the light's lower edge and at its corner
+    # and at the singular points themselves: floor points on the light's lower edge and at its
+    # corners, for the parallelogram and for the same wall as an emitting mesh of two triangles
+    # (its corner (-0.5, 0, 0) is a vertex of both, the end of their shared diagonal)
     m = ds.Phong(kd=0.5, ks=0.2, n=10.0)
-    for eff in (frozenset({"diffuse", "specular", "area"}), frozenset({"diffuse", "specular", "area", "shadows"})):
+    corners = np.asarray(wall.vertices)
+    mesh_wall = ds.MeshAreaLight(np.array([corners[[0, 1, 2]], corners[[0, 2, 3]]]), intensity=2.0, samples=16)
+    assert np.allclose(np.asarray(mesh_wall.normals), [0.0, 0.0, 1.0])  # facing +z, as the wall does
+    for light0, eff in itertools.product((wall, mesh_wall), (frozenset({"diffuse", "specular", "area"}),
+                                                              frozenset({"diffuse", "specular", "area", "shadows"}))):
 
-        @jax.jit  # one compile per effect set, not an eager dispatch of every primitive per point
-        def value_and_grads(kd, intensity, p, eff=eff):
+        @jax.jit  # one compile per light and effect set, not an eager dispatch of every primitive per point
+        def value_and_grads(kd, intensity, p, eff=eff, light0=light0):
             def f(kd, intensity):
-                light = eqx.tree_at(lambda l: l.intensity, wall, intensity)
+                light = eqx.tree_at(lambda l: l.intensity, light0, intensity)
                 a, d, s = local_illumination(p, jnp.array([0.0, 1.0, 0.0]), jnp.array([0.0, 2.0, 3.0]),
                                              eqx.tree_at(lambda q: q.kd, m, kd), (light,), None, None, eff)
                 return jnp.sum(a + d + s)
 
             return jax.value_and_grad(f, argnums=(0, 1))(kd, intensity)
 
-        for p in ((0.0, 0.0, 0.0), (0.5, 0.0, 0.0), (0.2, 0.0, 1e-9)):
-            value, grads = value_and_grads(m.kd, wall.intensity, jnp.asarray(p, dtype=jnp.float64))
-            assert np.isfinite(float(value)) and all_finite(grads), (p, eff)
+        for p in ((0.0, 0.0, 0.0), (0.5, 0.0, 0.0), (-0.5, 0.0, 0.0), (0.2, 0.0, 1e-9)):
+            value, grads = value_and_grads(m.kd, light0.intensity, jnp.asarray(p, dtype=jnp.float64))
+            assert np.isfinite(float(value)) and all_finite(grads), (type(light0).__name__, p, eff)
+            # in the wall's plane the floor sees it edge-on (0); just in front it sees it
+            assert (float(value) > 0.0) == (p[2] > 0.0), (type(light0).__name__, p, eff, float(value))
 
 
 # ---------------------------------------------------------------------------
