@@ -14,7 +14,10 @@ EDGE_SUPERSAMPLE`` at the pixels where that image has an edge
    films, 64 x 64: all twelve pairs (the test checks eight of them). Relative RMSE on interior pixels (``metrics.scene_interior_mask``:
    shadow edges kept) of one sample per pixel, of the default, and of 4 x 4
    everywhere; Mitsuba's own noise; the share of pixels refined.
-2. **What it costs.** The built-in ``three_lights`` scene (hard shadows of
+2. **The threshold.** ``EDGE_THRESHOLD``, the knob that decides which pixels
+   are refined, swept on the box-film cases: the error against Mitsuba, the
+   share of pixels refined and the warm time at each value.
+3. **What it costs.** The built-in ``three_lights`` scene (hard shadows of
    three lights on a floor, a highlight) at growing film sizes: warm wall time
    of ``ds.render`` (geometry stage included, compilation excluded: the second
    call) at one sample per pixel, at the default and at 4 x 4, and their
@@ -33,6 +36,9 @@ import sys
 import time
 from pathlib import Path
 
+import contextlib
+import importlib
+
 import numpy as np
 
 import diffshade as ds  # noqa: E402
@@ -47,6 +53,11 @@ from mitsuba_agreement import cases_module, mi  # noqa: E402  (tests/test_mitsub
 MEASURES = (*RENDER_PIPELINE, "diffshade/mitsuba", "diffshade/io", "tests/test_mitsuba.py")
 LIGHTS = ("point", "spot", "directional", "area")
 FILTERS = ("box", "tent", "gaussian")
+#: The thresholds swept (the default among them).
+THRESHOLDS = (0.02, EDGE_THRESHOLD, 0.1, 0.2)
+#: The default render's module: its ``edge_pixels`` is what ``render_refining_edges`` calls.
+ACCURACY = importlib.import_module("diffshade.render._accuracy")
+
 #: The settings compared: one sample per pixel, the default, ``EDGE_SUPERSAMPLE`` everywhere (``ds.render``'s keywords).
 SETTINGS = {"one_sample": {"supersample": 1}, "default": {}, "everywhere": {"supersample": EDGE_SUPERSAMPLE}}
 
@@ -92,6 +103,36 @@ def against_mitsuba(cases, filters):
     return rows
 
 
+@contextlib.contextmanager
+def _at_threshold(threshold):
+    """The default render refining at ``threshold``: its ``edge_pixels`` swapped for the sweep, then restored."""
+    original = ACCURACY.edge_pixels
+    ACCURACY.edge_pixels = lambda image, reach=0: original(image, reach, threshold)
+    try:
+        yield
+    finally:
+        ACCURACY.edge_pixels = original
+
+
+def threshold_sweep(cases):
+    rows = []
+    for light in LIGHTS:
+        d = cases._shadow_case(light)
+        ref_a, ref_b = (cases.mitsuba_render(d, spp=cases.DEFAULT_SPP.get(light, 256), seed=s) for s in (0, 7))
+        scene = ds.load(d)
+        mask = scene_interior_mask(scene)
+        one = np.asarray(ds.render(scene, supersample=1))
+        for threshold in THRESHOLDS:
+            with _at_threshold(threshold):
+                image, seconds = _warm_seconds(scene, {})
+            e = image_errors(image.astype(np.float64), ref_a, mask, reference2=ref_b)
+            share = ACCURACY.edge_pixels(one, 0, threshold).size / (one.shape[0] * one.shape[1])
+            rows.append({"light": light, "threshold": threshold, "rel_rmse": e.rel_rmse, "refined_share": share,
+                         "seconds": seconds})
+            log(f"{light:12s} threshold {threshold:.2f}: refined {share:.1%}, {e.rel_rmse:.2%} in {seconds:.2f} s")
+    return rows
+
+
 def cost(sizes):
     rows = []
     for size in sizes:
@@ -119,6 +160,7 @@ def main(argv=None):
     config["bound"] = cases.DEFAULT_BOUND
     log(f"== the default render: {config} ==")
     rows = against_mitsuba(cases, config["filters"])
+    sweep_rows = threshold_sweep(cases)
     cost_rows = cost(config["cost_sizes"])
     summary = {
         "cases": len(rows),
@@ -128,7 +170,7 @@ def main(argv=None):
         "noise_max": max(r["noise_rel_rmse"] for r in rows),
     }
     out = Path(args.out) / ("default_render_quick.json" if args.quick else "default_render.json")
-    write_json(out, {"machine": machine_info(), "config": config, "rows": rows, "cost": cost_rows, "summary": summary,
+    write_json(out, {"machine": machine_info(), "config": config, "rows": rows, "thresholds": sweep_rows, "cost": cost_rows, "summary": summary,
                      "wall_s": time.perf_counter() - t_start}, script=__file__, measures=MEASURES)
     log(f"summary: {summary}")
     log(f"wrote {out} ({time.perf_counter() - t_start:.0f} s)")

@@ -918,6 +918,13 @@ def t_default_render(R):
                   "1 sample [s]", "default [s]", f"{s} x {s} [s]"], rows)
 
 
+def t_default_render_threshold(R):
+    default = R["default"]["config"]["edge_threshold"]
+    rows = [[r["light"], f"**{r['threshold']:g}** (default)" if r["threshold"] == default else f"{r['threshold']:g}",
+             f"{r['refined_share']:.0%}", _pct(r["rel_rmse"]), sec(r["seconds"])] for r in R["default"]["thresholds"]]
+    return table(["light (box film)", "EDGE_THRESHOLD", "pixels refined", "rel. RMSE vs Mitsuba", "default render [s]"], rows)
+
+
 def t_default_render_cost(R):
     rows = [[f"{r['size']}²", f"{r['refined_share']:.0%}",
              *(f"{_pct(r[k]['rel_rmse'])} in {sec(r[k]['seconds'])} s" for k in _DEFAULT_SETTINGS)]
@@ -1252,6 +1259,7 @@ TABLES = {
     "rtol": t_rtol,
     "default-render": t_default_render,
     "default-render-cost": t_default_render_cost,
+    "default-render-threshold": t_default_render_threshold,
     "backend-primary": t_backend_primary,
     "backend-shadow": t_backend_shadow,
     "fit-gradient": t_fit_gradient,
