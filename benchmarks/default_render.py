@@ -69,8 +69,7 @@ def log(msg):
 def refined_share(scene) -> float:
     """The share of the film's pixels the default render shades again (``edge_pixels`` of its one-sample image)."""
     one = np.asarray(ds.render(scene, supersample=1))
-    reach = max(0, int(np.ceil(scene.camera.rfilter.radius - 0.5)))
-    return edge_pixels(one, reach=reach).size / (one.shape[0] * one.shape[1])
+    return edge_pixels(one, reach=scene.camera.rfilter.reach).size / (one.shape[0] * one.shape[1])
 
 
 def _warm_seconds(scene, settings) -> tuple[np.ndarray, float]:

@@ -154,15 +154,19 @@ def test_edge_pixels_finds_steps_not_gradients():
     assert cols.tolist() == [5, 6, 7, 8, 9, 10]
 
 
-@pytest.mark.parametrize("rfilter", ["box", "gaussian"])
-def test_prepare_of_some_pixels_is_the_whole_renderer_at_those_pixels(rfilter):
-    """``prepare(pixels=)`` traces shadow rays from those pixels' samples only, and renders what ``at_pixels`` does."""
+@pytest.mark.parametrize("rfilter, backend", [("box", "jax"), ("gaussian", "jax"), ("gaussian", "mitsuba")])
+def test_prepare_of_some_pixels_is_the_whole_renderer_at_those_pixels(rfilter, backend):
+    """``prepare(pixels=)`` casts (Mitsuba) and traces shadow rays from those pixels' samples only, and renders
+    what ``at_pixels`` does: its G-buffer is the whole film's at those samples, to the bit."""
     scene = _with_film(ds.scenes.builtin("three_lights", width=16, height=16), rfilter)
     assert "shadows" in scene.effects
     idx = np.array([5, 77, 130, 131, 255, 40])
-    some = ds.prepare(scene, supersample=2, pixels=idx)
-    whole = ds.prepare(scene, supersample=2)
+    some = ds.prepare(scene, supersample=2, pixels=idx, backend=backend)
+    whole = ds.prepare(scene, supersample=2, backend=backend)
     assert some.gbuffer.face_id.size < whole.gbuffer.face_id.size
+    picked = whole.at_pixels(idx).gbuffer
+    for field in ("face_id", "barycentric", "depth", "position", "shading_normal", "view_dir", "hit", "front"):
+        np.testing.assert_array_equal(getattr(some.gbuffer, field), getattr(picked, field), err_msg=field)
     np.testing.assert_allclose(some(scene.params), whole.at_pixels(idx)(scene.params), rtol=1e-12)
     np.testing.assert_allclose(some(scene.params), np.asarray(whole(scene.params)).reshape(-1, 3)[idx], rtol=1e-6, atol=1e-12)
 

@@ -114,6 +114,19 @@ def test_project_inverts_rays(film):
     np.testing.assert_allclose(camera.project(corner)[0], (0.0, 0.0), atol=1e-12)
 
 
+def test_rays_of_some_pixels_are_the_whole_films_at_those_pixels():
+    """``rays(pixels=)`` (the default render's edge pixels): each pixel's direction, to the bit, in the indices' shape."""
+    camera = Camera.from_to_world(TO_WORLD, fov=60.0, fov_axis="smaller", width=12, height=5)
+    _, dirs = camera.rays()
+    idx = np.array([[0, 11, 12], [59, 30, 30]])
+    _, some = camera.rays(pixels=idx)
+    assert some.shape == (2, 3, 3)
+    np.testing.assert_array_equal(some, dirs.reshape(-1, 3)[idx])
+    # pixel 11 is the top right corner: the ray through the film's top-right pixel centre
+    pixel, _ = camera.project(camera.origin + some[0, 1])
+    np.testing.assert_allclose(pixel, (11.5, 0.5), atol=1e-10)
+
+
 @pytest.mark.parametrize("factor", [2, 3])
 def test_with_film_supersamples_the_same_view(factor):
     """An s W x s H film has its pixel centres on the s x s sub-pixel grid of the original."""
@@ -209,6 +222,9 @@ def _touches(quad, W, H):
         (lambda: Camera.from_to_world(np.eye(3)), "expected a 4x4 matrix"),
         (lambda: Camera.from_to_world(np.diag([2.0, 2.0, 2.0, 1.0])), "orthonormal"),  # Mitsuba refuses scale too
         (lambda: Camera((0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, float("nan"))), "finite"),
+        (lambda: Camera.look_at((0, 0, 0), (0, 0, 1), width=4, height=2).rays(pixels=[0, 8]),
+         r"Camera.rays: pixels must be integer flat indices from 0 to 7"),
+        (lambda: Camera.look_at((0, 0, 0), (0, 0, 1), width=4, height=2).rays(pixels=[0.5]), "integer flat indices"),
     ],
 )
 def test_bad_input_raises_value_error(call, match):

@@ -1,6 +1,8 @@
 """Rendering: ``prepare`` runs the geometry stage once and returns a ``Renderer`` of the parameters.
 
-``render`` is ``prepare`` then one call. Other methods (``radiosity``, and the
+``render(scene, supersample=s)`` is ``prepare`` then one call; the default
+``render(scene)`` also renders its edge pixels again, finer (``_accuracy.py``),
+and ``render(scene, rtol=r)`` chooses the settings from pilot renders. Other methods (``radiosity``, and the
 ray tracer, volumes to come) are siblings of this package and are reached
 through ``render(method=...)``.
 """

@@ -55,7 +55,7 @@ rows, columns or either diagonal, any colour channel) exceeds
 a step see it. A filter wider than the pixel reads its neighbours' samples,
 so the refined set grows by the filter's reach. Measured against Mitsuba in
 ``tests/test_mitsuba.py`` (every delta light and an area light, hard and soft
-shadows, box, tent and gaussian films) and in ``benchmarks/mitsuba_agreement.py``.
+shadows, box, tent and gaussian films) and in ``benchmarks/default_render.py``.
 
 Neighbours: _render.py (``render``, ``prepare``: what is called per level).
 """
@@ -137,13 +137,18 @@ def relative_rmse(image, reference) -> float:
     return image_errors(a, b, covered).rel_rmse  # which checks both images (a NaN pilot is an error)
 
 
-def _largest_neighbour_step(image) -> float:
-    """The largest difference between 4-neighbouring pixels, relative to the image's RMS over covered pixels."""
+def _covered_rms(image) -> tuple[np.ndarray, float]:
+    """``(image as float64, RMS over its covered pixels)``; the RMS is 0 where no pixel is covered."""
     a = np.asarray(image, dtype=np.float64)
     covered = np.any(a != 0.0, axis=-1)
-    if not covered.any():
+    return a, (math.sqrt(float(np.mean(a[covered] ** 2))) if covered.any() else 0.0)
+
+
+def _largest_neighbour_step(image) -> float:
+    """The largest difference between 4-neighbouring pixels, relative to the image's RMS over covered pixels."""
+    a, rms = _covered_rms(image)
+    if rms == 0.0:
         return 0.0
-    rms = math.sqrt(float(np.mean(a[covered] ** 2)))
     steps = [np.abs(np.diff(a, axis=axis)).max(initial=0.0) for axis in (0, 1)]
     return float(max(steps)) / rms
 
@@ -156,11 +161,9 @@ def edge_pixels(image, reach: int = 0, threshold: float = EDGE_THRESHOLD) -> np.
     times the RMS of the covered pixels (the image border repeats its last
     pixel); then every pixel within ``reach`` pixels (a square) of an edge.
     """
-    a = np.asarray(image, dtype=np.float64)
-    covered = np.any(a != 0.0, axis=-1)
-    if not covered.any():
+    a, rms = _covered_rms(image)
+    if rms == 0.0:
         return np.zeros(0, np.int64)
-    rms = math.sqrt(float(np.mean(a[covered] ** 2)))
     H, W = a.shape[:2]
     p = np.pad(a, ((1, 1), (1, 1), (0, 0)), mode="edge")
     centre = p[1 : H + 1, 1 : W + 1]
@@ -184,10 +187,10 @@ def render_refining_edges(scene: Scene, render_at, rfilter):
 
     ``render_at(scene, supersample, pixels=None)`` renders the whole image, or
     the pixels ``pixels`` alone as ``(P, C)``. ``rfilter``'s reach beyond the
-    pixel (``ceil(radius - 1/2)`` pixels) grows the refined set.
+    pixel (``ReconstructionFilter.reach``) grows the refined set.
     """
     image = render_at(scene, 1)
-    idx = edge_pixels(image, reach=max(0, math.ceil(rfilter.radius - 0.5)))
+    idx = edge_pixels(image, reach=rfilter.reach)
     if idx.size == 0:
         return image
     if idx.size > _WHOLE_IMAGE_SHARE * image.shape[0] * image.shape[1]:

@@ -354,8 +354,9 @@ def prepare(
             ``"jax"`` or ``"mitsuba"``. Used only with ``"shadows"``.
         pixels: None for the whole image; else flat indices into the ``(H, W)``
             image of the pixels to shade, the renderer's images ``(len(pixels), 3)``
-            in their order: ``prepare(...).at_pixels(pixels)``, but with shadow
-            rays traced from those pixels' samples alone (Phong shading).
+            in their order: ``prepare(...).at_pixels(pixels)``, but with primary
+            rays (Mitsuba back-end) and shadow rays traced from those pixels'
+            samples alone (Phong shading).
     """
     enable_compilation_cache()  # lazily, at the first prepare of a process (diffshade/_xla.py)
     _check_scene(scene)
@@ -376,10 +377,10 @@ def prepare(
     rfilter = scene.camera.rfilter if rfilter is None else as_rfilter(rfilter, "prepare")
     film = Film.whole(rfilter, supersample, scene.camera.height, scene.camera.width)
     geometry = scene_geometry(scene.shapes)
-    gbuf = gbuffer(scene.camera, geometry, supersample=supersample, backend=backend, dtype=dtype)
-    if pixels is not None:  # before the shadow rays: they are traced from the kept samples only
+    index = None
+    if pixels is not None:  # primary and shadow rays of the samples these pixels read, alone
         index, film = film.at_pixels(pixels, dtype)
-        gbuf = gbuf.at_samples(index)
+    gbuf = gbuffer(scene.camera, geometry, supersample=supersample, backend=backend, dtype=dtype, samples=index)
     geometry_j = jax.tree_util.tree_map(lambda a: device_array(a, dtype if np.issubdtype(a.dtype, np.floating) else None), geometry)
     visibility = shadow_lights = None
     if "shadows" in effects and scene.lights:
@@ -493,6 +494,7 @@ def render(
         raise NotImplementedError(f"method={method!r} is not implemented yet; use method='raster' or 'radiosity'")
     if options:
         raise TypeError(f"render(method='raster') got unexpected options {sorted(options)}")
+    rfilter = scene.camera.rfilter if rfilter is None else as_rfilter(rfilter, "render")
 
     def render_at(scene, supersample, pixels=None):
         renderer = prepare(
@@ -512,7 +514,7 @@ def render(
     if rtol is None:
         if supersample is not None:
             return render_at(scene, positive_int(supersample, "supersample", where="render"))
-        return render_refining_edges(scene, render_at, scene.camera.rfilter if rfilter is None else as_rfilter(rfilter, "render"))
+        return render_refining_edges(scene, render_at, rfilter)
 
     image, info = render_to_rtol(scene, rtol, render_at)
     return (image, info) if return_info else image

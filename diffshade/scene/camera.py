@@ -94,6 +94,11 @@ class ReconstructionFilter(eqx.Module):
         self.kind = kind
 
     @property
+    def reach(self) -> int:
+        """How many pixels beyond its own a pixel's filter reads samples from: ``ceil(radius - 1/2)``, at least 0."""
+        return max(0, math.ceil(self.radius - 0.5))
+
+    @property
     def is_pixel_box(self) -> bool:
         """True for the box of radius 0.5: every sample counts for its own pixel alone."""
         return self.kind == "box" and self.radius == 0.5
@@ -253,19 +258,28 @@ class Camera(eqx.Module):
             near_clip=self.near_clip, far_clip=self.far_clip, rfilter=self.rfilter,
         )  # fmt: skip
 
-    def rays(self, dtype=np.float64):
+    def rays(self, dtype=np.float64, pixels=None):
         """Pixel-centre rays: ``(origin (3,), directions (H, W, 3))``, unit directions.
 
         Row 0 is the top of the image, column 0 the left, as in Mitsuba's film.
+        ``pixels``: flat indices into the ``(H, W)`` film (any shape ``S``, as
+        ``checked_pixel_indices`` takes them) for the directions of those pixels
+        alone, ``S + (3,)``: the same numbers as the whole film's at those pixels.
         """
         W, H = self.width, self.height
+        if pixels is None:
+            rows, cols = np.arange(H)[:, None], np.arange(W)[None, :]
+        else:
+            pixels = np.asarray(pixels)
+            if not np.issubdtype(pixels.dtype, np.integer) or (pixels.size and (pixels.min() < 0 or pixels.max() >= H * W)):
+                raise ValueError(f"Camera.rays: pixels must be integer flat indices from 0 to {H * W - 1}, got {pixels.dtype} "
+                                 f"from {pixels.min(initial=0)} to {pixels.max(initial=0)}")
+            rows, cols = np.divmod(pixels.astype(np.int64), W)
         t = self.tan_half_fov_x
-        u = (np.arange(W, dtype=np.float64) + 0.5) / W
-        v = (np.arange(H, dtype=np.float64) + 0.5) / H
-        x = t * (1.0 - 2.0 * u)  # along `left`
-        y = t * (1.0 - 2.0 * v) / self.aspect  # along `up`
+        x = t * (1.0 - 2.0 * ((cols + 0.5) / W))  # along `left`
+        y = t * (1.0 - 2.0 * ((rows + 0.5) / H)) / self.aspect  # along `up`
         left, up, d = (np.asarray(a) for a in (self.left, self.up, self.direction))
-        dirs = x[None, :, None] * left + y[:, None, None] * up + d
+        dirs = x[..., None] * left + y[..., None] * up + d
         dirs = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)
         return np.asarray(self.origin, dtype=dtype), dirs.astype(dtype)
 

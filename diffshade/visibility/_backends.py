@@ -2,9 +2,9 @@
 
 Every ray query of diffshade goes through an ``AbstractRayBackend`` built over
 one triangle mesh ``(vertices (V, 3), faces (F, 3))``, with three methods:
-``primary(camera)`` gives what each pixel-centre ray of the camera hits first
-(``Fragments``: face id, distance, barycentrics; the G-buffer is built from
-it), ``closest_hit(origins, directions, tmax)`` the first hit of arbitrary
+``primary(camera, pixels=None)`` gives what each pixel-centre ray of the
+camera (or of some of its pixels) hits first (``Fragments``: face id, distance,
+barycentrics; the G-buffer is built from it), ``closest_hit(origins, directions, tmax)`` the first hit of arbitrary
 rays in ``0 < t < tmax`` (``Hits``: distance, face id, barycentrics, with
 ``-1`` / ``inf`` / 0 where nothing is hit; the hemicube, a ray tracer's
 secondary rays) and ``occluded(origins, directions, tmax)`` whether anything
@@ -128,8 +128,13 @@ class AbstractRayBackend(abc.ABC):
     faces: np.ndarray
 
     @abc.abstractmethod
-    def primary(self, camera) -> Fragments:
-        """First hit of every pixel-centre ray of ``camera`` (``camera.rays()``, inside ``camera.clip_range()``)."""
+    def primary(self, camera, pixels=None) -> Fragments:
+        """First hit of every pixel-centre ray of ``camera`` (``camera.rays()``, inside ``camera.clip_range()``).
+
+        ``pixels``: None for the whole ``(H, W)`` film; else flat indices into it
+        (any shape ``S``), and the ``Fragments`` are ``S``-shaped: the whole film's
+        at those pixels.
+        """
 
     @abc.abstractmethod
     def _closest_hit(self, o, d, tm) -> Hits: ...
@@ -174,8 +179,14 @@ class JaxBackend(AbstractRayBackend):
             self._table = _jax_rays.triangle_table(self.vertices, self.faces)
         return self._table
 
-    def primary(self, camera) -> Fragments:
-        return rasterize(camera, self.vertices, self.faces)
+    def primary(self, camera, pixels=None) -> Fragments:
+        # The z-buffer works on whole tiles: some pixels are the whole film's, gathered
+        # (``auto`` picks JAX for films it rasterises in milliseconds).
+        frag = rasterize(camera, self.vertices, self.faces)
+        if pixels is None:
+            return frag
+        flat = np.asarray(pixels)
+        return Fragments(*(np.asarray(a).reshape(-1, *np.shape(a)[2:])[flat] for a in frag))
 
     def _closest_hit(self, o, d, tm):
         return _jax_rays.cast(o, d, tm, self._triangles(), closest=True)
@@ -197,8 +208,8 @@ class MitsubaBackend(AbstractRayBackend):
         self.vertices, self.faces = _mitsuba.validate_mitsuba_mesh(vertices, faces, "MitsubaBackend")
         self._scene = _mitsuba.mesh_scene(self.vertices, self.faces)
 
-    def primary(self, camera) -> Fragments:
-        return _mitsuba.trace_primary(camera, self.vertices, self.faces)
+    def primary(self, camera, pixels=None) -> Fragments:
+        return _mitsuba.trace_primary(camera, self.vertices, self.faces, pixels)  # only those pixels' rays
 
     def _closest_hit(self, o, d, tm):
         return _mitsuba.closest_hit(self._scene, o, d, tm)

@@ -196,12 +196,17 @@ def _as_gbuffer(face_id, bary, depth, position, n_geo, n_shade, view, eye, mater
     )
 
 
-def gbuffer(camera, geometry: SceneGeometry, *, supersample: int = 1, backend: str = "auto", dtype=None) -> GBuffer:
+def gbuffer(camera, geometry: SceneGeometry, *, supersample: int = 1, backend: str = "auto", dtype=None,
+            samples=None) -> GBuffer:
     """Primary visibility of ``geometry`` seen by ``camera``, as a G-buffer.
 
     With ``supersample = s`` the film is ``s W x s H`` (the sub-pixel centres of an
     ``s x s`` grid in every pixel); the renderer box-filters the shaded result.
     ``backend``: ``"auto"``, ``"jax"`` or ``"mitsuba"`` (module docstring).
+    ``samples``: None for the whole film; else flat indices into the ``(s H, s W)``
+    film (any shape, as ``Film.at_pixels`` gives them): the G-buffer at those
+    samples alone, ``gbuffer(...).at_samples(samples)``, for which the Mitsuba
+    back-end casts those samples' rays only (the default render's edge pixels).
     """
     s = int(supersample)
     if s < 1:
@@ -211,18 +216,22 @@ def gbuffer(camera, geometry: SceneGeometry, *, supersample: int = 1, backend: s
         f"a {camera.width} x {camera.height} film at {s} x {s} samples per pixel", "the film's width and height, or supersample",
     )
     cam = camera if s == 1 else camera.with_film(camera.width * s, camera.height * s)
+    # the whole film's work: the JAX z-buffer rasterises it all, some samples or not
     work = float(geometry.faces.shape[0]) * cam.width * cam.height
     rays = ray_backend(backend, geometry.vertices, geometry.faces, work=work, query="primary")
-    frag = rays.primary(cam)  # float64 t and barycentrics in both
+    if samples is not None:
+        samples = np.asarray(samples)
+        checked_pixel_indices(samples, cam.height, cam.width)
+    frag = rays.primary(cam, samples)  # float64 t and barycentrics in both
     face_id = np.asarray(frag.face_id)
     hit = face_id >= 0
     fid = np.where(hit, face_id, 0)
     bary = np.where(hit[..., None], np.asarray(frag.barycentric, dtype=np.float64), 0.0)
-    tri = geometry.faces[fid]  # (H, W, 3) vertex indices
-    position = np.einsum("hwk,hwkc->hwc", bary, geometry.vertices[tri])
-    n_shade = normalize_rows(np.einsum("hwk,hwkc->hwc", bary, geometry.vertex_normals[tri]))
+    tri = geometry.faces[fid]  # (..., 3) vertex indices
+    position = np.einsum("...k,...kc->...c", bary, geometry.vertices[tri])
+    n_shade = normalize_rows(np.einsum("...k,...kc->...c", bary, geometry.vertex_normals[tri]))
     n_geo = geometry.face_normals[fid]
-    _, dirs = cam.rays(np.float64)
+    _, dirs = cam.rays(np.float64, pixels=samples)
     hit3 = hit[..., None]
     return _as_gbuffer(
         face_id,

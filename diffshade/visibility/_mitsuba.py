@@ -175,16 +175,17 @@ def _cast_primary(camera, v, f, dirs=None):
     Returns ``(prim (H, W) int64 (-1: miss), t (H, W) float64 from the pinhole,
     uv (H, W, 2) float64)``: Mitsuba's float32 ``t`` (plus ``t_near``, the
     ray's start on the near plane) and ``prim_uv``, converted to float64.
-    ``dirs``: ``camera.rays()[1]`` if already computed.
+    ``dirs``: ``camera.rays()[1]`` if already computed, or some pixels' directions
+    (``camera.rays(pixels=)``, shape ``S + (3,)``: the outputs are then ``S``-shaped).
     """
-    W, H = camera.width, camera.height
     o = np.asarray(camera.origin, np.float64)
     if dirs is None:
         _, dirs = camera.rays(np.float64)
+    shape = dirs.shape[:-1]
     d = dirs.reshape(-1, 3)
     t_near, t_far = (x.reshape(-1) for x in camera.clip_range(dirs))
     if f.shape[0] == 0:
-        return np.full((H, W), -1, np.int64), np.full((H, W), np.inf), np.zeros((H, W, 2))
+        return np.full(shape, -1, np.int64), np.full(shape, np.inf), np.zeros((*shape, 2))
     with _mitsuba_variant() as mi:
         scene = _scene(mi, v, f)
         # Mitsuba's perspective sensor: start on the near plane, stop on the far one.
@@ -192,7 +193,7 @@ def _cast_primary(camera, v, f, dirs=None):
         prim, t, uv = _first_hits(scene, ray, coherent=True)
     hit = prim >= 0
     t[hit] += t_near[hit]
-    return prim.reshape(H, W), t.reshape(H, W), uv.reshape(H, W, 2)
+    return prim.reshape(shape), t.reshape(shape), uv.reshape(*shape, 2)
 
 
 def _first_hits(scene, ray, coherent):
@@ -211,7 +212,7 @@ def _first_hits(scene, ray, coherent):
     return prim, t, uv
 
 
-def trace_primary(camera, vertices, faces) -> Fragments:
+def trace_primary(camera, vertices, faces, pixels=None) -> Fragments:
     """First hit of every pixel-centre ray of ``camera``, by Mitsuba's BVH ray casting.
 
     The same rays (``camera.rays()``), clip interval (``camera.clip_range()``)
@@ -232,17 +233,20 @@ def trace_primary(camera, vertices, faces) -> Fragments:
         camera: a ``Camera``.
         vertices: ``(V, 3)`` finite world positions.
         faces: ``(F, 3)`` integer vertex indices (``F = 0``: nothing is hit).
+        pixels: None, or flat indices into the ``(H, W)`` film (any shape ``S``):
+            the rays of those pixels alone are cast.
 
     Returns:
         ``Fragments(face_id (H, W) int32 (-1: miss), t (H, W) float64 (+inf: miss),
-        barycentric (H, W, 3) float64 (0: miss))`` as numpy arrays.
+        barycentric (H, W, 3) float64 (0: miss))`` as numpy arrays (``S`` for ``(H, W)``
+        with ``pixels``).
     """
     v, f = validate_mitsuba_mesh(vertices, faces, "trace_primary")
-    _, dirs = camera.rays(np.float64)
+    _, dirs = camera.rays(np.float64, pixels=pixels)
     prim, t_mi, uv = _cast_primary(camera, v, f, dirs)
-    H, W = camera.height, camera.width
-    t = np.full((H, W), np.inf)
-    w = np.zeros((H, W, 3))
+    shape = dirs.shape[:-1]
+    t = np.full(shape, np.inf)
+    w = np.zeros((*shape, 3))
     hit = prim >= 0
     idx = np.flatnonzero(hit)  # flat pixel indices of the hits: cheaper to gather with than a mask
     if idx.size:
