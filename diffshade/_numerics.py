@@ -4,7 +4,15 @@ Each helper is finite in value *and* gradient at its singular point, using the
 "double where" pattern: the unsafe branch is fed a harmless placeholder where it
 would be singular, so its (discarded) derivative is never NaN or inf. Elsewhere
 each function equals the plain expression exactly, so gradients match finite
-differences. `tests/test_numerics.py` checks every helper at its singular point.
+differences. `tests/test_numerics.py` checks every helper at its singular point
+(`tests/test_optics.py` the optics kernels).
+
+Optics conventions (``reflect``, ``refract``, ``fresnel_dielectric``): directions
+are unit vectors over a trailing axis of 3; the incident direction ``d`` points
+*toward* the surface, the normal ``n`` points to the incident side (``d . n <= 0``),
+so ``cos_i = -d . n >= 0``; ``eta = n_incident / n_transmitted`` (air to glass
+1 / 1.5, glass to air 1.5). The caller orients ``n`` and picks ``eta`` for the
+side the ray comes from.
 
 Neighbours: everything else imports from here; nothing here imports diffshade.
 """
@@ -26,6 +34,10 @@ __all__ = [
     "clamp_min",
     "cross3",
     "angle_over_sin",
+    "reflect",
+    "refract",
+    "fresnel_dielectric",
+    "fresnel_dielectric_sp",
     "MIN_LIGHT_DISTANCE",
 ]
 
@@ -224,3 +236,102 @@ def safe_unit3(x, y, z):
 
 
 __all__ += ["safe_unit3"]
+
+
+def reflect(d, n):
+    """Mirror direction ``d - 2 (d . n) n`` of incident direction ``d`` about unit normal ``n``, shapes ``(..., 3)``.
+
+    Not singular; here with ``refract`` so that the optics conventions (module
+    docstring) are in one place. The result leaves the surface: ``r . n = -d . n``.
+    """
+    return d - 2.0 * dot3(d, n)[..., None] * n
+
+
+def _cos_transmitted(cos_i, eta):
+    """``(cos_t, tir)``: Snell's ``cos_t = sqrt(1 - eta^2 (1 - cos_i^2))``, and ``cos_t^2 < 0``.
+
+    The square root's derivative is infinite at the critical angle
+    (``cos_t^2 = 0``) and its argument negative beyond it (total internal
+    reflection): ``safe_sqrt`` gives ``cos_t = 0`` with gradient 0 there, so a
+    branch that uses ``cos_t`` and is then discarded by a ``where`` stays finite.
+    The argument is written ``(1 - eta)(1 + eta) + (eta cos_i)^2``: the same
+    number, but at ``eta = 1`` it is exactly ``cos_i^2``, so ``cos_t = cos_i``
+    (an index-matched interface is no interface, to the last bit), where
+    ``1 - (1 - cos_i^2)`` would lose ``eps / cos_i^2`` of it near grazing.
+    """
+    k = (1.0 - eta) * (1.0 + eta) + (eta * cos_i) ** 2
+    return safe_sqrt(k), k < 0
+
+
+def refract(d, n, eta):
+    """Snell refraction ``(t, tir)`` of unit ``d`` through unit ``n`` (module docstring's conventions).
+
+    ``t = eta d + (eta cos_i - cos_t) n`` with ``cos_i = -d . n`` and
+    ``cos_t^2 = 1 - eta^2 (1 - cos_i^2)``: the unit transmitted direction, on the
+    far side (``t . n = -cos_t``), in the plane of ``d`` and ``n``, with
+    ``sin_t = eta sin_i``. Singular set and what is returned there:
+
+    - ``cos_t^2 < 0``, total internal reflection: ``t = 0``, ``tir`` True, and
+      the gradient of ``t`` is 0.
+    - ``cos_t^2 = 0``, exactly the critical angle: ``tir`` False and ``t`` the
+      grazing direction ``eta (d + cos_i n)``; the true derivative is infinite
+      on the transmitting side, the one returned is that of ``cos_t = 0`` held
+      fixed (finite). Index-matched grazing (``eta = 1``, ``cos_i = 0``) is this
+      case, and gives ``t = d``.
+
+    Elsewhere ``t`` is the plain formula. Arguments: ``d``, ``n`` ``(..., 3)``,
+    ``eta`` broadcasting against ``(...)``; returns ``t`` ``(..., 3)`` and
+    ``tir`` ``(...)`` bool.
+    """
+    cos_i = -dot3(d, n)
+    eta = jnp.asarray(eta, dtype=cos_i.dtype)
+    cos_t, tir = _cos_transmitted(cos_i, eta)
+    t = eta[..., None] * d + (eta * cos_i - cos_t)[..., None] * n
+    # one where suffices: the discarded t is finite, safe_sqrt saw to that
+    return jnp.where(tir[..., None], 0.0, t), tir
+
+
+def fresnel_dielectric_sp(cos_i, eta):
+    """``(R_s, R_p)``: the exact dielectric Fresnel reflectances of s- and p-polarised light.
+
+    ``R_s = ((eta cos_i - cos_t) / (eta cos_i + cos_t))^2`` and
+    ``R_p = ((cos_i - eta cos_t) / (cos_i + eta cos_t))^2``, with
+    ``eta = n_i / n_t``, ``cos_i`` in ``[0, 1]`` and ``cos_t`` from Snell's law
+    (as in ``refract``). Singular set and what is returned there:
+
+    - total internal reflection (``cos_t^2 < 0``): 1 and 1, gradient 0. At
+      exactly the critical angle (``cos_t = 0``) the formula gives 1 as well, so
+      the value is continuous; its derivative is infinite on the transmitting
+      side and the one returned is that of ``cos_t = 0`` held fixed (finite).
+    - grazing incidence ``cos_i = 0``: 1 and 1 for ``eta != 1`` (the formula;
+      smooth in ``cos_i`` for ``eta < 1``, total internal reflection for
+      ``eta > 1``).
+    - ``cos_i = 0`` with ``eta = 1`` exactly: both quotients are ``0 / 0`` and the
+      limit depends on the path (1 along ``cos_i = 0``, 0 along ``eta = 1``).
+      This returns 0 and 0, gradient 0: an index-matched interface is no
+      interface at every angle, as ``refract`` then transmits ``t = d``.
+
+    ``cos_i`` and ``eta`` broadcast; returns two arrays of their shape.
+    """
+    cos_i = jnp.asarray(cos_i, dtype=_float_dtype(cos_i))
+    eta = jnp.asarray(eta, dtype=cos_i.dtype)
+    cos_t, tir = _cos_transmitted(cos_i, eta)
+    # Both denominators vanish only where cos_i = cos_t = 0: grazing, eta >= 1.
+    ok = eta * cos_i + cos_t > 0
+
+    def quotient_sq(a, b):
+        r = (a - b) / jnp.where(ok, a + b, 1.0)
+        return jnp.where(tir, 1.0, jnp.where(ok, r * r, 0.0))
+
+    return quotient_sq(eta * cos_i, cos_t), quotient_sq(cos_i, eta * cos_t)
+
+
+def fresnel_dielectric(cos_i, eta):
+    """Unpolarised dielectric Fresnel reflectance ``F = (R_s + R_p) / 2`` (``fresnel_dielectric_sp``).
+
+    1 under total internal reflection and at grazing incidence (``eta != 1``),
+    0 at every angle for ``eta = 1`` (grazing included, a choice:
+    ``fresnel_dielectric_sp``); 1 - F is what ``refract``'s ``t`` carries.
+    """
+    r_s, r_p = fresnel_dielectric_sp(cos_i, eta)
+    return 0.5 * (r_s + r_p)

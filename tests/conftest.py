@@ -146,6 +146,7 @@ LONGEST_FIRST = (
     "tests/test_notebooks.py",
     "tests/test_drjit_backend.py",
     "tests/test_numerics.py",
+    "tests/test_optics.py",
     "tests/test_export.py",
     "tests/test_architecture.py",
     "tests/test_camera.py",
