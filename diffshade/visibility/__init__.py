@@ -1,7 +1,7 @@
 """The geometry stage: primary visibility, the G-buffer and every ray query, run once per scene.
 
 Nothing here is differentiated. Every ray query goes through one interface
-(``AbstractRayBackend``: ``primary(camera)``, ``closest_hit(origins,
+(``AbstractRayBackend``: ``primary(camera, pixels=None)``, ``closest_hit(origins,
 directions, tmax)``, ``occluded(origins, directions, tmax)``) with two
 implementations over one mesh, ``JaxBackend`` (pure JAX: the tiled z-buffer
 ``_raster`` and the brute-force kernel ``_jax_rays``) and ``MitsubaBackend``
