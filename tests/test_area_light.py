@@ -208,6 +208,11 @@ def test_exact_diffuse_is_used_without_shadows():
     np.testing.assert_allclose(d, expected, rtol=1e-10)
 
 
+#: ``local_illumination`` compiled as one program per light structure and effect set: called
+#: eagerly on hundreds of samples, every primitive of it is compiled on its own, per shape.
+shade = jax.jit(local_illumination, static_argnums=(7,))
+
+
 def test_shadowed_diffuse_is_the_exact_term_times_the_visible_share():
     """With shadows, the diffuse term is Lambert's exact formula scaled by the samples' visible share.
 
@@ -371,8 +376,6 @@ def test_gradients_match_central_differences():
     def loss(p):
         return jnp.sum(weights * (renderer(p) - target) ** 2)
 
-    grads = jax.grad(loss)(params)
-    assert all_finite(grads)
     leaves = {
         "kd": lambda p: p.materials[1].kd,
         "ks": lambda p: p.materials[1].ks,
@@ -380,10 +383,19 @@ def test_gradients_match_central_differences():
         "area.intensity": lambda p: p.lights[0].intensity,
         "point.intensity": lambda p: p.lights[1].intensity,
     }
+
+    def loss_of(values):  # the gradient of these leaves alone: the lights' positions' would triple the compile
+        p = params
+        for where, x in zip(leaves.values(), values):
+            p = eqx.tree_at(where, p, x)
+        return loss(p)
+
+    grads = dict(zip(leaves, jax.grad(loss_of)(tuple(where(params) for where in leaves.values()))))
+    assert all_finite(grads)
     for name, where in leaves.items():
         x0 = np.asarray(where(params), dtype=np.float64)
         fd = central_difference(lambda x: loss(eqx.tree_at(where, params, jnp.asarray(x))), x0, h=1e-4)
-        g = np.asarray(where(grads))
+        g = np.asarray(grads[name])
         assert np.abs(fd).max() > 0, name
         np.testing.assert_allclose(g, fd, rtol=1e-7, atol=1e-7 * np.abs(fd).max(), err_msg=name)
 
@@ -477,10 +489,21 @@ def _sphere_light(samples, level=5, radius=0.3, centre=(0.0, 0.0, 2.0)):
     return ds.MeshAreaLight.from_mesh(ball.vertices, ball.faces, ball.normals, samples=samples), ball
 
 
+@jax.jit
+def _sampled_factor(light, p, n):
+    l_hat, intensity = light.illuminate_samples(p)
+    return jnp.sum(intensity[:, 0] * jnp.clip(l_hat @ n, 0.0, None)) * np.pi
+
+
 def _factor(light, p, n):
     """``integral max(0, cos) cos' / r^2 dA`` from the light's samples (``I_p,j`` times ``pi``)."""
-    l_hat, intensity = light.illuminate_samples(p)
-    return float(jnp.sum(intensity[:, 0] * jnp.clip(l_hat @ n, 0.0, None))) * np.pi
+    return float(_sampled_factor(light, p, n))
+
+
+@jax.jit
+def _exact_factor(light, p, n):
+    """Lambert's formula summed over the emitting mesh's triangles (``lambert_polygon``)."""
+    return jnp.sum(jax.vmap(lambda t, m: lambert_polygon(p, n, t, m))(light.triangles, light.normals))
 
 
 def test_a_sphere_emitter_gives_the_closed_form_irradiance():
@@ -496,15 +519,15 @@ def test_a_sphere_emitter_gives_the_closed_form_irradiance():
     p, n = jnp.array([0.0, 0.0, 0.0]), jnp.array([0.0, 0.0, 1.0])
     closed = np.pi * (R / d) ** 2
     light, _ = _sphere_light(1024)
-    exact = float(jnp.sum(jax.vmap(lambda t, m: lambert_polygon(p, n, t, m))(light.triangles, light.normals)))
+    exact = float(_exact_factor(light, p, n))
     assert abs(exact / closed - 1) < 2e-3, exact / closed
     errors = {S: abs(_factor(_sphere_light(S)[0], p, n) / exact - 1) for S in (256, 1024, 16384)}
     assert errors[1024] < 1e-2 and errors[16384] < 1e-3, errors
     # through the shading stage: a diffuse point under the sphere, without shadows (exact) and with (sampled)
     mat = ds.lambertian(1.0)
-    out = local_illumination(p, n, jnp.array([0.0, 1.0, 1.0]), mat, (light,), None, None, DIFFUSE_AREA)
+    out = shade(p, n, jnp.array([0.0, 1.0, 1.0]), mat, (light,), None, None, DIFFUSE_AREA)
     np.testing.assert_allclose(float(out[1][0]), exact / np.pi, rtol=1e-9)
-    out = local_illumination(p, n, jnp.array([0.0, 1.0, 1.0]), mat, (light,), None, None, SAMPLED, (jnp.ones(1024),))
+    out = shade(p, n, jnp.array([0.0, 1.0, 1.0]), mat, (light,), None, None, SAMPLED, (jnp.ones(1024),))
     np.testing.assert_allclose(float(out[1][0]), _factor(light, p, n) / np.pi, rtol=1e-9)
 
 
@@ -515,7 +538,7 @@ def test_a_square_as_two_triangles_is_the_parallelogram_light():
     np.testing.assert_allclose(np.asarray(light.normals), [[0, 0, -1], [0, 0, -1]], atol=1e-15)
     for p, n in ((jnp.array([0.3, -0.2, 0.0]), jnp.array([0.0, 0.0, 1.0])), (jnp.array([1.5, 0.0, 0.5]), jnp.array(unit((-1.0, 0.0, 1.0))))):
         reference = float(lambert_polygon(p, n, square.vertices, square.normal))
-        out = local_illumination(p, n, jnp.array([0.0, 0.0, 3.0]), ds.lambertian(1.0), (light,), None, None, DIFFUSE_AREA)
+        out = shade(p, n, jnp.array([0.0, 0.0, 3.0]), ds.lambertian(1.0), (light,), None, None, DIFFUSE_AREA)
         np.testing.assert_allclose(float(out[1][0]) * np.pi, reference, rtol=1e-10)
         assert abs(_factor(light, p, n) / reference - 1) < 2e-3
 

@@ -76,7 +76,7 @@ def test_auto_picks_by_size(monkeypatch):
     calls = []
     for cls in (JaxBackend, MitsubaBackend):
         orig = cls.primary
-        monkeypatch.setattr(cls, "primary", lambda self, cam, orig=orig: calls.append(self.name) or orig(self, cam))
+        monkeypatch.setattr(cls, "primary", lambda self, cam, pixels=None, orig=orig: calls.append(self.name) or orig(self, cam, pixels))
     gbuffer(scene.camera, geometry)  # 16 x 12 pixels x ~1300 triangles: far below the limit
     monkeypatch.setattr(_backends, "JAX_PRIMARY_LIMIT", 0.0)
     gbuffer(scene.camera, geometry)

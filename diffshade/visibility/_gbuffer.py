@@ -222,7 +222,7 @@ def gbuffer(camera, geometry: SceneGeometry, *, supersample: int = 1, backend: s
     if samples is not None:
         samples = np.asarray(samples)
         checked_pixel_indices(samples, cam.height, cam.width)
-    frag = rays.primary(cam, samples)  # float64 t and barycentrics in both
+    frag = rays.primary(cam, pixels=samples)  # float64 t and barycentrics in both
     face_id = np.asarray(frag.face_id)
     hit = face_id >= 0
     fid = np.where(hit, face_id, 0)
