@@ -105,6 +105,42 @@ def test_rtol_and_explicit_settings_do_not_mix():
         ds.render(scene, rtol=0.01, method="radiosity")
 
 
+def _midpoint_coverage_errors(normals, offsets, s):
+    """Errors of the ``s x s`` midpoint grid's estimate of the area below each line ``n . (x - 1/2) < c`` in the unit pixel.
+
+    The exact area is by a 128 x 128 grid: its own RMS error is 1/30 of the 4 x 4 grid's, negligible in quadrature.
+    """
+    def covered(k):
+        x = (np.arange(k) + 0.5) / k
+        X, Y = (a.ravel() - 0.5 for a in np.meshgrid(x, x))
+        return np.mean(normals[:, :1] * X + normals[:, 1:] * Y < offsets[:, None], axis=1)
+
+    return covered(s) - covered(128)
+
+
+@pytest.mark.parametrize("orientation", ["axis", "any"])
+def test_the_difference_between_two_levels_is_the_modelled_multiple_of_the_error(orientation):
+    """``_difference_over_error``'s two regimes, by Monte Carlo over straight edges through a pixel.
+
+    Along a grid axis the error of an ``s x s`` midpoint grid halves per step and ``d_k = sqrt(3/2) e_k``;
+    at uniformly random orientations it falls 2.84x and ``d_k = 1.08 e_k`` (the constants of ``_accuracy``).
+    """
+    acc = importlib.import_module("diffshade.render._accuracy")
+    rng = np.random.default_rng(3)
+    n = 4000
+    angle = rng.uniform(0.0, 2.0 * np.pi, n) if orientation == "any" else rng.integers(0, 4, n) * (np.pi / 2)
+    normals = np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    offsets = rng.uniform(-0.5, 0.5, n)
+    coarse, fine = (_midpoint_coverage_errors(normals, offsets, s) for s in (2, 4))
+    e, e_fine, d = (float(np.sqrt(np.mean(x * x))) for x in (coarse, fine, coarse - fine))
+    ratio, difference = ((acc._AXIS_RATIO, acc._AXIS_DIFFERENCE) if orientation == "axis"
+                         else (acc._ANY_RATIO, acc._ANY_DIFFERENCE))
+    assert e / e_fine == pytest.approx(ratio, rel=0.05)
+    assert d / e == pytest.approx(difference, rel=0.03)
+    assert acc._difference_over_error(ratio) == pytest.approx(difference, rel=1e-12)
+    assert acc._difference_over_error(None) == pytest.approx(np.sqrt(1.25), rel=1e-12)
+
+
 # --------------------------------------------------------------------------- the default render: edges refined
 
 

@@ -19,7 +19,16 @@ with ``e_{k+1} ~ e_k / 2`` (both knobs converge at first order in the spacing of
 their samples: an edge crossing a pixel is found to ``1/s`` of it, a penumbra to
 ``1/k`` for ``k^2`` light samples), so ``d_k`` is ``sqrt(1 + 1/4) = 1.12`` times
 ``e_k``, and the estimate is ``e_k ~ d_k / 1.12``. (Taking ``d_k`` itself, a
-20-30 % high estimate, chose a level 4x too dear in 4 of 24 cases.) Where the
+20-30 % high estimate, chose a level 4x too dear in 4 of 24 cases.) That is the
+first step's estimate. From the second step on, the ratio of the last two
+differences ``d_{k-1} / d_k`` refines it, because the two grids are nested
+midpoint rules and their errors are correlated, in a way that depends on the
+edges: for an edge along a grid axis (a horizon, a wall) each step halves the
+error and the two levels' errors correlate by -1/4 (the coarse grid's samples
+lie midway between the fine grid's), so ``d_k = sqrt(3/2) e_k``; for straight
+edges at every orientation the error falls 2.84x per step with almost no
+correlation, ``d_k = 1.08 e_k``. The measured ratio places the image between the
+two, and ``d_k / e_k`` is interpolated (``_difference_over_error``). Where the
 errors of the two levels have the same sign, ``d_k`` can be as low as
 ``e_k / 2``; ``benchmarks/accuracy_on_request.py`` measures how the estimate
 compares with the true error on a matrix of scenes. The
@@ -87,6 +96,26 @@ AREA_SAMPLES = (16, 64, 256, 1024)
 STEP_FACTOR = 2.0
 #: ``d_k / e_k`` for errors that add in quadrature, the finer one ``1 / STEP_FACTOR`` of the coarser.
 _QUADRATURE = math.sqrt(1.0 + 1.0 / STEP_FACTOR**2)
+#: ``d_k / e_k`` of nested midpoint grids (module docstring) for an edge along a grid axis: the
+#: error halves per step, and the two levels' errors correlate by -1/4, so ``d_k = sqrt(3/2) e_k``.
+_AXIS_RATIO, _AXIS_DIFFERENCE = 2.0, math.sqrt(1.5)
+#: The same for straight edges at uniformly random orientations and offsets (a Monte Carlo over
+#: 2e5 edges through a pixel): the error falls 2.84x per step, correlation -0.05, ``d_k = 1.08 e_k``.
+_ANY_RATIO, _ANY_DIFFERENCE = 2.84, 1.08
+
+
+def _difference_over_error(ratio) -> float:
+    """``d_k / e_k``, from the ratio ``d_{k-1} / d_k`` of the last two differences (None at the first step).
+
+    The ratio says which regime of the module docstring the image is in: 2 for
+    edges along the grid's axes, 2.84 for edges at every orientation; between,
+    ``d_k / e_k`` is interpolated, and at the first step (no ratio yet) it is
+    ``_QUADRATURE``, which lies between the two.
+    """
+    if ratio is None:
+        return _QUADRATURE
+    t = min(max((ratio - _AXIS_RATIO) / (_ANY_RATIO - _AXIS_RATIO), 0.0), 1.0)
+    return _AXIS_DIFFERENCE + t * (_ANY_DIFFERENCE - _AXIS_DIFFERENCE)
 
 
 #: The default render's supersampling at the pixels ``edge_pixels`` finds (4 x 4: a shadow edge to a quarter pixel).
@@ -230,14 +259,15 @@ def render_to_rtol(scene: Scene, rtol, render_at, *, max_supersample: int = SUPE
 
     def choose(levels, at, share):
         """The first level whose estimated error is within ``share``: ``(level, image, error)``."""
-        current = at(levels[0])
+        current, previous = at(levels[0]), None
         for k in range(len(levels) - 1):
             finer = at(levels[k + 1])
             d = relative_rmse(current, finer)
             steps.append((levels[k], d))
-            if d / _QUADRATURE <= share:
-                return levels[k], current, d / _QUADRATURE
-            current = finer
+            e = d / _difference_over_error(None if previous is None or d == 0.0 else previous / d)
+            if e <= share:
+                return levels[k], current, e
+            current, previous = finer, d
         if len(levels) == 1:
             return levels[0], current, math.inf
         # the finest level: the last difference, of which its own error is about 1 / sqrt(1 + STEP^2)
