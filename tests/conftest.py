@@ -145,6 +145,7 @@ LONGEST_FIRST = (
     "tests/test_metrics.py",
     "tests/test_notebooks.py",
     "tests/test_drjit_backend.py",
+    "tests/test_sphere_rays.py",
     "tests/test_numerics.py",
     "tests/test_optics.py",
     "tests/test_export.py",

@@ -3,8 +3,10 @@
 Nothing here is differentiated. Every ray query goes through one interface
 (``AbstractRayBackend``: ``primary(camera, pixels=None)``, ``closest_hit(origins,
 directions, tmax)``, ``occluded(origins, directions, tmax)``) with two
-implementations over one mesh, ``JaxBackend`` (pure JAX: the tiled z-buffer
-``_raster`` and the brute-force kernel ``_jax_rays``) and ``MitsubaBackend``
+implementations over one mesh and optional analytic spheres (seen by
+``closest_hit`` and ``occluded``, not yet by ``primary``), ``JaxBackend``
+(pure JAX: the tiled z-buffer ``_raster`` and the brute-force triangle and
+sphere kernels ``_jax_rays``) and ``MitsubaBackend``
 (Mitsuba's BVH, ``_mitsuba``), chosen by one rule, ``ray_backend``
 (``_backends.py``). Every ray epsilon and offset is in ``_epsilons.py``.
 ``gbuffer`` gives per-pixel geometry and ``shadow_visibility`` the

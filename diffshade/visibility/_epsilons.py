@@ -13,6 +13,9 @@ Two kinds:
   (``shadow_ray_offset``, ``SHADOW_TMAX_SHRINK``, Mitsuba's ``RAY_EPSILON``).
 - *Tolerances* of the ray/triangle tests themselves (``BARY_EPS``,
   ``DET_REL_EPS``, the z-buffer's ``T_MIN_REL_EPS`` and ``NEAR_PLANE_REL``).
+  The ray/sphere test (``_jax_rays.sphere_roots``) needs none: its roots are
+  stable, it has no shared edges to close (a tangent ray, ``disc = 0``, hits),
+  and it bounds ``t`` as the triangle test does, ``0 < t < tmax``.
 
 Neighbours: ``_backends.py`` (the interface), ``_jax_rays.py``, ``_raster.py``,
 ``_mitsuba.py``, ``_gbuffer.py``.

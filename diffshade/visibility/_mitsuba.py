@@ -16,7 +16,7 @@ for large meshes and many shadow rays.
 - ``occluded(scene, origins, directions, tmax) -> (N,) bool``: shadow rays.
 
 ``mesh_scene`` builds one ``mi.Mesh`` / ``mi.Scene`` per distinct
-``(vertices, faces)`` (content-hashed, a few kept), so the queries of several
+``(vertices, faces, spheres)`` (content-hashed, a few kept), so the queries of several
 lights, passes and renderers reuse one BVH. Mitsuba's variant is switched to
 ``llvm_ad_rgb`` for each call and restored afterwards. This is the only place
 that casts rays with Dr.Jit.
@@ -34,6 +34,17 @@ recomputes ``t`` and the barycentrics in float64 from the same edge functions
 as ``_raster`` (exact ray/plane and ray/edge arithmetic on the float64
 vertices), so where both back-ends pick the same face they agree to float64
 rounding; float32 only decides *which* face.
+
+Spheres. A back-end's analytic spheres are Mitsuba ``sphere`` shapes
+(``center``, ``radius``) in the same scene as the mesh; ``ray_test`` sees them,
+and ``closest_hit`` maps a first hit back through the
+``PreliminaryIntersection``'s ``shape_index`` (the position of the shape in
+``scene.shapes()``; the mesh's hits keep ``prim_index`` as their face id).
+Mitsuba intersects spheres in float32 (its ``t`` is off by ``~eps32 |o - c|``,
+more near the silhouette), so ``t`` of a sphere hit is recomputed in float64
+from the ray and the sphere (``_jax_rays.sphere_roots``, the JAX kernel's
+stable roots), taking the root nearest Mitsuba's ``t``; float32 only decides
+*which* sphere, or whether at all, as it decides which face.
 
 Barycentric convention: without texture coordinates Mitsuba's
 ``prim_uv = (u, v)`` is Moller-Trumbore's, i.e. the weights of the face's
@@ -60,6 +71,7 @@ import numpy as np
 
 from .._validate import validate_mesh
 from ._epsilons import RAY_EPSILON
+from ._jax_rays import sphere_roots
 from ._raster import Fragments, edge_records
 
 __all__ = ["trace_primary", "occluded", "closest_hit", "mesh_scene", "build_scene", "VARIANT"]
@@ -111,42 +123,56 @@ def validate_mitsuba_mesh(vertices, faces, where):
     return v, f
 
 
-def _mesh_key(v, f):
-    """Content hash of the mesh: an in-place edit of the arrays must not reuse a stale BVH."""
+def _mesh_key(v, f, spheres=None):
+    """Content hash of the mesh (and spheres): an in-place edit of the arrays must not reuse a stale BVH."""
     h = hashlib.blake2b(digest_size=16)
     h.update(np.asarray(v.shape, np.int64).tobytes())
-    h.update(memoryview(np.ascontiguousarray(v)).cast("B"))
-    h.update(memoryview(np.ascontiguousarray(f)).cast("B"))
+    arrays = (v, f) if spheres is None else (v, f, np.asarray(spheres[0].shape, np.int64), *spheres)
+    for a in arrays:
+        if a.size:  # (an empty mesh next to spheres: nothing to add, and memoryview refuses it)
+            h.update(memoryview(np.ascontiguousarray(a)).cast("B"))
     return h.digest()
 
 
-def _scene(mi, v, f):
-    """The Mitsuba scene holding the one mesh ``(v, f)`` (cached by content); ``F > 0``."""
-    key = _mesh_key(v, f)
+def _sphere_name(k):
+    return f"diffshade_sphere_{k}"
+
+
+def _scene(mi, v, f, spheres=None):
+    """The Mitsuba scene holding the one mesh ``(v, f)`` and the spheres (cached by content); ``F > 0`` or spheres."""
+    key = _mesh_key(v, f, spheres)
     scene = _scenes.get(key)
     if scene is not None:
         _scenes.move_to_end(key)
         return scene
-    mesh = mi.Mesh(
-        "diffshade", vertex_count=len(v), face_count=len(f), has_vertex_normals=False, has_vertex_texcoords=False
-    )
-    params = mi.traverse(mesh)
-    params["vertex_positions"] = mi.Float(np.ascontiguousarray(v, np.float32).ravel())
-    params["faces"] = mi.UInt32(np.ascontiguousarray(f, np.uint32).ravel())
-    params.update()
-    scene = mi.load_dict({"type": "scene", "mesh": mesh})  # builds the BVH
+    shapes = {}
+    if f.shape[0]:
+        mesh = mi.Mesh(
+            "diffshade", vertex_count=len(v), face_count=len(f), has_vertex_normals=False, has_vertex_texcoords=False
+        )
+        params = mi.traverse(mesh)
+        params["vertex_positions"] = mi.Float(np.ascontiguousarray(v, np.float32).ravel())
+        params["faces"] = mi.UInt32(np.ascontiguousarray(f, np.uint32).ravel())
+        params.update()
+        shapes["mesh"] = mesh
+    for k, (c, r) in enumerate(zip(*spheres) if spheres is not None else ()):
+        shapes[_sphere_name(k)] = {"type": "sphere", "center": c.tolist(), "radius": float(r)}
+    scene = mi.load_dict({"type": "scene", **shapes})  # builds the BVH
     _scenes[key] = scene
     while len(_scenes) > _CACHE_SIZE:
         _scenes.popitem(last=False)
     return scene
 
 
-def mesh_scene(v, f):
-    """Mitsuba's scene of the validated mesh ``(v, f)`` (from the cache), None for ``F = 0``."""
-    if f.shape[0] == 0:
+def mesh_scene(v, f, spheres=None):
+    """Mitsuba's scene of the validated mesh ``(v, f)`` and spheres (from the cache), None when both are empty.
+
+    ``spheres``: None or validated ``(centres (S, 3), radii (S,))``, ``S > 0``.
+    """
+    if f.shape[0] == 0 and spheres is None:
         return None
     with _mitsuba_variant() as mi:
-        return _scene(mi, v, f)
+        return _scene(mi, v, f, spheres)
 
 
 def build_scene(vertices, faces):
@@ -196,20 +222,25 @@ def _cast_primary(camera, v, f, dirs=None):
     return prim.reshape(shape), t.reshape(shape), uv.reshape(*shape, 2)
 
 
-def _first_hits(scene, ray, coherent):
-    """Mitsuba's preliminary first hits of ``ray``: ``(prim (N,) int64 (-1: miss), t (N,) (inf: miss), uv (N, 2))``."""
+def _first_hits(scene, ray, coherent, shapes=False):
+    """Mitsuba's preliminary first hits of ``ray``: ``(prim (N,) int64 (-1: miss), t (N,) (inf: miss), uv (N, 2))``.
+
+    ``shapes=True`` adds ``shape (N,) int64``, the hit shape's index in ``scene.shapes()`` (-1: miss).
+    """
     pi = scene.ray_intersect_preliminary(ray, coherent=coherent)
     valid = pi.is_valid()
     # One kernel for all outputs, then plain copies (reading each lazily
     # through np.asarray costs several times the cast itself).
-    _drjit().eval(pi.t, pi.prim_index, pi.prim_uv, valid)
+    _drjit().eval(pi.t, pi.prim_index, pi.prim_uv, valid, *((pi.shape_index,) if shapes else ()))
     valid = valid.numpy().astype(bool)
     # Misses carry no meaningful index or uv (uninitialised memory, possibly
     # signalling-NaN bit patterns): mask before any arithmetic or cast.
     prim = np.where(valid, pi.prim_index.numpy().astype(np.int64), -1)
     t = np.where(valid, pi.t.numpy(), np.inf).astype(np.float64)
     uv = np.where(valid[:, None], pi.prim_uv.numpy().T, 0.0).astype(np.float64)
-    return prim, t, uv
+    if not shapes:
+        return prim, t, uv
+    return prim, t, uv, np.where(valid, pi.shape_index.numpy().astype(np.int64), -1)
 
 
 def trace_primary(camera, vertices, faces, pixels=None) -> Fragments:
@@ -316,7 +347,7 @@ def occluded(scene, origins, directions, tmax) -> np.ndarray:
     return out
 
 
-def closest_hit(scene, origins, directions, tmax):
+def closest_hit(scene, origins, directions, tmax, spheres=None):
     """First hits in ``scene`` of ``origin + t * direction``, ``0 < t < tmax`` (Mitsuba's float32 BVH).
 
     No end offsets: the caller starts the rays off their surface (as the
@@ -324,16 +355,37 @@ def closest_hit(scene, origins, directions, tmax):
     ``(1 - u - v, u, v)`` (module docstring), in float32 precision.
 
     Arguments:
-        scene: from ``mesh_scene``, or None for an empty mesh (nothing is hit).
+        scene: from ``mesh_scene``, or None for an empty mesh without spheres (nothing is hit).
         origins, directions: ``(N, 3)`` float64, unit directions; tmax: ``(N,)`` (``inf`` allowed).
+        spheres: None, or the ``(centres, radii)`` the scene was built with: then a sphere
+            hit has face -1, barycentrics 0 and its ``t`` recomputed in float64 (module docstring).
 
     Returns:
-        ``(t (N,) float64 (inf: miss), face (N,) int64 (-1: miss), barycentric (N, 3) float64 (0: miss))``.
+        ``(t (N,) float64 (inf: miss), face (N,) int64 (-1: miss), barycentric (N, 3) float64 (0: miss))``,
+        and with ``spheres`` a fourth, ``sphere (N,) int64`` (-1: no sphere hit).
     """
     N = origins.shape[0]
     if N == 0 or scene is None:
-        return np.full(N, np.inf), np.full(N, -1, np.int64), np.zeros((N, 3))
+        none = (np.full(N, np.inf), np.full(N, -1, np.int64), np.zeros((N, 3)))
+        return none if spheres is None else (*none, np.full(N, -1, np.int64))
     with _mitsuba_variant() as mi:
-        face, t, uv = _first_hits(scene, _rays(mi, origins, directions, tmax), coherent=False)
+        ray = _rays(mi, origins, directions, tmax)
+        if spheres is None:
+            face, t, uv = _first_hits(scene, ray, coherent=False)
+        else:
+            face, t, uv, shape = _first_hits(scene, ray, coherent=False, shapes=True)
+            names = {_sphere_name(k): k for k in range(len(spheres[1]))}
+            sphere_of_shape = np.array([names.get(s.id(), -1) for s in scene.shapes()] + [-1], np.int64)
     bary = np.where((face >= 0)[:, None], np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1), 0.0)
-    return t, face, bary
+    if spheres is None:
+        return t, face, bary
+    sphere = sphere_of_shape[shape]  # shape -1 (a miss) reads the trailing -1
+    on = np.flatnonzero(sphere >= 0)
+    if on.size:
+        c, r = spheres[0][sphere[on]].T, spheres[1][sphere[on]]
+        near, far, _ = sphere_roots(tuple(origins[on].T), tuple(directions[on].T), tuple(c), r * r, np)
+        t_mi = t[on]
+        t[on] = np.where(np.abs(near - t_mi) <= np.abs(far - t_mi), near, far)
+    face = np.where(sphere >= 0, -1, face)
+    bary[on] = 0.0
+    return t, face, bary, sphere
