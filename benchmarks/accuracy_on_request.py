@@ -15,10 +15,14 @@ measures the discretisation error the knobs control. Mitsuba's agreement with
 diffshade's converged images is docs/mitsuba.md's subject.
 
 Cost model: shaded samples per pixel, ``supersample^2`` times the area light's
-samples (1 without one): the work both knobs scale.
+samples (1 without one): the work both knobs scale. Radiosity's case (the lower
+half of Mitsuba's Cornell box, its luminaire out of view) searches patch counts
+250 and 1000 and supersampling 1, 2 and 4 against 4000 patches at supersample 8,
+at its own tolerances (``RADIOSITY_RTOLS``); its cost is ``supersample^2`` times
+the patches each pixel gathers.
 
 Usage:
-    python benchmarks/accuracy_on_request.py            # 24 x 24, ~3 min on 2 cores
+    python benchmarks/accuracy_on_request.py            # 24 x 24, ~5 min on 2 cores
     python benchmarks/accuracy_on_request.py --quick    # 16 x 16, two tolerances
 
 Writes ``benchmarks/results/accuracy_on_request.json`` (``_quick`` with --quick).
@@ -40,7 +44,7 @@ from diffshade.scene.mesh import rectangle, rotate, scale, translate
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import RENDER_PIPELINE, arguments, machine_info, write_json  # noqa: E402
 
-MEASURES = RENDER_PIPELINE
+MEASURES = (*RENDER_PIPELINE, "diffshade/radiosity", "diffshade/mitsuba")  # the radiosity case, loaded from Mitsuba's Cornell box
 RTOLS = (0.05, 0.02, 0.01, 0.005)
 
 
@@ -80,55 +84,100 @@ def _render(scene, s, S):
     return np.asarray(ds.render(scene if S is None else _with_area_samples(scene, S), supersample=s))
 
 
+def _cornell_lower(width):
+    """Mitsuba's Cornell box, its lower half: the luminaire out of view (seen, its edge pixels would be the error)."""
+    import mitsuba as mi  # noqa: PLC0415 (only this case needs it)
+
+    mi.set_variant("llvm_ad_rgb")
+    d = mi.cornell_box()
+    d["sensor"]["film"].update(width=width, height=width, rfilter={"type": "box"})
+    d["sensor"]["fov"] = 30.0
+    d["sensor"]["to_world"] = mi.ScalarTransform4f().look_at(origin=[0, -0.2, 3.9], target=[0, -0.5, 0], up=[0, 1, 0])
+    return ds.load(d)
+
+
+#: Radiosity's case: the counts and supersampling searched (the reference is finer than both).
+RADIOSITY_SEARCH = {"counts": (250, 1000), "max_supersample": 4, "reference": (8, 4000)}
+#: Its tolerances: radiosity's images are asked for percents, not tenths of one (at 24^2 the boxes'
+#: edges alone are several percent at one sample per pixel).
+RADIOSITY_RTOLS = (0.1, 0.05, 0.03)
+
+
+def _case(scene, kind):
+    """``(levels s, levels K, render(s, K), reference, rtol(rtol) -> (image, info), K of info)`` for one scene.
+
+    ``K`` is the second knob: the area light's samples (None without one) or radiosity's patch count.
+    Cost: shaded samples per pixel, ``s^2`` times ``K`` (light samples, or the patches each pixel gathers).
+    """
+    if kind == "radiosity":
+        counts, max_s = RADIOSITY_SEARCH["counts"], RADIOSITY_SEARCH["max_supersample"]
+
+        def render(s, K):
+            return np.asarray(ds.render(scene, method="radiosity", supersample=s, count=K))
+
+        ref_s, ref_K = RADIOSITY_SEARCH["reference"]
+        return ([x for x in SUPERSAMPLES if x <= max_s], list(counts), render, render(ref_s, ref_K),
+                lambda rtol: render_to_rtol(scene, rtol, lambda sc, s, count: render(s, count), max_supersample=max_s,
+                                            counts=counts), lambda info: info.count)
+    area = _has_area(scene)
+    max_s, max_S = (4, 64) if area else (SUPERSAMPLES[-1], None)
+    reference = _render(scene, 8, 256) if area else _render(scene, 16, None)
+    return ([x for x in SUPERSAMPLES if x <= max_s], [x for x in AREA_SAMPLES if x <= max_S] if area else [None],
+            lambda s, K: _render(scene, s, K), reference,
+            lambda rtol: render_to_rtol(scene, rtol, lambda sc, s: np.asarray(ds.render(sc, supersample=s)),
+                                        max_supersample=max_s, **({"max_area_samples": max_S} if area else {})),
+            lambda info: info.area_samples)
+
+
 def study(width, rtols):
     rows, grids = [], {}
-    for name, (scene, what) in scenes(width).items():
-        area = _has_area(scene)
-        max_s, max_S = (4, 64) if area else (SUPERSAMPLES[-1], None)
+    cases = {name: (scene, what, "raster") for name, (scene, what) in scenes(width).items()}
+    cases["cornell_radiosity"] = (_cornell_lower(width), "radiosity: the Cornell box's lower half, patch count and gather",
+                                  "radiosity")
+    for name, (scene, what, kind) in cases.items():
         t0 = time.perf_counter()
-        reference = _render(scene, 8, 256) if area else _render(scene, 16, None)
+        levels_s, levels_K, render, reference, ask, knob_of = _case(scene, kind)
         log(f"  {name}: reference {time.perf_counter() - t0:.1f} s")
-        grid = {}
-        for s in [x for x in SUPERSAMPLES if x <= max_s]:
-            for S in ([x for x in AREA_SAMPLES if x <= max_S] if area else [None]):
-                grid[(s, S)] = relative_rmse(_render(scene, s, S), reference)
-        grids[name] = [{"supersample": s, "area_samples": S, "true": e, "cost": s * s * (S or 1)}
-                       for (s, S), e in grid.items()]
-        for rtol in rtols:
+        grid = {(s, K): relative_rmse(render(s, K), reference) for s in levels_s for K in levels_K}
+        second = "count" if kind == "radiosity" else "area_samples"
+        grids[name] = [{"supersample": s, second: K, "true": e, "cost": s * s * (K or 1)} for (s, K), e in grid.items()]
+        for rtol in (RADIOSITY_RTOLS if kind == "radiosity" else rtols):
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always", ds.RtolNotReachedWarning)
                 t0 = time.perf_counter()
-                image, info = render_to_rtol(
-                    scene, rtol, lambda sc, s: np.asarray(ds.render(sc, supersample=s)), max_supersample=max_s,
-                    **({"max_area_samples": max_S} if area else {}))
+                image, info = ask(rtol)
                 seconds = time.perf_counter() - t0
             true = relative_rmse(image, reference)
-            meeting = [(s * s * (S or 1), s, S) for (s, S), e in grid.items() if e <= rtol]
+            meeting = [(s * s * (K or 1), s, K) for (s, K), e in grid.items() if e <= rtol]
             cheapest = min(meeting) if meeting else None
-            cost = info.supersample ** 2 * (info.area_samples or 1)
+            K = knob_of(info)
+            cost = info.supersample ** 2 * (K or 1)
             row = {
-                "scene": name, "what": what, "rtol": rtol, "supersample": info.supersample,
-                "area_samples": info.area_samples, "estimate": info.error_estimate, "true": true,
+                "scene": name, "what": what, "method": kind, "rtol": rtol, "supersample": info.supersample,
+                "area_samples": info.area_samples, "count": info.count, "estimate": info.error_estimate, "true": true,
                 "within": true <= rtol, "met": info.met, "warned": bool(caught), "renders": info.renders,
                 "search_s": seconds, "cost": cost,
-                "cheapest": None if cheapest is None else {"supersample": cheapest[1], "area_samples": cheapest[2],
+                "cheapest": None if cheapest is None else {"supersample": cheapest[1], second: cheapest[2],
                                                            "cost": cheapest[0]},
                 "cost_over_cheapest": None if cheapest is None else cost / cheapest[0],
             }
             rows.append(row)
-            log(f"    rtol {rtol:g}: ss {info.supersample} S {info.area_samples} est {info.error_estimate:.2e} "
+            log(f"    rtol {rtol:g}: ss {info.supersample} {second} {K} est {info.error_estimate:.2e} "
                 f"true {true:.2e} {'ok' if row['within'] else 'MISS'}; cheapest {row['cheapest']} "
                 f"(x{row['cost_over_cheapest'] if cheapest else float('nan'):.2f}); {info.renders} renders {seconds:.1f} s")
     return rows, grids
 
 
 def summary(rows):
+    """The two criteria over the cases some setting of the grid meets (``judged``); the others must warn."""
     judged = [r for r in rows if r["cheapest"] is not None]
+    unreachable = [r for r in rows if r["cheapest"] is None]
     return {
         "cases": len(rows),
-        "within": sum(r["within"] for r in rows),
-        "within_share": sum(r["within"] for r in rows) / len(rows),
-        "unreachable": len(rows) - len(judged),
+        "within": sum(r["within"] for r in judged),
+        "within_share": sum(r["within"] for r in judged) / len(judged) if judged else None,
+        "unreachable": len(unreachable),
+        "unreachable_warned": sum(r["warned"] for r in unreachable),
         "cost_ratio_max": max(r["cost_over_cheapest"] for r in judged) if judged else None,
         "cost_within_2x": sum(r["cost_over_cheapest"] <= 2.0 for r in judged),
         "cost_within_2x_share": sum(r["cost_over_cheapest"] <= 2.0 for r in judged) / len(judged) if judged else None,

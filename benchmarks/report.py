@@ -888,14 +888,21 @@ def t_film(R):
                   "samples per fitted pixel", "fitted pixels' render [ms]"], rows)
 
 
+def _second_knob(setting):
+    """An rtol row's second knob: the area light's samples, radiosity's patch count, or none."""
+    if setting.get("count") is not None:
+        return f"{setting['count']} patches"
+    return None if setting.get("area_samples") is None else str(setting["area_samples"])
+
+
 def t_rtol(R):
-    rows = [[f"`{r['scene']}`", f"{r['rtol']:g}", r["supersample"], "–" if r["area_samples"] is None else r["area_samples"],
+    rows = [[f"`{r['scene']}`", f"{r['rtol']:g}", r["supersample"], _second_knob(r) or "–",
              sci(r["estimate"]), sci(r["true"]), "yes" if r["within"] else "**no**",
              "–" if r["cheapest"] is None else f"{r['cheapest']['supersample']}"
-             + ("" if r["cheapest"]["area_samples"] is None else f" / {r['cheapest']['area_samples']}"),
+             + ("" if _second_knob(r["cheapest"]) is None else f" / {_second_knob(r['cheapest'])}"),
              "–" if r["cost_over_cheapest"] is None else f"{r['cost_over_cheapest']:.2f}", r["renders"],
              sec(r["search_s"])] for r in R["rtol"]["rows"]]
-    return table(["scene", "rtol", "supersample", "area samples", "estimate", "true error", "within rtol",
+    return table(["scene", "rtol", "supersample", "area samples / patches", "estimate", "true error", "within rtol",
                   "cheapest meeting it (ss / samples)", "cost / cheapest", "renders", "search [s]"], rows)
 
 
@@ -1598,6 +1605,9 @@ VALUES = {
     "default.noise_max": lambda R: _pct(R["default"]["summary"]["noise_max"]),
     "default.threshold": lambda R: f"{R['default']['config']['edge_threshold']:g}",
     "rtol.cases": lambda R: str(R["rtol"]["summary"]["cases"]),
+    "rtol.judged": lambda R: str(R["rtol"]["summary"]["judged"]),
+    "rtol.unreachable": lambda R: str(R["rtol"]["summary"]["unreachable"]),
+    "rtol.unreachable_warned": lambda R: str(R["rtol"]["summary"]["unreachable_warned"]),
     "rtol.within_share": lambda R: f"{R['rtol']['summary']['within_share']:.0%}",
     "rtol.cost_within_2x_share": lambda R: f"{R['rtol']['summary']['cost_within_2x_share']:.0%}",
     "rtol.cost_ratio_max": lambda R: f"{R['rtol']['summary']['cost_ratio_max']:.1f}",

@@ -101,8 +101,8 @@ def test_rtol_and_explicit_settings_do_not_mix():
         ds.render(scene, return_info=True)
     with pytest.raises(TypeError, match="rtol= chooses supersample itself"):
         ds.render(scene, rtol=0.01, supersample=2)
-    with pytest.raises(NotImplementedError, match="rtol= chooses the raster's settings"):
-        ds.render(scene, rtol=0.01, method="radiosity")
+    with pytest.raises(NotImplementedError, match="rtol= chooses the raster's and radiosity's settings"):
+        ds.render(scene, rtol=0.01, method="raytrace")
 
 
 def _midpoint_coverage_errors(normals, offsets, s):

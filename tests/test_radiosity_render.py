@@ -8,6 +8,7 @@ central differences; the reflectances a target was rendered with.
 from __future__ import annotations
 
 import dataclasses
+import importlib
 
 import equinox as eqx
 import jax
@@ -193,6 +194,43 @@ def test_final_gather_is_finite_and_continuous_at_a_concave_corner_and_a_patch_b
     for r in rows[::2]:
         np.testing.assert_allclose(r, rows[1], atol=1e-7)
     assert abs(rows[1].sum() - 1.0) < 1e-6
+
+
+def test_rtol_chooses_the_patch_count_and_meets_it_against_the_path_tracer():
+    """``render(method="radiosity", rtol=)``: patch count and gather supersampling from pilots, within rtol of Mitsuba.
+
+    The lower half of the Cornell box (the luminaire out of view: seen directly, its edge pixels, 70x
+    brighter than the walls, would be most of the relative RMSE over covered pixels, the error rtol
+    bounds). The reference is a 1024-spp path-traced image, its noise (from a second one) shown to be
+    below half the bound.
+    """
+    mi.set_variant("llvm_ad_rgb")
+    d = mi.cornell_box()
+    d["sensor"]["film"].update(width=16, height=16, rfilter={"type": "box"})
+    d["sensor"]["fov"] = 30.0
+    d["sensor"]["to_world"] = mi.ScalarTransform4f().look_at(origin=[0, -0.2, 3.9], target=[0, -0.5, 0], up=[0, 1, 0])
+    d["integrator"] = {"type": "path", "max_depth": -1}
+    scene = ds.load(d)
+    refs = [np.asarray(mi.render(mi.load_dict(d), spp=1024, seed=s), dtype=np.float64) for s in (0, 1)]
+    rtol = 0.1
+    image, info = ds.render(scene, method="radiosity", rtol=rtol, return_info=True)
+    assert info.met and info.area_samples is None and info.error_count > 0.0, info
+    assert info.count in (250, 1000) and info.steps[0][1] == 250 and info.renders >= 3, info
+    acc = importlib.import_module("diffshade.render._accuracy")
+    assert acc.relative_rmse(refs[1], refs[0]) < rtol / 2  # the reference resolves the bound
+    assert acc.relative_rmse(image, refs[0]) < rtol, info
+    with pytest.raises(TypeError, match="rtol= chooses radiosity's patch count itself"):
+        ds.render(scene, method="radiosity", rtol=rtol, count=100)
+
+
+def test_rtol_beyond_the_finest_patch_count_warns_with_its_estimate(cornell):
+    """Asked for more than the finest count gives: a warning naming the estimate, never a silent pass."""
+    acc = importlib.import_module("diffshade.render._accuracy")
+    scene, _ = cornell
+    at = lambda sc, s, count: ds.render(sc, method="radiosity", shading="flat", supersample=s, count=count)  # noqa: E731
+    with pytest.warns(ds.RtolNotReachedWarning, match=r"rtol=0.0001 is not reached within supersample 1 and 120 patches"):
+        _, info = acc.render_to_rtol(scene, 1e-4, at, max_supersample=1, counts=(30, 120))
+    assert not info.met and info.count == 120 and info.error_estimate > 1e-4
 
 
 def test_image_gradient_matches_finite_differences(cornell, cornell_500):

@@ -84,7 +84,7 @@ from ..io.metrics import image_errors
 from ..scene import AREA_LIGHTS, Scene
 
 __all__ = [
-    "RenderInfo", "RtolNotReachedWarning", "SUPERSAMPLES", "AREA_SAMPLES", "render_to_rtol", "relative_rmse",
+    "RenderInfo", "RtolNotReachedWarning", "SUPERSAMPLES", "AREA_SAMPLES", "RADIOSITY_COUNTS", "render_to_rtol", "relative_rmse",
     "EDGE_SUPERSAMPLE", "EDGE_THRESHOLD", "edge_pixels", "render_refining_edges",
 ]  # fmt: skip
 
@@ -92,6 +92,10 @@ __all__ = [
 SUPERSAMPLES = (1, 2, 4, 8)
 #: The area-light sample counts it tries (perfect squares, as ``AreaLight`` needs).
 AREA_SAMPLES = (16, 64, 256, 1024)
+#: ``render(method="radiosity", rtol=)``: the patch counts tried (4x apart: the patches' edge halves,
+#: and radiosity's first-order error in it with them), and the finest supersampling of the gather.
+RADIOSITY_COUNTS = (250, 1000, 4000)
+RADIOSITY_MAX_SUPERSAMPLE = 4
 #: What one step of either knob divides the error by (first-order convergence, a doubled sample spacing).
 STEP_FACTOR = 2.0
 #: ``d_k / e_k`` for errors that add in quadrature, the finer one ``1 / STEP_FACTOR`` of the coarser.
@@ -142,7 +146,9 @@ class RenderInfo(NamedTuple):
         met: ``error_estimate <= rtol``.
         renders: how many images it rendered to choose.
         seconds: the wall time of all of them.
-        steps: ``(supersample, area_samples, relative RMSE to the next level)`` of every pilot pair.
+        steps: ``(supersample, area_samples or count, relative RMSE to the next level)`` of every pilot pair.
+        count: radiosity's patch count chosen (``method="radiosity"``); None for the raster.
+        error_count: the patch count's part of ``error_estimate`` (0 for the raster).
     """
 
     rtol: float
@@ -155,6 +161,8 @@ class RenderInfo(NamedTuple):
     renders: int
     seconds: float
     steps: tuple
+    count: int | None = None
+    error_count: float = 0.0
 
 
 def relative_rmse(image, reference) -> float:
@@ -235,79 +243,92 @@ def _with_area_samples(scene: Scene, samples: int) -> Scene:
     return dataclasses.replace(scene, lights=lights)
 
 
+def _choose(levels, at, share, steps):
+    """The first level whose estimated error is within ``share``: ``(level, image, error)`` (module docstring).
+
+    ``at(level)`` renders a level; each pilot pair's ``(level, d_k)`` is appended to ``steps``.
+    """
+    current, previous = at(levels[0]), None
+    for k in range(len(levels) - 1):
+        finer = at(levels[k + 1])
+        d = relative_rmse(current, finer)
+        steps.append((levels[k], d))
+        e = d / _difference_over_error(None if previous is None or d == 0.0 else previous / d)
+        if e <= share:
+            return levels[k], current, e
+        current, previous = finer, d
+    if len(levels) == 1:
+        return levels[0], current, math.inf
+    # the finest level: the last difference, of which its own error is about 1 / sqrt(1 + STEP^2)
+    return levels[-1], current, steps[-1][1] / math.sqrt(1.0 + STEP_FACTOR**2)
+
+
 def render_to_rtol(scene: Scene, rtol, render_at, *, max_supersample: int = SUPERSAMPLES[-1],
-                   max_area_samples: int = AREA_SAMPLES[-1]):
+                   max_area_samples: int = AREA_SAMPLES[-1], counts=None):
     """``(image, RenderInfo)``: the cheapest levels whose estimated error is within ``rtol`` (module docstring).
 
     Args:
         scene: the scene.
         rtol: the relative RMSE asked for (a positive number).
-        render_at: ``callable(scene, supersample) -> image``, the render at one level.
+        render_at: ``callable(scene, supersample) -> image``, the render at one level
+            (with ``counts``: ``callable(scene, supersample, count)``).
         max_supersample, max_area_samples: the finest levels tried.
+        counts: None for the raster; radiosity's patch counts to try (``RADIOSITY_COUNTS``), the
+            knob chosen first in place of the area samples (its light is the patches').
     """
     rtol = positive_number(rtol, "rtol", where="render")
     t0 = time.perf_counter()
     supersamples = [s for s in SUPERSAMPLES if s <= max_supersample]
-    has_area = any(isinstance(light, AREA_LIGHTS) and "area" in scene.effects for light in scene.lights)
-    area_levels = [S for S in AREA_SAMPLES if S <= max_area_samples] if has_area else [None]
+    has_area = counts is None and any(isinstance(light, AREA_LIGHTS) and "area" in scene.effects for light in scene.lights)
+    if counts is not None:  # radiosity: the patch count, then the supersampling of its gather
+        knob_levels, knob_name = list(counts), "patches"
+    else:
+        knob_levels, knob_name = ([S for S in AREA_SAMPLES if S <= max_area_samples] if has_area else [None]), "area samples"
     renders, steps = 0, []
 
-    def image(s, S):
+    def image(s, K):
         nonlocal renders
         renders += 1
-        return np.asarray(render_at(scene if S is None else _with_area_samples(scene, S), s))
+        if counts is not None:
+            return np.asarray(render_at(scene, s, K))
+        return np.asarray(render_at(scene if K is None else _with_area_samples(scene, K), s))
 
-    def choose(levels, at, share):
-        """The first level whose estimated error is within ``share``: ``(level, image, error)``."""
-        current, previous = at(levels[0]), None
-        for k in range(len(levels) - 1):
-            finer = at(levels[k + 1])
-            d = relative_rmse(current, finer)
-            steps.append((levels[k], d))
-            e = d / _difference_over_error(None if previous is None or d == 0.0 else previous / d)
-            if e <= share:
-                return levels[k], current, e
-            current, previous = finer, d
-        if len(levels) == 1:
-            return levels[0], current, math.inf
-        # the finest level: the last difference, of which its own error is about 1 / sqrt(1 + STEP^2)
-        return levels[-1], current, steps[-1][1] / math.sqrt(1.0 + STEP_FACTOR**2)
+    cache = {}
 
-    first = image(supersamples[0], area_levels[0])
-    if _largest_neighbour_step(first) <= rtol:  # nothing for finer samples to resolve
+    def at(s, K):
+        if (s, K) not in cache:
+            cache[(s, K)] = image(s, K)
+        return cache[(s, K)]
+
+    first = at(supersamples[0], knob_levels[0])
+    if counts is None and _largest_neighbour_step(first) <= rtol:  # nothing for finer samples to resolve
         est = 0.5 * _largest_neighbour_step(first)
-        info = RenderInfo(rtol, supersamples[0], area_levels[0], est, est, 0.0, True, renders,
+        info = RenderInfo(rtol, supersamples[0], knob_levels[0], est, est, 0.0, True, renders,
                           time.perf_counter() - t0, ())
         return first, info
 
-    cache = {(supersamples[0], area_levels[0]): first}
-
-    def at(s, S):
-        if (s, S) not in cache:
-            cache[(s, S)] = image(s, S)
-        return cache[(s, S)]
-
-    e_area = 0.0
-    S = area_levels[0]
-    if has_area:
-        S, _, e_area = choose(area_levels, lambda S_: at(supersamples[0], S_), rtol / math.sqrt(2.0))
-        area_steps = [(supersamples[0], S_, d) for S_, d in steps]
+    e_knob, K = 0.0, knob_levels[0]
+    if len(knob_levels) > 1:
+        K, _, e_knob = _choose(knob_levels, lambda K_: at(supersamples[0], K_), rtol / math.sqrt(2.0), steps)
+        knob_steps = [(supersamples[0], K_, d) for K_, d in steps]
         steps.clear()
     else:
-        area_steps = []
-    left = math.sqrt(max(rtol * rtol - e_area * e_area, 0.0)) if e_area < rtol else 0.0
-    s, result, e_ss = choose(supersamples, lambda s_: at(s_, S), max(left, 0.0))
-    ss_steps = [(s_, S, d) for s_, d in steps]
-    estimate = math.sqrt(e_area * e_area + e_ss * e_ss)
+        knob_steps = []
+    left = math.sqrt(max(rtol * rtol - e_knob * e_knob, 0.0)) if e_knob < rtol else 0.0
+    s, result, e_ss = _choose(supersamples, lambda s_: at(s_, K), max(left, 0.0), steps)
+    ss_steps = [(s_, K, d) for s_, d in steps]
+    estimate = math.sqrt(e_knob * e_knob + e_ss * e_ss)
     met = estimate <= rtol
     if not met:
+        has_knob = len(knob_levels) > 1
         warnings.warn(
             f"render: rtol={rtol:g} is not reached within supersample {supersamples[-1]} and "
-            f"{area_levels[-1] if has_area else 'no'} area samples; the best estimate is a relative RMSE of "
-            f"{estimate:.3g} (supersampling {e_ss:.3g}, area samples {e_area:.3g})",
+            f"{knob_levels[-1] if has_knob else 'no'} {knob_name}; the best estimate is a relative RMSE of "
+            f"{estimate:.3g} (supersampling {e_ss:.3g}, {knob_name} {e_knob:.3g})",
             RtolNotReachedWarning,
             stacklevel=3,
         )
-    info = RenderInfo(rtol, s, S, estimate, e_ss, e_area, met, renders, time.perf_counter() - t0,
-                      tuple(area_steps + ss_steps))
+    area, e_area, count, e_count = (None, 0.0, K, e_knob) if counts is not None else (K, e_knob, None, 0.0)
+    info = RenderInfo(rtol, s, area, estimate, e_ss, e_area, met, renders, time.perf_counter() - t0,
+                      tuple(knob_steps + ss_steps), count, e_count)
     return result, info

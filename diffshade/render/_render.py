@@ -445,10 +445,11 @@ def render(
 ):
     """Render ``scene`` to a linear-radiance image ``(H, W, 3)`` (row 0 at the top).
 
-    ``rtol`` (raster only) asks for an accuracy instead of settings: the
-    relative RMSE over covered pixels against the converged image. The
-    cheapest ``supersample`` and area-light ``samples`` whose estimated error
-    is within it are chosen from pilot renders (``_accuracy.py``); with
+    ``rtol`` asks for an accuracy instead of settings: the relative RMSE over
+    covered pixels against the converged image. The cheapest ``supersample``
+    and area-light ``samples`` (radiosity: patch ``count`` and the gather's
+    ``supersample``) whose estimated error is within it are chosen from pilot
+    renders (``_accuracy.py``); with
     ``return_info=True`` the result is ``(image, RenderInfo)``: the settings
     chosen and the error estimate. A ``rtol`` the finest settings miss is a
     ``RtolNotReachedWarning`` with the best estimate.
@@ -477,19 +478,29 @@ def render(
     return_info = flag(return_info, "return_info", where="render")
     if return_info and rtol is None:
         raise TypeError("render: return_info=True reports the settings rtol= chose; pass rtol= as well")
-    if rtol is not None and method != "raster":
-        raise NotImplementedError(f"render: rtol= chooses the raster's settings; method={method!r} takes explicit ones")
+    if rtol is not None and method not in ("raster", "radiosity"):
+        raise NotImplementedError(f"render: rtol= chooses the raster's and radiosity's settings; method={method!r} takes explicit ones")
     if rtol is not None and supersample is not None:
         raise TypeError("render: rtol= chooses supersample itself; pass one or the other")
     if method == "radiosity":
         from ..radiosity import prepare as prepare_radiosity  # noqa: PLC0415 (radiosity imports render)
+        from ._accuracy import RADIOSITY_COUNTS, RADIOSITY_MAX_SUPERSAMPLE, render_to_rtol  # noqa: PLC0415
 
-        renderer = prepare_radiosity(
-            scene, **radiosity_display(shading), supersample=1 if supersample is None else supersample, dtype=dtype,
-            backend=backend,
-            rfilter=rfilter, **options,
-        )  # fmt: skip
-        return renderer(scene.params)
+        def radiosity_at(scene, supersample, count=None):
+            renderer = prepare_radiosity(
+                scene, **radiosity_display(shading), supersample=supersample, dtype=dtype, backend=backend,
+                rfilter=rfilter, **options, **({} if count is None else {"count": count}),
+            )  # fmt: skip
+            return renderer(scene.params)
+
+        if rtol is None:
+            return radiosity_at(scene, 1 if supersample is None else supersample)
+        chosen = sorted({"count", "size"} & set(options))
+        if chosen:
+            raise TypeError(f"render: rtol= chooses radiosity's patch count itself; pass rtol= or {chosen[0]}=, not both")
+        image, info = render_to_rtol(scene, rtol, radiosity_at, max_supersample=RADIOSITY_MAX_SUPERSAMPLE,
+                                     counts=RADIOSITY_COUNTS)
+        return (image, info) if return_info else image
     if method != "raster":
         raise NotImplementedError(f"method={method!r} is not implemented yet; use method='raster' or 'radiosity'")
     if options:
