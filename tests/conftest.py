@@ -112,21 +112,21 @@ def pytest_terminal_summary(terminalreporter, config):
 
 # --------------------------------------------------------------------------- the longest files first
 
-#: Every test file, longest first (the file-time table at the end of ``make test``, at 47c8fc3);
+#: Every test file, longest first (the file-time table at the end of ``make test``, at 28cf953);
 #: a file not listed runs after them, in collection order (test_architecture.py fails on one). The two
 #: workers of ``make test`` (``--dist loadfile --no-loadscope-reorder``) take files in this
 #: order as they fall free, so that no long file starts last and keeps one worker busy
 #: while the other idles (xdist's own order is by the number of tests in a file).
 LONGEST_FIRST = (
     "tests/test_radiosity_render.py",
-    "tests/test_area_light.py",
     "tests/test_mitsuba.py",
     "tests/test_fit.py",
+    "tests/test_area_light.py",
     "tests/test_radiosity_solve.py",
     "tests/test_render.py",
     "tests/test_fits.py",
-    "tests/test_film.py",
     "tests/test_accuracy_on_request.py",
+    "tests/test_film.py",
     "tests/test_cli_fit.py",
     "tests/test_cli.py",
     "tests/test_geometry.py",
@@ -142,12 +142,12 @@ LONGEST_FIRST = (
     "tests/test_radiosity_patches.py",
     "tests/test_raster.py",
     "tests/test_report.py",
-    "tests/test_metrics.py",
     "tests/test_notebooks.py",
-    "tests/test_drjit_backend.py",
+    "tests/test_optics.py",
     "tests/test_sphere_rays.py",
     "tests/test_numerics.py",
-    "tests/test_optics.py",
+    "tests/test_metrics.py",
+    "tests/test_drjit_backend.py",
     "tests/test_export.py",
     "tests/test_architecture.py",
     "tests/test_camera.py",
