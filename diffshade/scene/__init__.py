@@ -10,6 +10,7 @@ from . import builtin as builtin, mesh as mesh
 from ._scene import (
     CONVEXITY_RTOL as CONVEXITY_RTOL,
     EFFECTS as EFFECTS,
+    SECONDARY_EFFECTS as SECONDARY_EFFECTS,
     Scene as Scene,
     ShadingParams as ShadingParams,
     Shape as Shape,

@@ -19,6 +19,9 @@ structure and from values that are exactly zero and not being fitted:
 ``shadows``    a local light, a diffuse or specular term, and something that
                can cast a shadow: more than one shape, or one shape whose
                mesh is not convex (``mesh_is_convex``)
+``reflection`` some material sends a mirror ray (``kr != 0``, or Fresnel on
+               a transparent surface): the ray tracer's reflected rays
+``transmission`` some material has ``kt != 0``: the ray tracer's transmitted rays
 =============  ============================================================
 
 The renderer compiles one shading function per effect set, so a diffuse scene
@@ -50,12 +53,18 @@ __all__ = [
     "shading_terms",
     "TERM_COEFFICIENTS",
     "EFFECTS",
+    "SECONDARY_EFFECTS",
     "mesh_is_convex",
     "CONVEXITY_RTOL",
     "can_occlude",
 ]
 
-EFFECTS = frozenset({"ambient", "diffuse", "specular", "attenuation", "spot", "depth_cue", "area", "shadows"})
+EFFECTS = frozenset(
+    {"ambient", "diffuse", "specular", "attenuation", "spot", "depth_cue", "area", "shadows", "reflection", "transmission"}
+)
+
+#: The ray tracer's secondary rays (``diffshade.raytrace``); the rasterizer simulates neither.
+SECONDARY_EFFECTS = frozenset({"reflection", "transmission"})
 
 #: ``mesh_is_convex`` tolerance, relative to the mesh's bounding-box diagonal: how
 #: far in front of a neighbour's plane a vertex may lie (a concavity that small
@@ -73,13 +82,25 @@ class ShadingParams(NamedTuple):
 
 
 class Shape(eqx.Module):
-    """A triangle mesh with one material. ``name`` is the Mitsuba id where there is one."""
+    """A triangle mesh with one material. ``name`` is the Mitsuba id where there is one.
+
+    ``sphere``: None, or ``(centre (3,), radius)`` when the mesh tessellates an
+    analytic sphere (Mitsuba's ``sphere``): the rasterizer draws the mesh, the
+    ray tracer intersects the sphere itself (a glass ball must not refract
+    through facets).
+    """
 
     mesh: Mesh
     material: Phong
     name: str = eqx.field(static=True, default="")
+    sphere: tuple | None = None
 
     def __check_init__(self):
+        if self.sphere is not None:
+            ok = isinstance(self.sphere, tuple) and len(self.sphere) == 2
+            c, r = (np.asarray(x, dtype=np.float64) for x in self.sphere) if ok else (None, None)
+            if not ok or c.shape != (3,) or r.shape != () or not np.isfinite(c).all() or not (np.isfinite(r) and r > 0):
+                raise ValueError(f"Shape.sphere must be None or (centre (3,), radius > 0), finite, got {self.sphere!r}")
         if not isinstance(self.mesh, Mesh):
             raise TypeError(f"Shape.mesh must be a diffshade Mesh (ds.geometry.icosphere(), ...), got {type(self.mesh).__name__}")
         if not isinstance(self.material, Phong):
@@ -214,10 +235,16 @@ def shading_terms(params: ShadingParams, fitted=(), traced_nonzero: bool = True,
 def effects(scene: Scene, fitted=()) -> frozenset:
     """The effects ``scene`` calls for when the parameters named in ``fitted`` vary.
 
-    The local model's terms (``shading_terms``), each light's own effects, and
-    ``shadows`` where a lit term is on and something can occlude.
+    The local model's terms (``shading_terms``), each light's own effects,
+    ``shadows`` where a lit term is on and something can occlude, and the ray
+    tracer's ``reflection`` and ``transmission`` where a material calls for them.
     """
     out = set(shading_terms(scene.params, tuple(fitted)))
+    mats = scene.materials
+    if any(m.has_reflection for m in mats) or _is_fitted(fitted, "kr"):
+        out.add("reflection")
+    if any(m.has_transmission for m in mats) or _is_fitted(fitted, "kt"):
+        out.add("transmission")
     if scene.lights:
         for light in scene.lights:
             out |= light.effects

@@ -5,9 +5,20 @@ renderer, owns any map to unconstrained parameters. ``form`` picks the specular
 lobe by value and is static, so a compiled renderer contains only the forms its
 scene uses. The lobes themselves are in shading/illumination.py.
 
+The ray tracer's values (``diffshade.raytrace``) sit on the same material:
+``kr`` (ideal mirror reflection), ``kt`` (transmission) and the index of
+refraction ``ior`` (of the inside, the outside being vacuum). With the static
+``fresnel=False`` (the seed's constants) a node's reflected ray carries ``kr``
+and its transmitted ray ``kt``; with ``fresnel=True`` they carry ``F`` and
+``1 - F``, the exact unpolarised dielectric reflectance at that node's angle
+(``kr``, ``kt`` unused but for ``kt != 0`` marking the surface transparent).
+``ior = 1`` is a transparent surface that does not bend rays: the seed's
+interpolated transparency ``I = (1 - k_t) I_1 + k_t I_2`` when ``kd = 1 - kt``.
+The rasterizer ignores all three (it warns).
+
 Neighbours: lights.py (shared validation helpers), shading/illumination.py (evaluates
 these), mitsuba/ (a Mitsuba ``diffuse`` of reflectance rho is
-``Phong(ka=rho, kd=rho, ks=0)``).
+``Phong(ka=rho, kd=rho, ks=0)``), raytrace/ (``kr``, ``kt``, ``ior``).
 """
 
 from __future__ import annotations
@@ -41,11 +52,24 @@ class Phong(eqx.Module):
     kd: jnp.ndarray
     ks: jnp.ndarray
     n: jnp.ndarray
+    kr: jnp.ndarray
+    kt: jnp.ndarray
+    ior: jnp.ndarray
     form: str = eqx.field(static=True)
+    fresnel: bool = eqx.field(static=True)
 
-    def __init__(self, kd=0.5, ks=0.0, n=10.0, ka=None, *, form="classic"):
+    def __init__(self, kd=0.5, ks=0.0, n=10.0, ka=None, *, form="classic", kr=0.0, kt=0.0, ior=1.0, fresnel=False):
         if form not in PHONG_FORMS:
             raise ValueError(f"Phong.form must be one of {PHONG_FORMS}, got {form!r}")
+        if not isinstance(fresnel, bool):
+            raise TypeError(f"Phong.fresnel must be True or False, got {fresnel!r}")
+        self.kr = nonnegative(rgb(kr, "Phong.kr"), "Phong.kr")
+        self.kt = nonnegative(rgb(kt, "Phong.kt"), "Phong.kt")
+        self.ior = scalar(ior, "Phong.ior")
+        c = concrete(self.ior)
+        if c is not None and c <= 0.0:
+            raise ValueError(f"Phong.ior must be > 0 (the inside's index of refraction over the outside's), got {float(c)}")
+        self.fresnel = fresnel
         self.kd = nonnegative(rgb(kd, "Phong.kd"), "Phong.kd")
         self.ka = nonnegative(rgb(self.kd if ka is None else ka, "Phong.ka"), "Phong.ka")
         self.ks = nonnegative(rgb(ks, "Phong.ks"), "Phong.ks")
@@ -54,7 +78,7 @@ class Phong(eqx.Module):
         if c is not None and c < 1.0:
             raise ValueError(f"Phong.n must be >= 1, got {float(c)}")
         self.form = form
-        for name in ("kd", "ks") if ka is None else ("kd", "ka", "ks"):  # a default ka is kd: said once
+        for name in ("kd", "ks", "kr", "kt") if ka is None else ("kd", "ka", "ks", "kr", "kt"):  # a default ka is kd: said once
             value = concrete(getattr(self, name))
             if value is not None and np.any(value > 1.0):
                 warnings.warn(
@@ -69,6 +93,18 @@ class Phong(eqx.Module):
         """False only when ks is concretely zero (a traced ks counts as present)."""
         c = concrete(self.ks)
         return c is None or bool(np.any(c != 0.0))
+
+    @property
+    def has_transmission(self) -> bool:
+        """False only when kt is concretely zero: no ray goes through this surface."""
+        c = concrete(self.kt)
+        return c is None or bool(np.any(c != 0.0))
+
+    @property
+    def has_reflection(self) -> bool:
+        """Whether a mirror ray leaves this surface: kr not concretely zero, or Fresnel on a transparent surface."""
+        c = concrete(self.kr)
+        return c is None or bool(np.any(c != 0.0)) or (self.fresnel and self.has_transmission)
 
 
 def lambertian(reflectance=0.5) -> Phong:
