@@ -36,6 +36,7 @@ __all__ = [
     "angle_over_sin",
     "reflect",
     "refract",
+    "total_internal_reflection",
     "fresnel_dielectric",
     "fresnel_dielectric_sp",
     "MIN_LIGHT_DISTANCE",
@@ -261,6 +262,16 @@ def _cos_transmitted(cos_i, eta):
     """
     k = (1.0 - eta) * (1.0 + eta) + (eta * cos_i) ** 2
     return safe_sqrt(k), k < 0
+
+
+def total_internal_reflection(cos_i, eta):
+    """Whether light at ``cos_i`` from a medium ``eta = n_i / n_t`` times denser is totally reflected: bool.
+
+    ``cos_t^2 < 0`` as ``refract`` and ``fresnel_dielectric_sp`` decide it, so
+    the three agree at the critical angle to the last bit (there: False).
+    """
+    cos_i = jnp.asarray(cos_i, dtype=_float_dtype(cos_i))
+    return _cos_transmitted(cos_i, jnp.asarray(eta, dtype=cos_i.dtype))[1]
 
 
 def refract(d, n, eta):

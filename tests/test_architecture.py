@@ -24,7 +24,7 @@ ARCHITECTURE = ROOT / "docs" / "architecture.md"
 #: Position of each package in the import order of docs/architecture.md; "" is the root
 #: modules (_numerics, _lambert, _validate, _xla, color). A module may import, at module
 #: level, only packages whose rank is at most its own.
-RANK = {"": 0, "scene": 1, "visibility": 2, "shading": 3, "io": 3, "render": 4, "radiosity": 4, "fit": 5, "mitsuba": 5, "cli": 6}
+RANK = {"": 0, "scene": 1, "visibility": 2, "shading": 3, "io": 3, "render": 4, "radiosity": 4, "raytrace": 4, "fit": 5, "mitsuba": 5, "cli": 6}
 
 
 def _packages() -> set:

@@ -26,6 +26,7 @@ stage: reads V and everything else from the G-buffer), ``diffshade.scene``
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import equinox as eqx
 import jax
@@ -35,7 +36,7 @@ import numpy as np
 from .._validate import flag, positive_int, shading_dtype
 from .._xla import device_array, enable_compilation_cache
 from ..scene import AREA_LIGHTS, ReconstructionFilter, as_rfilter
-from ..scene import EFFECTS, TERM_COEFFICIENTS, Scene, ShadingParams, effects as scene_effects, shading_terms
+from ..scene import EFFECTS, SECONDARY_EFFECTS, TERM_COEFFICIENTS, Scene, ShadingParams, effects as scene_effects, shading_terms
 from ..shading import SHADING_ALGORITHMS, shade_components, shading_points
 from ..visibility import GEOMETRY_BACKENDS, GBuffer, SceneGeometry, gbuffer, scene_geometry, shadow_visibility
 from ._film import Film, box_filter
@@ -369,6 +370,13 @@ def prepare(
     unknown = effects - EFFECTS
     if unknown:
         raise ValueError(f"unknown effects {sorted(unknown)}; known: {sorted(EFFECTS)}")
+    if effects & SECONDARY_EFFECTS:
+        warnings.warn(
+            f"the rasterizer does not simulate {', '.join(sorted(effects & SECONDARY_EFFECTS))} (kr, kt, ior): mirrors "
+            "and transparent surfaces show their local terms alone; render(scene, method='raytrace') traces them",
+            stacklevel=2,
+        )
+        effects = effects - SECONDARY_EFFECTS
     for name, value in (("backend", backend), ("shadow_backend", shadow_backend)):
         if value not in GEOMETRY_BACKENDS:
             raise ValueError(f"unknown geometry back-end {name}={value!r}; choose one of {GEOMETRY_BACKENDS}")
@@ -461,7 +469,10 @@ def render(
     the per-pixel final gather, ``"gouraud"`` interpolates vertex radiosities
     across patches, ``"flat"`` shows one value per patch; ``options`` such as
     ``count=``, ``samples=``, ``solver=`` go to it).
-    ``"raytrace"`` is reserved for the ray tracer. ``supersample`` samples per
+    ``method="raytrace"`` is Whitted's ray tree (``diffshade.raytrace``;
+    ``options`` ``depth=``, ``cutoff=``, ``transparent_shadows=``): mirrors,
+    refraction and transparency; a scene with no ``kr`` and no ``kt`` has no
+    secondary rays, and is the rasterizer's image. ``supersample`` samples per
     pixel in x and y are combined by the film's ``rfilter`` (default the
     camera's, as Mitsuba's film does).
 
@@ -479,7 +490,7 @@ def render(
     if return_info and rtol is None:
         raise TypeError("render: return_info=True reports the settings rtol= chose; pass rtol= as well")
     if rtol is not None and method not in ("raster", "radiosity"):
-        raise NotImplementedError(f"render: rtol= chooses the raster's and radiosity's settings; method={method!r} takes explicit ones")
+        raise NotImplementedError(f"render: rtol= chooses the raster's and radiosity's settings; method={method!r} takes explicit ones (depth=)")
     if rtol is not None and supersample is not None:
         raise TypeError("render: rtol= chooses supersample itself; pass one or the other")
     if method == "radiosity":
@@ -501,13 +512,27 @@ def render(
         image, info = render_to_rtol(scene, rtol, radiosity_at, max_supersample=RADIOSITY_MAX_SUPERSAMPLE,
                                      counts=RADIOSITY_COUNTS)
         return (image, info) if return_info else image
-    if method != "raster":
-        raise NotImplementedError(f"method={method!r} is not implemented yet; use method='raster' or 'radiosity'")
+    traced = method == "raytrace" and bool(scene_effects(scene) & SECONDARY_EFFECTS)
+    if method == "raytrace":
+        if shading not in (None, "phong"):
+            raise ValueError(f"render(method='raytrace') shades every node per ray (Phong shading); got shading={shading!r}")
+        known = {"depth", "cutoff", "transparent_shadows"}
+        if set(options) - known:
+            raise TypeError(f"render(method='raytrace') got unexpected options {sorted(set(options) - known)}; "
+                            f"it takes {sorted(known)}")
+        if not traced:  # no mirror, no transparency: no secondary rays, the rasterizer's image (and cost)
+            options = {}
     if options:
         raise TypeError(f"render(method='raster') got unexpected options {sorted(options)}")
     rfilter = scene.camera.rfilter if rfilter is None else as_rfilter(rfilter, "render")
 
     def render_at(scene, supersample, pixels=None):
+        if traced:
+            from ..raytrace import prepare as prepare_raytrace  # noqa: PLC0415 (raytrace imports render)
+
+            tracer = prepare_raytrace(scene, supersample=supersample, dtype=dtype, backend=backend, rfilter=rfilter,
+                                      pixels=pixels, **options)
+            return tracer(scene.params)
         renderer = prepare(
             scene,
             shading="phong" if shading is None else shading,

@@ -8,6 +8,7 @@ specialised by ``scene.effects``.
 from .algorithms import (
     SHADING_ALGORITHMS as SHADING_ALGORITHMS,
     ShadingPoints as ShadingPoints,
+    evaluate as evaluate,
     shade_components as shade_components,
     shading_points as shading_points,
 )

@@ -42,7 +42,7 @@ import jax.numpy as jnp
 from .._numerics import safe_normalize
 from .illumination import apply_depth_cue, local_illumination
 
-__all__ = ["SHADING_ALGORITHMS", "shade_components", "shading_points", "ShadingPoints"]
+__all__ = ["SHADING_ALGORITHMS", "shade_components", "shading_points", "ShadingPoints", "evaluate"]
 
 SHADING_ALGORITHMS = ("flat", "gouraud", "phong")
 

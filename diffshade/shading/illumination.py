@@ -114,7 +114,8 @@ def local_illumination(p, n_hat, eye, material, lights, ambient, depth_cue, effe
             ``AreaLight`` contributes only with ``"area"``; with ``"shadows"``
             its diffuse term is the sampled sum, else Lambert's exact formula.
         visibility: None (everything visible) or a tuple with one entry per
-            light: a scalar for a delta light, (S,) for an area light.
+            light: a scalar for a delta light, (S,) for an area light; or, per
+            channel, (3,) and (S, 3) (light through transparent shapes).
 
     Returns:
         ``(ambient, diffuse, specular)``, each an RGB (3,) array. With a depth
@@ -166,7 +167,8 @@ def _area_light(p, n_hat, v_hat, material, light, vis, effects):
         diff = light.intensity * material.kd * (factor / jnp.pi)
     if shadowed or "specular" in effects:
         l_hat, unshadowed = light.illuminate_samples(p)  # (S, 3) each
-        intensity = unshadowed if vis is None else unshadowed * vis[:, None]
+        # per sample, or per sample and channel (the ray tracer's shadows through transparent shapes)
+        intensity = unshadowed if vis is None else unshadowed * (vis if vis.ndim == 2 else vis[:, None])
         cos_theta = dot3(n_hat, l_hat)  # (S,)
         if shadowed:
             cos_plus = clamp_min(cos_theta, 0.0)[:, None]

@@ -44,6 +44,7 @@ from ._gbuffer import (
     pixel_samples as pixel_samples,
     scene_geometry as scene_geometry,
     shadow_visibility as shadow_visibility,
+    sphere_extent as sphere_extent,
     sphere_gbuffer as sphere_gbuffer,
     take_samples as take_samples,
 )

@@ -45,6 +45,7 @@ __all__ = [
     "pixel_samples",
     "checked_pixel_indices",
     "take_samples",
+    "sphere_extent",
 ]
 
 
@@ -292,6 +293,13 @@ _POINT_BLOCK = 1 << 14
 _RAY_BATCH = 1 << 22
 
 
+def sphere_extent(centres, radii) -> tuple:
+    """The two corners of each sphere's bounding box ``(S, 3)`` each: what a sphere adds to a scene's extent."""
+    c = np.asarray(centres, np.float64).reshape(-1, 3)
+    r = np.asarray(radii, np.float64).reshape(-1, 1)
+    return c - r, c + r
+
+
 def _towards(aim, x):
     """(c, S, 3) vectors from the points ``x`` (c, 3) towards the light's targets (unit for a light at infinity)."""
     if aim.at_infinity:
@@ -317,7 +325,8 @@ def _shadow_rays(aim, x, n_off, need, to, eps, far):
     return start, d, (1.0 - SHADOW_TMAX_SHRINK) * length  # 0 for a light at the origin: nothing in between
 
 
-def shadow_visibility(points, normals, lights, geometry, *, backend="auto", shading_normals=None, mask=None) -> tuple:
+def shadow_visibility(points, normals, lights, geometry, *, backend="auto", shading_normals=None, mask=None,
+                      spheres=None) -> tuple:
     """Shadow-ray visibility of every light (per sample for area lights) at ``points``.
 
     A point ``x`` sees light sample ``y`` (or a directional light's direction
@@ -344,6 +353,8 @@ def shadow_visibility(points, normals, lights, geometry, *, backend="auto", shad
         backend: ``"auto"``, ``"jax"`` or ``"mitsuba"`` (``ray_backend``).
         shading_normals: (P, 3) normals deciding ``N.L > 0`` (default ``normals``).
         mask: (P,) bool, points to trace at all (default all).
+        spheres: None, or analytic spheres ``(centres (S, 3), radii (S,))`` that occlude
+            too (the ray tracer's; ``ray_backend``'s ``spheres``).
 
     Returns:
         A tuple with one float64 numpy array per light: (P,) for a delta light,
@@ -360,10 +371,11 @@ def shadow_visibility(points, normals, lights, geometry, *, backend="auto", shad
     keep = np.ones(P, dtype=bool) if mask is None else np.asarray(mask, dtype=bool).reshape(-1)
     if keep.shape[0] != P:
         raise ValueError(f"shadow_visibility: mask has {keep.shape[0]} entries for {P} points")
-    vertices = np.asarray(geometry.vertices, dtype=np.float64)
+    vertices = np.asarray(geometry.vertices, dtype=np.float64).reshape(-1, 3)
     faces = np.asarray(geometry.faces).reshape(-1, 3)
-    eps = shadow_ray_offset(vertices)
-    both = np.concatenate([vertices, x[keep]])
+    extent = vertices if spheres is None else np.concatenate([vertices, *sphere_extent(*spheres)])
+    eps = shadow_ray_offset(extent)
+    both = np.concatenate([extent, x[keep]])
     diameter = float(np.linalg.norm(both.max(axis=0) - both.min(axis=0))) if both.size else 0.0
     far = 2.0 * diameter + 1.0
 
@@ -377,10 +389,11 @@ def shadow_visibility(points, normals, lights, geometry, *, backend="auto", shad
         return to, _needed(to, n_shade[lo:hi], keep_l[lo:hi])
 
     # the back-end is chosen once, from the total number of rays that will be traced
-    n_rays = sum(int(needed(plan, lo, hi)[1].sum()) for plan in plans for lo, hi in blocks) if faces.size else 0
+    n_prims = faces.shape[0] + (0 if spheres is None else len(spheres[1]))
+    n_rays = sum(int(needed(plan, lo, hi)[1].sum()) for plan in plans for lo, hi in blocks) if n_prims else 0
     rays = None
     if n_rays:
-        rays = ray_backend(backend, vertices, faces, work=float(n_rays) * faces.shape[0], query="occluded")
+        rays = ray_backend(backend, vertices, faces, work=float(n_rays) * n_prims, query="occluded", spheres=spheres)
     vis = [np.ones((P, aim.targets.shape[0])) for aim in aims]
     pending, pending_rays = [], 0
 
