@@ -20,6 +20,7 @@ __all__ = [
     "positive_number",
     "shading_dtype",
     "positive_int_arg",
+    "nonnegative_int_arg",
     "number_arg",
     "check_mesh_shapes",
     "face_index_array",
@@ -76,15 +77,20 @@ def positive_number(x, name: str, *, where: str | None = None) -> float:
     return float(x)
 
 
-def positive_int_arg(text: str) -> int:
-    """argparse ``type=``: an integer >= 1 from the command line."""
+def positive_int_arg(text: str, minimum: int = 1, what: str = "a positive integer") -> int:
+    """argparse ``type=``: an integer >= ``minimum`` (1) from the command line."""
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+    if value < minimum:
+        raise argparse.ArgumentTypeError(f"expected {what}, got {value}")
     return value
+
+
+def nonnegative_int_arg(text: str) -> int:
+    """argparse ``type=``: an integer >= 0 from the command line."""
+    return positive_int_arg(text, 0, "an integer >= 0")
 
 
 def number_arg(text: str) -> float:

@@ -292,3 +292,102 @@ def test_bad_material_values_are_named():
         ds.Phong(kt=-0.1)
     with pytest.raises(ValueError, match="Shape.sphere must be"):
         ds.Shape(g.icosphere(), ds.Phong(), "s", sphere=(np.zeros(3), -1.0))
+
+
+# -- the built-in `whitted` scene: each of the seed's six behaviours on its object's pixels ----------------
+
+
+@pytest.fixture(scope="module")
+def whitted():
+    scene = ds.scenes.builtin("whitted", width=32, height=24)
+    with pytest.warns(UserWarning, match="leave out"):  # light trapped in the glass block by total internal reflection
+        tracer = raytrace.prepare(scene, transparent_shadows="attenuate")
+    tree = raytrace.trace_tree(scene, transparent_shadows="attenuate")
+    names = [s.name for s in scene.shapes]
+    top = tree.levels[0]
+    seen = {name: top.hit & (top.shape == k) for k, name in enumerate(names)}
+    return scene, tracer, tree, names, seen
+
+
+def _with(scene, light_scale=(1.0, 1.0), ambient=1.0, **materials):
+    """``scene.params`` with the lights' (and ambient light's) intensities scaled and some materials replaced (by name)."""
+    names = [s.name for s in scene.shapes]
+    mats = list(scene.params.materials)
+    for name, m in materials.items():
+        mats[names.index(name)] = m
+    lights = tuple(dataclasses_replace(light, intensity=light.intensity * k) for light, k in zip(scene.lights, light_scale))
+    amb = dataclasses_replace(scene.ambient, intensity=scene.ambient.intensity * ambient)
+    return scene.params._replace(materials=tuple(mats), lights=lights, ambient=amb)
+
+
+def dataclasses_replace(module, **kw):
+    import equinox as eqx
+
+    (name, value), = kw.items()
+    return eqx.tree_at(lambda m: getattr(m, name), module, value)
+
+
+def test_whitted_every_object_is_in_view(whitted):
+    _, _, _, names, seen = whitted
+    assert names == ["glass_ball", "glass_block", "mirror_ball", "floor", "blocker", "sheet"]
+    assert all(seen[n].sum() >= 4 for n in names), {n: int(seen[n].sum()) for n in names}
+
+
+def test_whitted_the_glass_ball_reflects_and_refracts(whitted):
+    _, _, tree, names, seen = whitted
+    first = np.flatnonzero(seen["glass_ball"])
+    children = tree.levels[1]
+    from_ball = np.isin(children.parent, first)
+    assert {1, 2} <= set(children.branch[from_ball].tolist())  # both a reflected and a transmitted ray at every hit
+    assert np.sum(from_ball) == 2 * first.size
+
+
+def test_whitted_the_glass_block_totally_reflects_inside(whitted):
+    _, _, tree, names, _ = whitted
+    block = names.index("glass_block")
+    inside = [lv.hit & (lv.shape == block) & ~lv.front for lv in tree.levels[1:]]
+    tir = [lv.tir[m] for lv, m in zip(tree.levels[1:], inside)]
+    assert sum(int(m.sum()) for m in inside) > 0 and sum(int(t.sum()) for t in tir) > 0
+
+
+def test_whitted_the_mirror_ball_shows_what_it_reflects(whitted):
+    scene, tracer, _, _, seen = whitted
+    image = np.asarray(tracer(scene.params)).reshape(-1, 3)
+    matte = ds.Phong(kd=0.05, ks=0.0, ka=0.05, kr=1e-12)  # the same tree, the mirror all but off
+    dull = np.asarray(tracer(_with(scene, mirror_ball=matte))).reshape(-1, 3)
+    m = seen["mirror_ball"]
+    assert np.all(image[m].sum(axis=1) >= dull[m].sum(axis=1)) and np.mean(image[m] - dull[m]) > 0.01
+
+
+def test_whitted_the_box_blocks_a_light_and_the_sheet_attenuates_it(whitted):
+    # on the floor: where light 0's shadow ray crosses the sheet alone, the floor gets kt of that light; where
+    # the box (an opaque shape) is in the way, none of it. Light is linear, so I = I_1 + kt I_0(kt = 1) there.
+    scene, tracer, tree, names, seen = whitted
+    sheet_t = list(tree.transparent).index(names.index("sheet"))
+    top = tree.levels[0]
+    opaque, crossed = top.visibility[0], top.crossed[0]
+    others = np.delete(crossed, sheet_t, axis=1).max(axis=1)
+    floor = seen["floor"]
+    through_sheet = floor & (opaque == 1) & (crossed[:, sheet_t] == 1) & (others == 0)
+    blocked = floor & (opaque == 0)
+    assert through_sheet.sum() >= 2 and blocked.sum() >= 2
+    kt = 0.6
+    full = np.asarray(tracer(scene.params)).reshape(-1, 3)
+    only_1 = np.asarray(tracer(_with(scene, light_scale=(0.0, 1.0)))).reshape(-1, 3)
+    clear_sheet = ds.Phong(kd=(0.05, 0.15, 0.25), ka=0.0, ks=0.0, kt=1.0)
+    only_0 = np.asarray(tracer(_with(scene, light_scale=(1.0, 0.0), ambient=0.0, sheet=clear_sheet))).reshape(-1, 3)
+    np.testing.assert_allclose(full[through_sheet], only_1[through_sheet] + kt * only_0[through_sheet], rtol=1e-5)
+    np.testing.assert_allclose(full[blocked], only_1[blocked], rtol=1e-5)
+    assert np.all(only_0[through_sheet].sum(axis=1) > 0)
+
+
+def test_whitted_the_floor_diffuses_as_the_rasterizer_shades_it(whitted):
+    # the floor has no kr and no kt: its pixels' own local term is the raster's (in opaque mode, where only the
+    # pixels whose shadow rays cross nothing transparent are compared)
+    scene, tracer, tree, _, seen = whitted
+    top = tree.levels[0]
+    clean = seen["floor"] & np.all([c.max(axis=1) == 0 for c in top.crossed], axis=0)
+    traced_img = np.asarray(tracer(scene.params)).reshape(-1, 3)
+    with pytest.warns(UserWarning, match="does not simulate"):
+        raster = np.asarray(ds.render(scene, supersample=1)).reshape(-1, 3)
+    np.testing.assert_allclose(traced_img[clean], raster[clean], rtol=2e-3)

@@ -67,7 +67,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import __version__, load
-from .._validate import positive_int_arg
+from .._validate import nonnegative_int_arg, positive_int_arg
 from ..fit import SOLVERS, convergence_figure, coordinates, demo_figure, fit, residual_figure
 from ..io import (
     check_extension,
@@ -81,6 +81,7 @@ from ..io import (
     write_image,
     write_json,
 )
+from ..raytrace import DEFAULT_DEPTH
 from ..render import EDGE_SUPERSAMPLE, prepare, render as render_scene
 from ..scene import Phong, Scene
 from ..scene import builtin as scenes
@@ -202,7 +203,15 @@ def _cmd_render(args) -> int:
     _make_folder(os.path.dirname(args.output))
 
     t0 = time.perf_counter()
-    if args.supersample is None:  # the default render: its edges refined (render/_accuracy.py)
+    if args.method == "raytrace":
+        if args.shading != "phong":
+            raise UserError("--method raytrace shades every ray's hit (phong shading); leave --shading out")
+        image = _block(render_scene(scene, method="raytrace", depth=args.depth, supersample=args.supersample))
+        t1 = t2 = time.perf_counter()
+        samples = (f"1 sample/pixel, {EDGE_SUPERSAMPLE}x{EDGE_SUPERSAMPLE} at edges" if args.supersample is None
+                   else f"{args.supersample}x{args.supersample} samples/pixel") + f", ray depth {args.depth}"
+        timing = "ray tree and its fold incl. compilation"
+    elif args.supersample is None:  # the default render: its edges refined (render/_accuracy.py)
         image = _block(render_scene(scene, shading=args.shading))
         t1 = t2 = time.perf_counter()
         samples = f"1 sample/pixel, {EDGE_SUPERSAMPLE}x{EDGE_SUPERSAMPLE} at edges"
@@ -795,6 +804,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("name", metavar="SCENE", help="a built-in scene (see `diffshade scenes`) or a Mitsuba scene file (.xml)")
     p.add_argument("-o", "--output", required=True, metavar="OUT", help="output file: .png (sRGB), .exr or .npy (linear)")
     p.add_argument("--shading", choices=SHADINGS, default="phong", help="shading algorithm (default: phong)")
+    p.add_argument("--method", choices=("raster", "raytrace"), default="raster",
+                   help="raster (local models over a G-buffer, the default) or raytrace (Whitted's ray tree: mirrors, glass)")
+    p.add_argument("--depth", type=nonnegative_int_arg, default=DEFAULT_DEPTH, metavar="D",
+                   help=f"with --method raytrace: the ray tree's depth (default: {DEFAULT_DEPTH})")
     p.set_defaults(run=_cmd_render)
 
     _add_fit_parser(sub)

@@ -41,6 +41,7 @@ twins here decide the structure with the parameters' current values).
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -207,11 +208,24 @@ def _hit_geometry(prims: Primitives, o, d, hits):
     return p, n_geo, n_shade, root
 
 
+@functools.lru_cache(maxsize=None)
+def _jitted(f):
+    return jax.jit(f)
+
+
 def _float64(f, *args):
-    """``f`` of numpy ``args`` (the ``_numerics`` kernels) in float64 whatever JAX's x64 setting, as numpy."""
+    """``f`` of numpy ``args`` (the ``_numerics`` kernels) in float64 whatever JAX's x64 setting, as numpy.
+
+    The leading axis is padded to a power of two (edge values), so that each
+    kernel compiles once per size bucket, not once per level's ray count.
+    """
+    n = np.shape(args[0])[0]
+    size = max(256, 1 << max(n - 1, 0).bit_length())
+    padded = [np.pad(np.asarray(a, np.float64), [(0, size - n)] + [(0, 0)] * (np.ndim(a) - 1), mode="edge") if n
+              else np.zeros((size, *np.shape(a)[1:])) for a in args]
     with jax.enable_x64(True):
-        out = f(*(np.asarray(a, np.float64) for a in args))
-        return tuple(np.asarray(x) for x in out) if isinstance(out, tuple) else np.asarray(out)
+        out = _jitted(f)(*padded)
+        return tuple(np.asarray(x)[:n] for x in out) if isinstance(out, tuple) else np.asarray(out)[:n]
 
 
 def _weights(material, cos_i, front):

@@ -9,6 +9,12 @@
   spot light (the performance scene of the benchmarks).
 - ``diffuse``: a Lambertian sphere under a directional light only (the cheapest
   effect set: no pow, no attenuation).
+- ``whitted``: the seed's ray-tracing scene, six objects under two point lights,
+  each showing one behaviour: a glass ball reflects and refracts, a glass block
+  totally reflects inside its sides, a mirror ball reflects, a diffuse floor
+  diffuses, a box blocks a light, and a transparent sheet attenuates the light
+  through it without blocking it (its shadow shows with
+  ``transparent_shadows="attenuate"``). Rendered with ``method="raytrace"``.
 
 Neighbours: mesh.py (meshes), _scene.py (``Scene``), cli/ (``diffshade scenes``).
 """
@@ -18,7 +24,9 @@ from __future__ import annotations
 import inspect
 
 from .camera import Camera
-from .mesh import icosphere, rectangle, rotate, scale, translate
+import numpy as np
+
+from .mesh import box, icosphere, rectangle, rotate, scale, translate
 from .lights import AmbientLight, Attenuation, DirectionalLight, PointLight, SpotLight
 from .materials import Phong, lambertian
 from ._scene import Scene, Shape
@@ -86,11 +94,34 @@ def _diffuse_scene(width=256, height=256, level=DEFAULT_SPHERE_LEVEL):
     )
 
 
+def _whitted_scene(width=256, height=192, level=4):
+    glass = Phong(kd=0.0, ks=0.0, ka=0.0, kt=1.0, ior=1.5, fresnel=True)
+
+    def ball(centre, radius, material, name):
+        return Shape(icosphere(centre, radius, level=level), material, name=name, sphere=(np.asarray(centre, float), radius))
+
+    sheet = rectangle(translate((0.9, -0.05, 1.3)) @ rotate((0.0, 1.0, 0.0), -20.0) @ scale((0.55, 0.5, 1.0)))
+    return Scene(
+        camera=_camera(width, height, origin=(0.0, 2.2, 7.0), target=(0.0, -0.4, 0.0), fov=45.0),
+        shapes=[
+            ball((-1.7, -0.3, 0.2), 0.7, glass, "glass_ball"),  # 1: reflects and refracts
+            Shape(box(translate((-0.1, -0.55, 1.9)) @ rotate((0.0, 1.0, 0.0), 30.0) @ scale(0.45)), glass, name="glass_block"),  # 2
+            ball((1.8, -0.3, -0.3), 0.7, Phong(kd=0.05, ks=0.0, ka=0.05, kr=0.85), "mirror_ball"),  # 3: reflects
+            Shape(_floor(), Phong(kd=(0.65, 0.6, 0.5), ks=0.1, n=20.0), name="floor"),  # 4: diffuses
+            Shape(box(translate((0.2, -0.5, -1.6)) @ scale(0.5)), lambertian((0.7, 0.2, 0.15)), name="blocker"),  # 5
+            Shape(sheet, Phong(kd=(0.05, 0.15, 0.25), ka=0.0, ks=0.0, kt=0.6), name="sheet"),  # 6: attenuates
+        ],
+        lights=[PointLight(position=(2.5, 5.0, 3.5), intensity=22.0), PointLight(position=(-3.5, 4.0, -1.0), intensity=12.0)],
+        ambient=AmbientLight(0.04),
+    )
+
+
 _BUILDERS = {
     "sphere": _sphere_scene,
     "floor": _floor_scene,
     "three_lights": _three_lights_scene,
     "diffuse": _diffuse_scene,
+    "whitted": _whitted_scene,
 }
 NAMES = tuple(_BUILDERS)
 
