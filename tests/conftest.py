@@ -148,6 +148,7 @@ LONGEST_FIRST = (
     "tests/test_numerics.py",
     "tests/test_metrics.py",
     "tests/test_drjit_backend.py",
+    "tests/test_load_optics.py",
     "tests/test_export.py",
     "tests/test_architecture.py",
     "tests/test_camera.py",

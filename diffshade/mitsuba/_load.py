@@ -14,7 +14,8 @@ Conversions (units as in DESIGN.md):
 ==========================  =====================================================
 Mitsuba                      diffshade
 ==========================  =====================================================
-``sphere``                   ``scene.icosphere(center, radius)`` from its ``to_world``
+``sphere``                   ``scene.icosphere(center, radius)`` from its ``to_world``;
+                             ``Shape.sphere = (center, radius)`` for the ray tracer
 ``rectangle``                ``scene.rectangle(to_world)``
 ``cube``, ``obj``, ``ply``    ``Mesh`` of Mitsuba's buffers (``to_world`` applied) and
                              vertex normals (``face_normals``: flat faces)
@@ -560,13 +561,13 @@ class _Converter:
             taken.add(name)
             what = self.describe(obj, "shape")
             try:
-                mesh = self.mesh(obj, name)
+                mesh, sphere = self.geometry(obj, name)
             except ValueError as e:  # e.g. a singular to_world, found by scene/mesh.py
                 if what in str(e):
                     raise
                 raise ValueError(f"{what}: {e}") from e
             material = self.material(obj.bsdf(), obj)
-            out.append(Shape(mesh, material, name=name))
+            out.append(Shape(mesh, material, name=name, sphere=sphere))
         if not out:
             raise ValueError(f"{self.graph.label} has no shapes; a diffshade Scene needs at least one")
         return out
@@ -579,7 +580,8 @@ class _Converter:
             name, i = f"{base}_{i}", i + 1
         return name
 
-    def mesh(self, obj, name) -> Mesh:
+    def geometry(self, obj, name):
+        """``(mesh, sphere)`` of shape ``obj``: its ``Mesh``, and ``(centre, radius)`` for a ``sphere`` (else None)."""
         kind = self.graph.kind_of(obj)
         what = self.describe(obj, "shape")
         flipped = bool(obj.has_flipped_normals())
@@ -594,9 +596,10 @@ class _Converter:
                     f"{what} has an anisotropic scale in its to_world (scale factors {scales.tolist()}); "
                     "an ellipsoid is not supported: use a mesh (obj/ply)"
                 )
-            mesh = icosphere(m[:3, 3], float(scales.mean()), level=self.sphere_level)
+            centre, radius = m[:3, 3].copy(), float(scales.mean())
+            mesh = icosphere(centre, radius, level=self.sphere_level)
             self.mesh_emitter(obj, mesh.vertices, mesh.faces, None, name, False)
-            return mesh
+            return mesh, (centre, radius)
         if kind == "rectangle":
             m = _matrix(params["to_world"])
             mesh = rectangle(m, resolution=self.rectangle_resolution)
@@ -606,7 +609,7 @@ class _Converter:
                 self.area_lights[emitter.ptr] = AreaLight.from_to_world(
                     m, intensity=radiance, samples=self.area_samples, shape=name, flip_normals=flipped
                 )
-            return _flip(mesh) if flipped else mesh
+            return (_flip(mesh) if flipped else mesh), None
         if kind in ("cube", "obj", "ply", "mesh"):
             vertices = _floats(obj.vertex_positions_buffer()).reshape(-1, 3)
             faces = np.asarray(obj.faces_buffer(), dtype=np.int64).reshape(-1, 3)
@@ -619,7 +622,7 @@ class _Converter:
                 vertices, faces = vertices[faces].reshape(-1, 3), np.arange(3 * len(faces)).reshape(-1, 3)
             mesh = Mesh(vertices, faces, normals)
             self.mesh_emitter(obj, vertices, faces, normals, name, flipped)
-            return _flip(mesh) if flipped else mesh
+            return (_flip(mesh) if flipped else mesh), None
         raise ValueError(f"unsupported {what}; diffshade understands shapes {SHAPE_TYPES}")
 
     def mesh_emitter(self, obj, vertices, faces, normals, name, flipped) -> None:
