@@ -640,11 +640,10 @@ def _bitmap(tmp_path):
 UNSUPPORTED = {
     "disk": (lambda t: {"lid": {"type": "disk"}}, r"shape type 'disk' \(id 'lid'"),
     "cylinder": (lambda t: {"pipe": {"type": "cylinder"}}, r"shape type 'cylinder' \(id 'pipe'"),
-    "twosided": (lambda t: {"box": {"type": "cube", "bsdf": {"type": "twosided", "id": "both",
-                                                            "material": {"type": "diffuse"}}}},
-                 r"bsdf type 'twosided' \(id 'both'.*'box'"),
-    "conductor": (lambda t: {"box": {"type": "cube", "bsdf": {"type": "conductor", "id": "metal"}}},
-                  r"bsdf type 'conductor' \(id 'metal'"),
+    "roughconductor": (lambda t: {"box": {"type": "cube", "bsdf": {"type": "roughconductor", "id": "metal"}}},
+                       r"bsdf type 'roughconductor' \(id 'metal'.*'box'"),
+    "conductor of gold": (lambda t: {"box": {"type": "cube", "bsdf": {"type": "conductor", "id": "gold", "material": "Au"}}},
+                          r"bsdf type 'conductor' \(id 'gold'.*material 'Au'.*only material=\"none\""),
     "checkerboard reflectance": (lambda t: {"box": {"type": "cube", "bsdf": {"type": "diffuse", "id": "chk",
                                                                            "reflectance": _checkerboard()}}},
                                  r"textured reflectance.*texture type 'checkerboard'.*'chk'"),
@@ -772,7 +771,7 @@ DECLARED = """<scene version="3.0.0">
 """
 
 UNUSED = """<bsdf type="dielectric" id="glass"/>
-    <bsdf type="conductor" id="metal"/>
+    <bsdf type="roughconductor" id="metal"/>
     <bsdf type="twosided" id="both"><bsdf type="diffuse"/></bsdf>
     <texture type="checkerboard" id="chk"/>"""
 
@@ -787,17 +786,17 @@ def test_declarations_nothing_uses_are_ignored_with_a_warning(tmp_path):
     plain, declared, used = tmp_path / "plain.xml", tmp_path / "declared.xml", tmp_path / "used.xml"
     plain.write_text(DECLARED.format(unused="", material="white"))
     declared.write_text(DECLARED.format(unused=UNUSED, material="white"))
-    used.write_text(DECLARED.format(unused=UNUSED, material="glass"))
+    used.write_text(DECLARED.format(unused=UNUSED, material="metal"))
     reference = _load(plain)
     with pytest.warns(UserWarning, match=r"declared\.xml.*ignoring 4 declarations that no shape, emitter or sensor uses") as got:
         scene = ds.load(declared)
     message = str(got[0].message)
-    for kind, name in (("dielectric", "glass"), ("conductor", "metal"), ("twosided", "both"), ("checkerboard", "chk")):
+    for kind, name in (("dielectric", "glass"), ("roughconductor", "metal"), ("twosided", "both"), ("checkerboard", "chk")):
         assert f"type '{kind}' (id '{name}'" in message, name
     assert "'white'" not in message
     assert [s.name for s in scene.shapes] == [s.name for s in reference.shapes]
     assert tree_allclose(scene.params, reference.params, rtol=0, atol=0)
-    with pytest.raises(ValueError, match=r"bsdf type 'dielectric' \(id 'glass'"):
+    with pytest.raises(ValueError, match=r"bsdf type 'roughconductor' \(id 'metal'"):
         ds.load(used)
 
 

@@ -115,3 +115,106 @@ def test_other_shapes_record_no_sphere():
     d["box"] = {"type": "cube", "to_world": _T(translate((3.0, 0.0, 0.0)))}
     shapes = {s.name: s for s in _load(d).shapes}
     assert shapes["box"].sphere is None and shapes["ball"].sphere is not None
+
+
+# --------------------------------------------------------------------------- BSDFs in
+
+
+def test_conductor_of_material_none_is_a_mirror():
+    _assert_fields(_material({"type": "conductor"}), kr=1.0)  # "none" is Mitsuba's default
+    tinted = _material({"type": "conductor", "material": "none", "specular_reflectance": _rgb((0.9, 0.6, 0.3))})
+    _assert_fields(tinted, kr=(0.9, 0.6, 0.3))
+
+
+@pytest.mark.parametrize(
+    "props, shown",
+    [({"material": "Au"}, r"material 'Au'"), ({"eta": 2.0, "k": 3.0}, r"eta \[2.0, 2.0, 2.0\], k \[3.0, 3.0, 3.0\]")],
+    ids=["gold", "eta and k"],
+)
+def test_any_other_conductor_is_refused_by_name(props, shown):
+    with pytest.raises(ValueError, match=rf"bsdf type 'conductor' \(id 'metal'.*'ball'.*{shown}.*only material=\"none\""):
+        ds.load(_scene({"type": "conductor", "id": "metal", **props}))
+
+
+@pytest.mark.parametrize(
+    "props, ior",
+    [
+        ({"int_ior": "bk7"}, BK7 / AIR),
+        ({}, BK7 / AIR),  # Mitsuba's defaults: bk7 in air
+        ({"int_ior": "water", "ext_ior": "air"}, WATER / AIR),
+        ({"int_ior": 1.7, "ext_ior": 1.2}, 1.7 / 1.2),
+    ],
+    ids=["bk7", "default", "water", "numbers"],
+)
+def test_dielectric_is_fresnel_glass_of_int_over_ext_ior(props, ior):
+    _assert_fields(_material({"type": "dielectric", **props}), fresnel=True, kt=1.0, ior=ior)
+
+
+@pytest.mark.parametrize("kind", ["dielectric", "thindielectric"])
+@pytest.mark.parametrize("scaled", ["specular_reflectance", "specular_transmittance"])
+def test_scaled_dielectrics_are_refused_by_name(kind, scaled):
+    with pytest.raises(ValueError, match=rf"bsdf type '{kind}' \(id 'glass'.*{scaled} \[0.5, 0.5, 0.5\] != 1"):
+        ds.load(_scene({"type": kind, "id": "glass", scaled: 0.5}))
+    _material({"type": kind, scaled: 1.0})  # 1 is Mitsuba's default: no scaling, accepted
+
+
+@pytest.mark.parametrize(
+    "props, n", [({"int_ior": 1.5, "ext_ior": 1.0}, 1.5), ({"int_ior": "bk7"}, BK7 / AIR)], ids=["1.5", "bk7"]
+)
+def test_thindielectric_is_the_slab_at_normal_incidence(props, n):
+    assert _slab(1.5) == pytest.approx(2 * 0.04 / 1.04)  # R = 0.04 for n = 1.5, and R' = 2R / (1 + R)
+    slab = _slab(n)
+    _assert_fields(_material({"type": "thindielectric", **props}), kr=slab, kt=1.0 - slab, ior=1.0)
+
+
+def test_mask_scales_the_nested_phong_and_lets_the_rest_through():
+    phong = {"type": "phong", "diffuse_reflectance": _rgb((0.4, 0.2, 0.6)), "specular_reflectance": _rgb(0.2),
+             "ambient_reflectance": _rgb(0.1), "exponent": 30.0, "form": "modified"}
+    m = _material({"type": "mask", "opacity": 0.25, "material": phong})
+    _assert_fields(m, kd=(0.1, 0.05, 0.15), ks=0.05, ka=0.025, n=30.0, kt=0.75)
+    assert m.form == "modified"
+
+
+def test_mask_over_a_mirror_a_thin_slab_and_a_mask():
+    _assert_fields(_material({"type": "mask", "opacity": 0.25, "material": {"type": "conductor", "specular_reflectance": 0.8}}),
+                   kr=0.2, kt=0.75)
+    slab = _slab(1.5)
+    thin = {"type": "thindielectric", "int_ior": 1.5, "ext_ior": 1.0}
+    _assert_fields(_material({"type": "mask", "opacity": 0.25, "material": thin}),
+                   kr=0.25 * slab, kt=0.75 + 0.25 * (1.0 - slab))
+    inner = {"type": "mask", "opacity": 0.5, "material": {"type": "diffuse", "reflectance": 0.8}}
+    _assert_fields(_material({"type": "mask", "opacity": 0.5, "material": inner}), kd=0.2, ka=0.2, kt=0.5 + 0.5 * 0.5)
+
+
+def test_mask_refusals_name_the_plugins():
+    with pytest.raises(ValueError, match=r"bsdf type 'dielectric' \(id 'glass'.*inside bsdf type 'mask' \(id 'veil'"):
+        ds.load(_scene({"type": "mask", "id": "veil", "opacity": 0.5, "material": {"type": "dielectric", "id": "glass"}}))
+    with pytest.raises(ValueError, match=r"textured opacity.*texture type 'checkerboard'.*'veil'"):
+        ds.load(_scene({"type": "mask", "id": "veil", "opacity": {"type": "checkerboard"}, "material": {"type": "diffuse"}}))
+    with pytest.raises(ValueError, match=r"bsdf type 'mask' \(id 'veil'.*opacity \[0.25, 0.5, 0.75\] is not one number"):
+        ds.load(_scene({"type": "mask", "id": "veil", "opacity": _rgb((0.25, 0.5, 0.75)), "material": {"type": "diffuse"}}))
+
+
+def test_twosided_is_its_front_with_one_warning():
+    """Two shapes share one twosided diffuse: each gets the diffuse, and one warning names the twosided BSDF."""
+    both = {"type": "twosided", "id": "both", "material": {"type": "diffuse", "reflectance": _rgb(0.3)}}
+    d = {"type": "scene", "both": both, **_scene({"type": "ref", "id": "both"})}
+    d["box"] = {"type": "cube", "bsdf": {"type": "ref", "id": "both"}, "to_world": _T(translate((3.0, 0.0, 0.0)))}
+    with pytest.warns(UserWarning, match=r"1 twosided BSDF read as the front side only.*black.*'twosided' \(id 'both'") as got:
+        scene = ds.load(d)
+    assert len(got) == 1
+    for s in scene.shapes:
+        _assert_fields(s.material, kd=0.3, ka=0.3)
+
+
+def test_twosided_with_two_sides_says_the_back_is_ignored():
+    bsdf = {"type": "twosided", "id": "card", "front": {"type": "conductor"}, "back": {"type": "diffuse", "id": "paper"}}
+    with pytest.warns(UserWarning, match=r"'twosided' \(id 'card'.*its back side, bsdf type 'diffuse' \(id 'paper'.*ignored"):
+        (ball,) = ds.load(_scene(bsdf)).shapes
+    _assert_fields(ball.material, kr=1.0)
+
+
+@pytest.mark.parametrize("kind", ["roughconductor", "roughdielectric", "plastic"])
+def test_other_bsdfs_stay_refused_by_name(kind):
+    with pytest.raises(ValueError, match=rf"unsupported bsdf type '{kind}' \(id 'other'.*'ball'"):
+        ds.load(_scene({"type": kind, "id": "other"}))

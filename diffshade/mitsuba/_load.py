@@ -21,6 +21,28 @@ Mitsuba                      diffshade
                              vertex normals (``face_normals``: flat faces)
 ``diffuse`` (rho)            ``lambertian(rho)``
 ``phong`` (diffshade's)      ``Phong(kd, ks, n, ka, form=...)``
+``conductor``, material      a perfect mirror: ``Phong(kd=ka=ks=0, kr=specular_reflectance,
+``none`` (its default)       kt=0)``; any other material (``Au``, or ``eta``/``k``) is refused
+``dielectric``               ``Phong(kd=ka=ks=0, kr=0, kt=1, ior=int_ior/ext_ior,
+                             fresnel=True)``: reflected F, transmitted 1 - F at each angle
+                             (the ratio Mitsuba resolved, named materials such as ``bk7``
+                             included); ``specular_reflectance``/``_transmittance`` other
+                             than 1 are refused
+``thindielectric``           a thin slab, rays not bent: ``Phong(kd=ka=ks=0, kr=R',
+                             kt=1-R', ior=1)`` with ``R' = 2R/(1+R)`` the slab's total
+                             reflectance (inter-reflections summed) and ``R`` the Fresnel
+                             reflectance of ``int_ior/ext_ior`` at *normal incidence*:
+                             constants, an approximation Mitsuba does not make (it
+                             evaluates R per angle): for n = 1.5 it is 0.6 % below
+                             Mitsuba's R' at 20 deg, 3.5 % at 30, 12 % at 40
+``mask`` (opacity alpha)     the nested BSDF's material with ``ka, kd, ks, kr`` times alpha
+                             and ``kt = (1 - alpha) + alpha kt_nested``, ``ior = 1``: the
+                             seed's interpolated transparency. alpha one number (a texture
+                             is refused); a ``dielectric`` inside is refused
+``twosided``                 the nested (front) BSDF's material, with one warning per
+                             ``load``: diffshade's materials are one-sided, so pixels that
+                             see a face's back (``GBuffer.front`` false) are black where
+                             Mitsuba shades them with the same (or the back) BSDF
 ``point`` (I_m)              ``PointLight(I_p = I_m / pi)``, inverse square
 ``attenuated_point``         ``PointLight(I_m / pi, Attenuation(c, l, q))``
 ``spot`` (I_m)               ``SpotLight(I_m / pi, profile="mitsuba")``
@@ -64,6 +86,7 @@ from ..scene import AmbientLight, AreaLight, Attenuation, DirectionalLight, Mesh
 from ..scene import Phong, lambertian
 from ..scene import Scene, Shape
 from ..scene import DEFAULT_SPHERE_LEVEL
+from .._numerics import fresnel_dielectric
 from ._plugins import register
 
 __all__ = ["load", "LOAD_VARIANT", "SHAPE_TYPES", "BSDF_TYPES", "EMITTER_TYPES", "SENSOR_TYPES"]
@@ -76,7 +99,7 @@ LOAD_VARIANT = "scalar_rgb"
 
 #: Plugin types ``load`` understands, by kind. ``area`` only on a ``rectangle``.
 SHAPE_TYPES = ("sphere", "rectangle", "cube", "obj", "ply")
-BSDF_TYPES = ("diffuse", "phong")
+BSDF_TYPES = ("diffuse", "phong", "conductor", "dielectric", "thindielectric", "mask", "twosided")
 EMITTER_TYPES = ("point", "attenuated_point", "spot", "directional", "constant", "area")
 
 #: The shapes an ``area`` emitter may sit on: a ``rectangle`` or an obj/ply quad (an ``AreaLight``,
@@ -99,6 +122,11 @@ _CLASS_KINDS = {
     "Sphere": "sphere",
     "SmoothDiffuse": "diffuse",
     "PhongBSDF": "phong",
+    "SmoothConductor": "conductor",
+    "SmoothDielectric": "dielectric",
+    "ThinDielectric": "thindielectric",
+    "MaskBSDF": "mask",
+    "TwoSidedBRDF": "twosided",
     "PointLight": "point",
     "AttenuatedPointEmitter": "attenuated_point",
     "SpotLight": "spot",
@@ -159,7 +187,7 @@ def load(
       see only the samples inside the image).
     - Exactly one ``perspective`` sensor is required.
     - A top-level declaration that no shape, emitter or sensor uses (a
-      ``dielectric`` declared by id and never referenced, say) is ignored with
+      ``roughconductor`` declared by id and never referenced, say) is ignored with
       a warning naming it, even where diffshade does not model its type.
 
     Args:
@@ -291,6 +319,23 @@ def _rgb(value) -> np.ndarray:
     if v.size != 3:
         raise ValueError(f"expected an RGB colour, got {v.size} values")
     return v
+
+
+def _nested_bsdfs(mi, obj) -> dict:
+    """The BSDFs that Mitsuba object ``obj`` holds, by property name (``nested_bsdf``, ``brdf_0``, ...), from ``traverse``."""
+
+    class Collect(mi.TraversalCallback):
+        def __init__(self):
+            super().__init__()
+            self.found = {}
+
+        def put(self, name, value, flags):
+            if isinstance(value, mi.BSDF):
+                self.found[name] = value
+
+    collect = Collect()
+    obj.traverse(collect)
+    return collect.found
 
 
 def _matrix(transform) -> np.ndarray:
@@ -483,11 +528,6 @@ class _Graph:
                 if plugin not in SHAPE_TYPES:
                     raise ValueError(f"unsupported {self.describe(k)}; diffshade understands shapes {SHAPE_TYPES}")
             elif t == O.BSDF:
-                if plugin == "twosided":
-                    raise ValueError(
-                        f"unsupported {self.describe(k)}: diffshade's materials are one-sided like Mitsuba's "
-                        "diffuse; use the BSDF itself and face the shape towards the light"
-                    )
                 if plugin not in BSDF_TYPES:
                     raise ValueError(f"unsupported {self.describe(k)}; diffshade understands BSDFs {BSDF_TYPES}")
             elif t == O.Emitter:
@@ -531,6 +571,7 @@ class _Converter:
         self.sphere_level, self.rectangle_resolution = sphere_level, rectangle_resolution
         self.area_samples = area_samples
         self.area_lights = {}  # emitter .ptr -> AreaLight (made with its rectangle)
+        self.twosided = {}  # descriptions of the twosided BSDFs read (an ordered set), for one warning
 
     def describe(self, obj, kind_word) -> str:
         k = self.graph.node_of(obj)
@@ -568,6 +609,15 @@ class _Converter:
                 raise ValueError(f"{what}: {e}") from e
             material = self.material(obj.bsdf(), obj)
             out.append(Shape(mesh, material, name=name, sphere=sphere))
+        if self.twosided:
+            warnings.warn(
+                f"{self.graph.label}: {len(self.twosided)} twosided BSDF{'s' if len(self.twosided) > 1 else ''} "
+                "read as the front side only: diffshade's materials are one-sided, so pixels that see the back "
+                "of a face are black (GBuffer.front), where Mitsuba shades them with the nested BSDF "
+                "(the back one, if it has two): "
+                + "; ".join(self.twosided),
+                stacklevel=5,
+            )
         if not out:
             raise ValueError(f"{self.graph.label} has no shapes; a diffshade Scene needs at least one")
         return out
@@ -640,25 +690,96 @@ class _Converter:
     # -- materials ---------------------------------------------------------
 
     def material(self, bsdf, shape) -> Phong:
+        """The material of Mitsuba BSDF ``bsdf`` on ``shape`` (the module docstring's table)."""
         if bsdf is None:  # Mitsuba always sets one; keep its documented default should that change
             return lambertian(0.5)
         kind = self.graph.kind_of(bsdf)
         what = self.describe(bsdf, "bsdf")
-        if kind == "diffuse":
-            return lambertian(self.value(bsdf, "reflectance", "bsdf"))
-        if kind == "phong":
-            p = self.mi.traverse(bsdf)
-            try:
-                return Phong(
-                    kd=_rgb(p["diffuse_reflectance"]),
-                    ks=_rgb(p["specular_reflectance"]),
-                    n=float(_floats(p["exponent"])[0]),
-                    ka=_rgb(p["ambient_reflectance"]),
-                    form=str(bsdf.form),
+        if kind not in BSDF_TYPES:
+            raise ValueError(f"unsupported {what}; diffshade understands BSDFs {BSDF_TYPES}")
+        return getattr(self, f"bsdf_{kind}")(bsdf, shape, what)
+
+    def phong(self, shape, what, **fields) -> Phong:
+        """``Phong(**fields)``; its errors (a negative reflectance, say) name the BSDF and the shape."""
+        try:
+            return Phong(**fields)
+        except ValueError as e:
+            raise ValueError(f"{what} on shape {self.user_id(shape)!r}: {e}") from e
+
+    def bsdf_diffuse(self, bsdf, shape, what) -> Phong:
+        return lambertian(self.value(bsdf, "reflectance", "bsdf"))
+
+    def bsdf_phong(self, bsdf, shape, what) -> Phong:
+        p = self.mi.traverse(bsdf)
+        return self.phong(
+            shape,
+            what,
+            kd=_rgb(p["diffuse_reflectance"]),
+            ks=_rgb(p["specular_reflectance"]),
+            n=float(_floats(p["exponent"])[0]),
+            ka=_rgb(p["ambient_reflectance"]),
+            form=str(bsdf.form),
+        )
+
+    def bsdf_conductor(self, bsdf, shape, what) -> Phong:
+        # Mitsuba's material "none" is eta = 0, k = 1: reflectance 1 at every angle (a perfect mirror)
+        eta, k = self.value(bsdf, "eta", "bsdf"), self.value(bsdf, "k", "bsdf")
+        if np.any(eta != 0.0) or np.any(k != 1.0):
+            node = self.graph.node_of(bsdf)
+            props = self.graph.nodes[node].props if node is not None else None
+            preset = f"material {props['material']!r}, " if props is not None and "material" in props.keys() else ""
+            raise ValueError(
+                f"unsupported {what} ({preset}eta {eta.tolist()}, k {k.tolist()}): diffshade supports only "
+                'material="none", a perfect mirror (its reflectance is specular_reflectance at every angle)'
+            )
+        kr = self.value(bsdf, "specular_reflectance", "bsdf")
+        return self.phong(shape, what, kd=0.0, ka=0.0, ks=0.0, kr=kr, kt=0.0)
+
+    def bsdf_dielectric(self, bsdf, shape, what) -> Phong:
+        return self.phong(shape, what, kd=0.0, ka=0.0, ks=0.0, kr=0.0, kt=1.0, ior=self.eta(bsdf, what), fresnel=True)
+
+    def bsdf_thindielectric(self, bsdf, shape, what) -> Phong:
+        r = float(fresnel_dielectric(1.0, self.eta(bsdf, what)))  # normal incidence
+        slab = 2.0 * r / (1.0 + r)  # R + (1 - R)^2 R / (1 - R^2): both faces, inter-reflections summed
+        return self.phong(shape, what, kd=0.0, ka=0.0, ks=0.0, kr=slab, kt=1.0 - slab, ior=1.0, fresnel=False)
+
+    def eta(self, bsdf, what) -> float:
+        """``int_ior / ext_ior`` of a (thin) dielectric as Mitsuba resolved it; scaled reflection or transmission refused."""
+        p = self.mi.traverse(bsdf)
+        for name in ("specular_reflectance", "specular_transmittance"):
+            key = f"{name}.value"
+            if key in p.keys() and np.any(_rgb(p[key]) != 1.0):
+                raise ValueError(
+                    f"unsupported {what}: {name} {_rgb(p[key]).tolist()} != 1; diffshade's dielectrics reflect "
+                    "and transmit what Fresnel's equations give, unscaled"
                 )
-            except ValueError as e:
-                raise ValueError(f"{what} on shape {self.user_id(shape)!r}: {e}") from e
-        raise ValueError(f"unsupported {what}; diffshade understands BSDFs {BSDF_TYPES}")
+        return float(_floats(p["eta"])[0])
+
+    def bsdf_mask(self, bsdf, shape, what) -> Phong:
+        alpha = self.value(bsdf, "opacity", "bsdf")
+        if np.ptp(alpha) != 0.0:
+            raise ValueError(f"unsupported {what}: opacity {alpha.tolist()} is not one number")
+        a = float(alpha[0])
+        nested = _nested_bsdfs(self.mi, bsdf)["nested_bsdf"]
+        inner = self.material(nested, shape)
+        if inner.fresnel or float(inner.ior) != 1.0:
+            raise ValueError(
+                f"unsupported {self.describe(nested, 'bsdf')} inside {what}: a partly opaque dielectric has no "
+                "diffshade material (the mask's transparency does not bend rays, the dielectric's does)"
+            )
+        m = {f: np.asarray(getattr(inner, f), dtype=np.float64) for f in ("ka", "kd", "ks", "kr", "kt")}
+        return self.phong(
+            shape, what, kd=a * m["kd"], ka=a * m["ka"], ks=a * m["ks"], n=float(inner.n), form=inner.form,
+            kr=a * m["kr"], kt=(1.0 - a) + a * m["kt"], ior=1.0, fresnel=False,
+        )  # fmt: skip
+
+    def bsdf_twosided(self, bsdf, shape, what) -> Phong:
+        nested = _nested_bsdfs(self.mi, bsdf)
+        front, back = nested["brdf_0"], nested.get("brdf_1")
+        if back is not None and back.ptr != front.ptr:
+            what += f" (its back side, {self.describe(back, 'bsdf')}, ignored)"
+        self.twosided[what] = None
+        return self.material(front, shape)
 
     def value(self, obj, name, kind_word) -> np.ndarray:
         """A constant colour property (``<name>.value`` in ``mi.traverse``) as RGB, else a clear error."""
