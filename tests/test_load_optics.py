@@ -218,3 +218,88 @@ def test_twosided_with_two_sides_says_the_back_is_ignored():
 def test_other_bsdfs_stay_refused_by_name(kind):
     with pytest.raises(ValueError, match=rf"unsupported bsdf type '{kind}' \(id 'other'.*'ball'"):
         ds.load(_scene({"type": kind, "id": "other"}))
+
+
+# --------------------------------------------------------------------------- the way back
+
+
+def _export(bsdf):
+    """``to_mitsuba`` of the loaded sphere scene, in scalar_rgb: (the loaded scene, its dict)."""
+    scene = _load(_scene(bsdf, center=[0.25, -0.5, 0.0], radius=0.75))
+    return scene, ds.mitsuba.to_mitsuba(scene, variant="scalar_rgb")
+
+
+ROUND_TRIPS = {
+    "mirror": ({"type": "conductor", "specular_reflectance": _rgb((0.9, 0.6, 0.3))}, "conductor"),
+    "bk7": ({"type": "dielectric", "int_ior": "bk7"}, "dielectric"),
+    "water": ({"type": "dielectric", "int_ior": "water", "ext_ior": 1.0}, "dielectric"),
+    "thin slab": ({"type": "thindielectric", "int_ior": 1.5, "ext_ior": 1.0}, "mask"),
+    "masked phong": ({"type": "mask", "opacity": 0.3, "material": {
+        "type": "phong", "diffuse_reflectance": _rgb((0.4, 0.2, 0.6)), "specular_reflectance": _rgb(0.2),
+        "exponent": 30.0, "form": "blinn"}}, "mask"),
+    "masked mirror": ({"type": "mask", "opacity": 0.3, "material": {"type": "conductor"}}, "mask"),
+    "masked diffuse": ({"type": "mask", "opacity": 0.6, "material": {"type": "diffuse", "reflectance": 0.5}}, "mask"),
+    "invisible": ({"type": "mask", "opacity": 0.0, "material": {"type": "diffuse"}}, "mask"),
+}
+
+
+@pytest.mark.parametrize("case", list(ROUND_TRIPS))
+def test_export_then_load_gives_the_fields_back(case):
+    bsdf, written = ROUND_TRIPS[case]
+    scene, d = _export(bsdf)
+    assert d["ball"]["type"] == "sphere" and d["ball"]["bsdf"]["type"] == written
+    (ball,) = scene.shapes
+    (back,) = _load(d).shapes
+    m, b = ball.material, back.material
+    assert (b.fresnel, b.form) == (m.fresnel, m.form)
+    for name in FIELDS:
+        np.testing.assert_allclose(np.asarray(getattr(b, name)), np.asarray(getattr(m, name)), rtol=RTOL, atol=ATOL, err_msg=name)
+    np.testing.assert_array_equal(back.sphere[0], (0.25, -0.5, 0.0))
+    assert back.sphere[1] == 0.75
+
+
+def test_export_writes_the_analytic_sphere():
+    scene, d = _export({"type": "diffuse"})
+    assert d["ball"]["center"] == [0.25, -0.5, 0.0] and d["ball"]["radius"] == 0.75
+    (ball,) = scene.shapes
+    # the mesh is the loader's icosphere of that sphere: load tessellates it again the same way
+    (back,) = _load(d).shapes
+    reference = icosphere((0.25, -0.5, 0.0), 0.75, level=ds.scenes.DEFAULT_SPHERE_LEVEL)
+    np.testing.assert_allclose(back.mesh.vertices, reference.vertices, atol=1e-6)
+    np.testing.assert_allclose(ball.mesh.vertices, reference.vertices, atol=1e-6)
+
+
+def test_an_emitting_sphere_keeps_its_mesh():
+    """A sphere carrying an area emitter is a MeshAreaLight of its triangles: the export writes those triangles."""
+    d = _scene({"type": "diffuse"}, center=[0.0, 0.0, 0.0], radius=0.5)
+    d["ball"]["emitter"] = {"type": "area", "radiance": _rgb(2.0)}
+    scene = _load(d)
+    out = ds.mitsuba.to_mitsuba(scene, variant="scalar_rgb")
+    assert isinstance(out["ball"], mi.Mesh)
+    assert out["ball"].face_count() == scene.shapes[0].mesh.num_faces
+
+
+def _sphere_scene(material):
+    camera = ds.Camera.look_at((0.0, 0.0, 5.0), (0.0, 0.0, 0.0), fov=30.0, width=8, height=8)
+    shape = ds.Shape(icosphere(level=1), material, name="ball", sphere=(np.zeros(3), 1.0))
+    return ds.Scene(camera, [shape])
+
+
+@pytest.mark.parametrize(
+    "material, says",
+    [
+        (dict(kd=0.5, kr=0.5), r"mirror \(kr\) with a diffuse"),
+        (dict(kd=0.0, ks=0.0, kt=0.5, fresnel=True, ior=1.5), r"fresnel=True with kt \[0.5, 0.5, 0.5\]"),
+        (dict(kd=0.0, ks=0.0, kt=1.0, kr=0.0, ka=0.2, fresnel=True, ior=1.5), r"non-zero ka"),
+        (dict(kd=0.0, ks=0.0, kt=0.5, ior=1.5), r"bends rays \(ior 1.5\) with constant kt"),
+        (dict(kd=0.2, kt=(0.2, 0.5, 0.5)), r"kt \[0.2, 0.5, 0.5\]; Mitsuba's mask takes one opacity"),
+        (dict(kd=0.0, ks=0.0, kr=0.3, fresnel=True, ior=1.5), r"opaque with fresnel=True and kr != 0"),
+        (dict(kd=0.2, kt=1.0), r"kt = 1 and reflects as well"),
+    ],
+    ids=["mirror and diffuse", "fresnel kt 0.5", "fresnel with ambient", "constant bending", "rgb kt", "opaque fresnel mirror",
+         "kt 1 and diffuse"],
+)
+def test_export_refuses_what_mitsuba_cannot_express_naming_the_shape(material, says):
+    scene = _sphere_scene(ds.Phong(**material))
+    with pytest.raises(ValueError, match=rf"scene.shapes\[0\].material \(shape 'ball'\).*{says}"):
+        ds.mitsuba.to_mitsuba(scene, variant="scalar_rgb")

@@ -2,7 +2,10 @@
 
 ``to_mitsuba(scene)`` is the way back of ``load``: meshes become ``mi.Mesh``
 objects of diffshade's own vertices, faces and normals (so Mitsuba renders the
-same tessellation), materials ``diffuse`` or diffshade's ``phong``, lights the
+same tessellation), except that a shape recording an analytic sphere
+(``Shape.sphere``, as ``load`` makes of Mitsuba's ``sphere``) becomes that
+sphere; materials ``diffuse``, diffshade's ``phong``, ``conductor``,
+``dielectric`` or a ``mask`` over one of the first three; lights the
 Mitsuba emitters of DESIGN.md's units (``I_m = pi I_p``, ``E = pi I_p``,
 ``L = I_a``, ``L_e`` kept), the camera a ``perspective`` sensor with the
 camera's reconstruction filter, and the integrator ``direct``.
@@ -57,10 +60,32 @@ def to_mitsuba(scene: Scene, variant: str = REFERENCE_VARIANT) -> dict:
 
     - Shapes: ``mi.Mesh`` objects (built in ``variant``, so load the dict in the
       same variant) of the shape's vertices, faces and vertex normals, keyed by
-      the shape's name (``shape_<k>`` if it has none).
-    - Materials: ``diffuse`` (reflectance k_d) when k_s = 0 and k_a = k_d, else
-      diffshade's ``phong`` with every property (its ``ambient_reflectance`` is
-      only read back by ``load``: Mitsuba has no ambient term).
+      the shape's name (``shape_<k>`` if it has none). A shape with
+      ``Shape.sphere`` set is Mitsuba's analytic ``sphere`` (``center``,
+      ``radius``) instead, so Mitsuba renders the exact sphere, not the
+      tessellation (``load`` tessellates it again at its ``sphere_level``);
+      one that carries a ``MeshAreaLight`` keeps its mesh, the light's triangles.
+    - Materials, by what their values do (a field that changes nothing, such
+      as ``ior`` of an opaque material, is not written):
+
+      - opaque (kt = 0), no mirror (kr = 0): ``diffuse`` (reflectance k_d) when
+        k_s = 0 and k_a = k_d, else diffshade's ``phong`` with every property
+        (its ``ambient_reflectance`` is only read back by ``load``: Mitsuba
+        has no ambient term);
+      - a mirror and nothing else (kr != 0, ka = kd = ks = kt = 0, fresnel
+        False): ``conductor`` of material ``none``, ``specular_reflectance`` kr;
+      - fresnel=True, kt = 1, ka = kd = ks = kr = 0: ``dielectric`` with
+        ``int_ior`` = ior, ``ext_ior`` = 1;
+      - fresnel=False, ior = 1, kt one number in (0, 1]: ``mask`` of opacity
+        alpha = 1 - kt over the opaque BSDF (the first two rules) of ka, kd,
+        ks, kr divided by alpha (a black ``diffuse`` for alpha = 0), ``load``'s
+        mask rule inverted. A ``thindielectric`` that ``load`` read (kr = R',
+        kt = 1 - R') is written so, a mask of opacity R' over a mirror: what
+        diffshade renders, not Mitsuba's per-angle thin slab.
+
+      Anything else (a mirror with a diffuse part, a Fresnel surface with
+      kt != 1, constant transmission that bends rays, an RGB kt) is a
+      ``ValueError`` naming the shape and what cannot be written.
     - Lights, keyed ``light_<k>`` (k the index in ``scene.lights``): ``point``
       (I_m = pi I_p) or ``attenuated_point`` when the attenuation is not the
       inverse square; ``spot`` (profile ``"mitsuba"`` only); ``directional``
@@ -81,8 +106,8 @@ def to_mitsuba(scene: Scene, variant: str = REFERENCE_VARIANT) -> dict:
 
     Raises ValueError for what Mitsuba cannot express: a ``DepthCue``, a spot
     light with the ``"warn"`` profile or a non-inverse-square attenuation, an
-    area light whose named shape is not its parallelogram, a traced (JAX
-    tracer) value.
+    area light whose named shape is not its parallelogram, a material the
+    rules above do not cover, a traced (JAX tracer) value.
     """
     _check_scene(scene)
     register(variant)
@@ -257,7 +282,7 @@ def _scene_dict(mi, scene, *, lights, ambient=False, ambient_pass=False, spp=64,
             emitting[names[light.shape]] = k
 
     for k, shape in enumerate(scene.shapes):
-        bsdf = _bsdf(shape.material, k, ambient_pass)
+        bsdf = _bsdf(shape, k, ambient_pass)
         if k in emitting and isinstance(scene.lights[emitting[k]], MeshAreaLight):  # the shape's own mesh emits
             j = emitting[k]
             _check_mesh_coincides(shape, scene.lights[j], k, j)
@@ -271,6 +296,8 @@ def _scene_dict(mi, scene, *, lights, ambient=False, ambient_pass=False, spp=64,
             if j in lights:
                 entry["emitter"] = _area_emitter(light, j)
             d[shape_keys[k]] = entry
+        elif shape.sphere is not None:
+            d[shape_keys[k]] = _sphere(shape, k, bsdf)
         else:
             d[shape_keys[k]] = _mesh(mi, shape.mesh, shape_keys[k], bsdf)
 
@@ -332,14 +359,58 @@ def _rfilter(rfilter):
     return {"type": "gaussian", "stddev": float(rfilter.stddev)}
 
 
-def _bsdf(material, k, ambient_pass):
-    """The Mitsuba BSDF dict of a diffshade material (``diffuse(k_a)`` in the ambient pass)."""
+def _bsdf(shape, k, ambient_pass):
+    """The Mitsuba BSDF dict of a shape's material (``diffuse(k_a)`` in the ambient pass); ``to_mitsuba`` lists the rules."""
+    material = shape.material
     if not isinstance(material, Phong):
         raise ValueError(f"scene.shapes[{k}].material is a {type(material).__name__}; to_mitsuba knows Phong materials")
     where = f"scene.shapes[{k}].material"
-    ka, kd, ks = (_values(getattr(material, f), f"{where}.{f}") for f in ("ka", "kd", "ks"))
+    f = {name: _values(getattr(material, name), f"{where}.{name}") for name in ("ka", "kd", "ks", "kr", "kt")}
     if ambient_pass:
-        return {"type": "diffuse", "reflectance": _rgb(ka, f"{where}.ka")}
+        return {"type": "diffuse", "reflectance": _rgb(f["ka"], f"{where}.ka")}
+    what = f"{where} (shape {shape.name!r})"
+    kt, ior = f["kt"], float(_values(material.ior, f"{where}.ior"))
+    if np.all(kt == 0.0):  # opaque: ior changes nothing, and fresnel only what a mirror ray carries
+        if material.fresnel and np.any(f["kr"] != 0.0):
+            raise ValueError(
+                f"to_mitsuba: {what} is opaque with fresnel=True and kr != 0, a Fresnel-weighted mirror; "
+                "no Mitsuba BSDF is that (fresnel=False makes it a conductor of reflectance kr)"
+            )
+        return _opaque(f, material, what, where)
+    if material.fresnel:
+        others = [name for name in ("ka", "kd", "ks", "kr") if np.any(f[name] != 0.0)]
+        if not np.all(kt == 1.0) or others:
+            raise ValueError(
+                f"to_mitsuba: {what} has fresnel=True with kt {kt.tolist()}"
+                + (f" and non-zero {', '.join(others)}" if others else "")
+                + "; Mitsuba's dielectric is fresnel=True with kt = 1 and ka = kd = ks = kr = 0 only"
+            )
+        return {"type": "dielectric", "int_ior": ior, "ext_ior": 1.0}
+    # transparent with constant weights: Mitsuba's mask over an opaque BSDF of the values scaled back by 1/alpha
+    if ior != 1.0:
+        raise ValueError(f"to_mitsuba: {what} bends rays (ior {ior}) with constant kt, not Fresnel's; no Mitsuba BSDF does that")
+    if np.ptp(kt) != 0.0 or kt[0] > 1.0:
+        raise ValueError(f"to_mitsuba: {what} has kt {kt.tolist()}; Mitsuba's mask takes one opacity 1 - kt in [0, 1]")
+    alpha = 1.0 - float(kt[0])
+    if alpha == 0.0:  # nothing but the see-through part: any nested BSDF of reflectance 0 will do
+        if any(np.any(f[name] != 0.0) for name in ("ka", "kd", "ks", "kr")):
+            raise ValueError(f"to_mitsuba: {what} has kt = 1 and reflects as well: it returns more light than it receives")
+        nested = {"type": "diffuse", "reflectance": _rgb(0.0, "black")}
+    else:
+        nested = _opaque({name: v / alpha for name, v in f.items()}, material, what, where)
+    return {"type": "mask", "opacity": alpha, "material": nested}
+
+
+def _opaque(f, material, what, where):
+    """The BSDF of opaque values ``f`` (ka, kd, ks, kr): ``conductor`` (a mirror), ``diffuse`` or diffshade's ``phong``."""
+    ka, kd, ks, kr = f["ka"], f["kd"], f["ks"], f["kr"]
+    if np.any(kr != 0.0):
+        if np.any(ka != 0.0) or np.any(kd != 0.0) or np.any(ks != 0.0):
+            raise ValueError(
+                f"to_mitsuba: {what} is a mirror (kr) with a diffuse, specular or ambient part as well; "
+                "no single Mitsuba BSDF is both (the conductor mirrors only)"
+            )
+        return {"type": "conductor", "material": "none", "specular_reflectance": _rgb(kr, f"{where}.kr")}
     if np.all(ks == 0.0) and np.array_equal(ka, kd):
         return {"type": "diffuse", "reflectance": _rgb(kd, f"{where}.kd")}
     return {
@@ -349,6 +420,17 @@ def _bsdf(material, k, ambient_pass):
         "ambient_reflectance": _rgb(ka, f"{where}.ka"),
         "exponent": float(_values(material.n, f"{where}.n")),
         "form": material.form,
+    }
+
+
+def _sphere(shape, k, bsdf):
+    """Mitsuba's analytic ``sphere`` of a shape whose mesh tessellates one (``Shape.sphere``)."""
+    centre, radius = shape.sphere
+    return {
+        "type": "sphere",
+        "center": [float(x) for x in _values(centre, f"scene.shapes[{k}].sphere centre")],
+        "radius": float(_values(radius, f"scene.shapes[{k}].sphere radius")),
+        "bsdf": bsdf,
     }
 
 
