@@ -120,6 +120,7 @@ def pytest_terminal_summary(terminalreporter, config):
 LONGEST_FIRST = (
     "tests/test_radiosity_render.py",
     "tests/test_mitsuba.py",
+    "tests/test_raytrace.py",
     "tests/test_fit.py",
     "tests/test_area_light.py",
     "tests/test_radiosity_solve.py",

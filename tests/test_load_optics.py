@@ -258,8 +258,13 @@ def test_export_then_load_gives_the_fields_back(case):
     assert back.sphere[1] == 0.75
 
 
-def test_export_writes_the_analytic_sphere():
+def test_an_opaque_sphere_exports_the_tessellation_the_rasterizer_draws():
     scene, d = _export({"type": "diffuse"})
+    assert isinstance(d["ball"], mi.Mesh) and d["ball"].face_count() == scene.shapes[0].mesh.num_faces
+
+
+def test_export_writes_the_analytic_sphere():
+    scene, d = _export({"type": "conductor"})
     assert d["ball"]["center"] == [0.25, -0.5, 0.0] and d["ball"]["radius"] == 0.75
     (ball,) = scene.shapes
     # the mesh is the loader's icosphere of that sphere: load tessellates it again the same way

@@ -2,9 +2,10 @@
 
 ``to_mitsuba(scene)`` is the way back of ``load``: meshes become ``mi.Mesh``
 objects of diffshade's own vertices, faces and normals (so Mitsuba renders the
-same tessellation), except that a shape recording an analytic sphere
-(``Shape.sphere``, as ``load`` makes of Mitsuba's ``sphere``) becomes that
-sphere; materials ``diffuse``, diffshade's ``phong``, ``conductor``,
+same tessellation), except that a mirror or transparent shape recording an
+analytic sphere (``Shape.sphere``, as ``load`` makes of Mitsuba's ``sphere``)
+becomes that sphere, which is what the ray tracer intersects (an opaque one
+keeps the tessellation the rasterizer draws); materials ``diffuse``, diffshade's ``phong``, ``conductor``,
 ``dielectric`` or a ``mask`` over one of the first three; lights the
 Mitsuba emitters of DESIGN.md's units (``I_m = pi I_p``, ``E = pi I_p``,
 ``L = I_a``, ``L_e`` kept), the camera a ``perspective`` sensor with the
@@ -61,9 +62,11 @@ def to_mitsuba(scene: Scene, variant: str = REFERENCE_VARIANT) -> dict:
     - Shapes: ``mi.Mesh`` objects (built in ``variant``, so load the dict in the
       same variant) of the shape's vertices, faces and vertex normals, keyed by
       the shape's name (``shape_<k>`` if it has none). A shape with
-      ``Shape.sphere`` set is Mitsuba's analytic ``sphere`` (``center``,
-      ``radius``) instead, so Mitsuba renders the exact sphere, not the
-      tessellation (``load`` tessellates it again at its ``sphere_level``);
+      ``Shape.sphere`` set whose material reflects or transmits (``kr``,
+      ``kt``) is Mitsuba's analytic ``sphere`` (``center``, ``radius``)
+      instead, so Mitsuba renders the exact sphere the ray tracer intersects
+      (``load`` tessellates it again at its ``sphere_level``); an opaque one
+      keeps the tessellation the rasterizer draws;
       one that carries a ``MeshAreaLight`` keeps its mesh, the light's triangles.
     - Materials, by what their values do (a field that changes nothing, such
       as ``ior`` of an opaque material, is not written):
@@ -296,8 +299,8 @@ def _scene_dict(mi, scene, *, lights, ambient=False, ambient_pass=False, spp=64,
             if j in lights:
                 entry["emitter"] = _area_emitter(light, j)
             d[shape_keys[k]] = entry
-        elif shape.sphere is not None:
-            d[shape_keys[k]] = _sphere(shape, k, bsdf)
+        elif shape.sphere is not None and (shape.material.has_reflection or shape.material.has_transmission):
+            d[shape_keys[k]] = _sphere(shape, k, bsdf)  # what the ray tracer intersects
         else:
             d[shape_keys[k]] = _mesh(mi, shape.mesh, shape_keys[k], bsdf)
 
