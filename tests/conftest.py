@@ -121,6 +121,7 @@ LONGEST_FIRST = (
     "tests/test_radiosity_render.py",
     "tests/test_mitsuba.py",
     "tests/test_raytrace.py",
+    "tests/test_raytrace_fit.py",
     "tests/test_fit.py",
     "tests/test_area_light.py",
     "tests/test_radiosity_solve.py",

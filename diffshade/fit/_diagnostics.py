@@ -38,6 +38,9 @@ HINTS = {
     "kd": "no light reaches the fitted pixels",
     "intensity": "the light reaches none of the fitted pixels",
     "attenuation": "the light reaches none of the fitted pixels",
+    "kr": "no fitted pixel sees a mirror ray of this material (method='raytrace'), or what it reflects is black",
+    "kt": "no fitted pixel sees through this material (method='raytrace'), or what is behind it is black",
+    "ior": "no fitted pixel sees a ray refracted or Fresnel-weighted by this material (method='raytrace')",
 }
 
 #: Two values whose relative weights in a null direction agree to this are a product or a ratio.

@@ -96,6 +96,7 @@ radiosity/ (its ``prepare``), scene/ (``ShadingParams``), io/ (masks), cli/
 
 from __future__ import annotations
 
+import contextvars
 import functools
 import time
 import warnings
@@ -108,10 +109,12 @@ import numpy as np
 from .._validate import positive_int, positive_number, shading_dtype
 from .._xla import device_array, enable_compilation_cache
 from ..radiosity import prepare as prepare_radiosity
+from ..raytrace import prepare as prepare_raytrace
 from ..render import cast_floats, prepare, radiosity_display
 from ..scene import Scene
 from ._diagnostics import bound_sentences, diagnostics
 from ._loop import Pieces, Solver, Solve, solve, solver_from
+from ._names import RAYTRACE_FIELDS
 from ._problem import Data, Spec, fitted_values, pixel_data
 from ._result import FitResult
 from ._start import column_scale, linear_columns, linear_coordinates, scan_pixels, scan_start
@@ -180,13 +183,21 @@ def _renderers(opts: _Options, method, shading, supersample, backend, method_opt
         if "rfilter" in options:
             raise TypeError("fit got rfilter both as an argument and in method_options")
         options["rfilter"] = rfilter
+    traced = [n for n in opts.params if n.rpartition(".")[2] in RAYTRACE_FIELDS]
+    if traced and method != "raytrace":
+        raise ValueError(f"fit: {traced} are ray-tracing values (mirrors, glass): fit them with method='raytrace'")
     if method == "raster":
         return [
             prepare(s, shading=shading or "phong", supersample=supersample, fitted=tuple(opts.params), dtype=opts.dtype, backend=backend, **options)
             for s in opts.scenes
         ]
+    if method == "raytrace":
+        if shading not in (None, "phong"):
+            raise ValueError(f"fit(method='raytrace') shades every ray's hit (phong); got shading={shading!r}")
+        return [prepare_raytrace(s, supersample=supersample, fitted=tuple(opts.params), dtype=opts.dtype, backend=backend,
+                                 **options) for s in opts.scenes]
     if method != "radiosity":
-        raise ValueError(f"fit method must be 'raster' or 'radiosity', got {method!r}")
+        raise ValueError(f"fit method must be 'raster', 'raytrace' or 'radiosity', got {method!r}")
     display = radiosity_display(shading)
     bad = [n for n in opts.params if n.rpartition(".")[2] not in ("kd", "intensity")]
     if bad:
@@ -195,6 +206,79 @@ def _renderers(opts: _Options, method, shading, supersample, backend, method_opt
         prepare_radiosity(s, **display, supersample=supersample, dtype=opts.dtype, backend=backend, **options)
         for s in opts.scenes
     ]
+
+
+#: How many times a ray-traced fit traces its tree again, at the optimum, when the structure changed there.
+MAX_RETRACES = 3
+_RETRACES = contextvars.ContextVar("diffshade_fit_retraces", default=0)
+
+
+#: ``_straddling`` probes the tree this many standard errors on either side of the optimum.
+STRADDLE_SIGMAS = 3.0
+
+
+def _straddling(spec: Spec, data: Data, xi_opt, xi0, found, dtype) -> list:
+    """Per scene, the fitted pixels whose ray tree changes within reach of the optimum: bool ``(pixels,)``.
+
+    Reach: along each coordinate, ``max(STRADDLE_SIGMAS stderr, |optimum - start|)``
+    on either side of the optimum (within its range), and the optimum itself: a
+    neighbourhood that holds the true value, so that a pixel whose tree is the
+    same all over it is one whose value the tree traced here models right.
+    """
+    xi_opt, xi0 = np.asarray(xi_opt, np.float64), np.asarray(xi0, np.float64)
+    sigma = [np.broadcast_to(np.asarray(found.stderr[v.name], np.float64).reshape(-1), (v.size,)) if np.size(found.stderr[v.name]) in (1, v.size)
+             else np.zeros(v.size) for v in spec.values]
+    sigma = np.nan_to_num(np.concatenate(sigma), nan=0.0, posinf=0.0)
+    reach = np.maximum(STRADDLE_SIGMAS * sigma, np.abs(xi_opt - xi0))
+    lo = np.concatenate([np.broadcast_to(np.asarray(v.map.range[0], np.float64), (v.size,)) for v in spec.values])
+    hi = np.concatenate([np.broadcast_to(np.asarray(v.map.range[1], np.float64), (v.size,)) for v in spec.values])
+    probes = [xi_opt]
+    for i in np.flatnonzero(reach > 0):
+        for sign in (-1.0, 1.0):
+            x = xi_opt.copy()
+            x[i] = min(max(x[i] + sign * reach[i], lo[i] + 1e-9 * (1 + abs(lo[i]))), hi[i] * (1 - 1e-9) if np.isfinite(hi[i]) else np.inf)
+            probes.append(x)
+    out = []
+    for k, (r, base) in enumerate(zip(data.renderers, data.base)):
+        flags = np.zeros(r.pixels, bool)
+        for x in probes:
+            flags |= r.changed_pixels(spec.with_values(base, jnp.asarray(x, dtype), k))
+        out.append(flags)
+    return out
+
+
+def _kept(scene, pixels) -> np.ndarray:
+    """``(H, W)`` bool: the fitted ``pixels`` (flat indices), as a mask."""
+    mask = np.zeros(scene.camera.height * scene.camera.width, bool)
+    mask[pixels] = True
+    return mask.reshape(scene.camera.height, scene.camera.width)
+
+
+def _retrace(call: dict, provisional, masks, changed: int) -> "FitResult | None":
+    """The fit again from ``provisional``'s values, on a tree traced there, without the pixels whose tree changed.
+
+    A step of the fit moves the ray tree's hits and directions on the tree
+    traced at the start; where a pixel's rays cross an edge, a sphere's
+    silhouette or the critical angle between the start and the optimum, its
+    tree no longer holds (``RayTracer.changed_pixels``): its value jumps there,
+    which no derivative sees. Such pixels straddle a discontinuity of the image
+    over the range the fit explores, so they are left out (``masks``: the fitted
+    pixels less those), the geometry stage is run again at the optimum and the
+    fit restarted from it, until no fitted pixel's tree changes;
+    ``MAX_RETRACES`` times at most, then a warning. None: no further round.
+    """
+    rounds = _RETRACES.get()
+    if rounds >= MAX_RETRACES:
+        warnings.warn(f"fit: the ray tree of {changed} fitted pixels still changes at the optimum after {rounds} "
+                      "re-traces; the result is the optimum on the last tree", stacklevel=3)
+        return None
+    several = isinstance(call["scene"], (list, tuple))
+    scenes = list(provisional.scenes) if several else provisional.scenes[0]
+    token = _RETRACES.set(rounds + 1)
+    try:
+        return fit(**{**call, "scene": scenes, "mask": masks if several else masks[0], "init": "start"})
+    finally:
+        _RETRACES.reset(token)
 
 
 class _Start(NamedTuple):
@@ -246,14 +330,14 @@ def _history(spec: Spec, run: Solve, scale: np.ndarray, m_res: int) -> list:
     ]
 
 
-def _data(opts: _Options, spec: Spec, renderers, mask, weights, supersample, allow_negative, huber_delta) -> Data:
-    """The fit's arrays: renderers of the fitted pixels alone, those pixels of every target, their weights, Huber's delta (default 5% of the median)."""
+def _data(opts: _Options, spec: Spec, renderers, mask, weights, supersample, allow_negative, huber_delta) -> tuple:
+    """``(pixels, data)``: each target's fitted pixels (flat indices), and the fit's arrays: renderers of the fitted pixels alone, those pixels of every target, their weights, Huber's delta (default 5% of the median)."""
     tgts, idxs, sqrtws = pixel_data(
         opts.scenes, renderers, opts.targets, mask, weights, supersample=supersample, allow_negative=allow_negative, dtype=opts.dtype
     )
     if huber_delta is None:
         huber_delta = max(0.05 * float(np.median(np.concatenate([np.asarray(t).reshape(-1) for t in tgts]))), 1e-12)
-    return Data(
+    return idxs, Data(
         renderers=tuple(r.at_pixels(i) for r, i in zip(renderers, idxs)),
         base=tuple(cast_floats(s.params, opts.dtype) for s in opts.scenes),
         targets=tgts,
@@ -348,7 +432,11 @@ def fit(
             default the camera's, so a fit to a Mitsuba render of a loaded
             scene models that render's film; ``"box"`` is the cheap mode (each
             pixel its own samples only: fewer samples shaded per fitted pixel).
-        method: ``"raster"`` (local illumination, ``render.prepare``) or
+        method: ``"raster"`` (local illumination, ``render.prepare``),
+            ``"raytrace"`` (Whitted's ray tree, ``raytrace.prepare``: fits
+            ``kr``, ``kt`` and ``ior`` as well; the tree is traced again at the
+            optimum, and the fit restarted there, should its structure have
+            changed, ``MAX_RETRACES`` times at most) or
             ``"radiosity"`` (``radiosity.prepare``: fits reflectances ``kd`` and
             area-light ``intensity`` through the radiosity solve, differentiated
             implicitly); ``method_options`` (dict) go to that ``prepare``
@@ -374,6 +462,7 @@ def fit(
     The body is a sequence of calls to this module's helpers (module docstring,
     "The pieces"); its length is this docstring and the argument list.
     """
+    call = dict(locals())  # the arguments, should the ray tree need tracing again at the optimum (``_retrace``)
     t_start = time.perf_counter()
     enable_compilation_cache()
     opts = _options(scene, target, params, grey, loss, init, dtype, solver, max_steps, rtol, atol)
@@ -383,7 +472,7 @@ def fit(
     t0 = time.perf_counter()
     renderers = jax.block_until_ready(_renderers(opts, method, shading, supersample, backend, method_options, rfilter))
     t_geometry = time.perf_counter() - t0
-    data = _data(opts, spec, renderers, mask, weights, supersample, allow_negative, huber_delta)
+    pixels, data = _data(opts, spec, renderers, mask, weights, supersample, allow_negative, huber_delta)
     m_res = sum(int(t.size) for t in data.targets)
     pieces = Pieces(spec, opts.solver, data, device_array(spec.u_from_xi(xi0), jnp.result_type(float)), opts.dtype)
     use_scan = opts.init == "scan" or (opts.init == "auto" and any(v.field in ("n", "attenuation") for v in values))
@@ -411,6 +500,15 @@ def fit(
     if method == "radiosity":  # the solve at the optimum, eagerly: an unconverged one warns here
         for k, (r, base) in enumerate(zip(renderers, data.base)):
             r.radiosities(spec.with_values(base, jnp.asarray(xi_opt, opts.dtype), k))
+    if method == "raytrace":  # the ray tree traced at the start: does it hold around the optimum?
+        changed = _straddling(spec, data, xi_opt, xi0, found, opts.dtype)
+        if any(c.any() for c in changed):
+            provisional = _result(spec, opts, run, start, found, xi_opt, 0.0, m_res, conventions, renderers)
+            # a scene whose every fitted pixel straddles keeps them: the new tree decides
+            kept = [_kept(s, p[~c] if (~c).any() else p) for s, p, c in zip(opts.scenes, pixels, changed)]
+            again = _retrace(call, provisional, kept, sum(int(c.sum()) for c in changed))
+            if again is not None:
+                return again
     out = _result(spec, opts, run, start, found, xi_opt, float(np.sum(r_opt**2)) / m_res, m_res, conventions, renderers)
     out.seconds.update(seconds, total=time.perf_counter() - t_start)
     if not run.converged:

@@ -21,10 +21,10 @@ import numpy as np
 
 from ..scene import PointLight, Scene, SpotLight
 
-__all__ = ["PARAMETERS", "DEFAULT_BOUNDS", "RGB_FIELDS", "LINEAR_FIELDS", "Loc", "resolve", "get", "replace", "start_value", "bounds_for", "checked_bounds"]
+__all__ = ["PARAMETERS", "DEFAULT_BOUNDS", "RGB_FIELDS", "SCALAR_FIELDS", "RAYTRACE_FIELDS", "LINEAR_FIELDS", "Loc", "resolve", "get", "replace", "start_value", "bounds_for", "checked_bounds"]
 
 #: The fields a fit can recover (a name is a field, or ``"<owner>.<field>"``).
-PARAMETERS = ("ka", "kd", "ks", "n", "attenuation", "intensity")
+PARAMETERS = ("ka", "kd", "ks", "n", "attenuation", "intensity", "kr", "kt", "ior")
 
 #: Physical ranges of each field (lower, upper); an infinite upper bound means softplus.
 DEFAULT_BOUNDS = {
@@ -34,15 +34,24 @@ DEFAULT_BOUNDS = {
     "n": (1.0, math.inf),
     "intensity": (0.0, math.inf),
     "attenuation": (0.0, math.inf),
+    "kr": (0.0, 1.0),
+    "kt": (0.0, 1.0),
+    "ior": (1.0, 3.0),  # vacuum to past diamond's 2.42; below 1 (a bubble): bounds={"ior": (lo, hi)}
 }
 
 #: Colour values: RGB, or one grey value shared by the channels.
-RGB_FIELDS = ("ka", "kd", "ks", "intensity")
+RGB_FIELDS = ("ka", "kd", "ks", "intensity", "kr", "kt")
+
+#: The ray tracer's values: a fit of them needs ``method="raytrace"``.
+RAYTRACE_FIELDS = ("kr", "kt", "ior")
+
+#: One number per material, not a colour.
+SCALAR_FIELDS = ("n", "ior")
 
 #: The image is jointly linear in these at fixed exponent and lights (the start scan solves them).
 LINEAR_FIELDS = ("ka", "kd", "ks")
 
-_MATERIAL_FIELDS = ("ka", "kd", "ks", "n")
+_MATERIAL_FIELDS = ("ka", "kd", "ks", "n", "kr", "kt", "ior")
 
 
 class Loc(NamedTuple):
@@ -128,7 +137,7 @@ def start_value(scene: Scene, loc: Loc, grey: bool, name: str) -> np.ndarray:
     if loc.field == "attenuation":
         return np.array([float(np.asarray(x)) for x in v])
     v = np.asarray(v, dtype=np.float64)
-    if loc.field == "n":
+    if loc.field in SCALAR_FIELDS:
         return v.reshape(1)
     if grey:
         if not np.allclose(v, v[0]):
@@ -170,8 +179,10 @@ def bounds_for(bounds: dict, name: str, fld: str) -> tuple:
             lo, hi = bounds[key]
     if not lo < hi:
         raise ValueError(f"bounds for {name!r} must have lower < upper, got ({lo}, {hi})")
-    if fld in ("ka", "kd", "ks", "intensity", "attenuation") and lo < 0:
+    if fld in ("ka", "kd", "ks", "intensity", "attenuation", "kr", "kt") and lo < 0:
         raise ValueError(f"bounds for {name!r}: {fld} is non-negative, got a lower bound {lo}")
     if fld == "n" and lo < 1:
         raise ValueError(f"bounds for {name!r}: the exponent n is >= 1, got a lower bound {lo}")
+    if fld == "ior" and lo <= 0:
+        raise ValueError(f"bounds for {name!r}: an index of refraction is > 0, got a lower bound {lo}")
     return lo, hi

@@ -33,7 +33,7 @@ import numpy as np
 from .._numerics import safe_sqrt
 from .._xla import device_array
 from ._maps import AbstractMap, ScaledSimplex, Sigmoid, Softplus
-from ._names import RGB_FIELDS, Loc, bounds_for, checked_bounds, replace, resolve, start_value
+from ._names import RGB_FIELDS, SCALAR_FIELDS, Loc, bounds_for, checked_bounds, replace, resolve, start_value
 
 __all__ = ["Value", "Spec", "Data", "fitted_values", "pixel_data", "residuals_xi", "residuals_at", "residuals_y", "jacobian_xi", "huber_residual"]
 
@@ -59,7 +59,7 @@ class Value(NamedTuple):
     def physical(self, xi, xp=jnp):
         """The renderer's value (shape (3,), () or the tuple (c, l, q)) from the coordinates ``xi`` (``xp``: jnp or numpy)."""
         full = self.map.expand(xi, xp)
-        if self.field == "n":
+        if self.field in SCALAR_FIELDS:
             return full[0]
         if self.field == "attenuation":
             return full[0], full[1], full[2]
@@ -210,7 +210,7 @@ def fitted_values(scenes, params, grey, bounds) -> tuple:
                 "against kd and the light's intensity (only the shape of the fall-off and their product are seen)"
             )
             start = start[:2]
-        components = 1 if fld == "n" or name in grey else 3
+        components = 1 if fld in SCALAR_FIELDS or name in grey else 3
         value = Value(name, fld, locs[name], name in grey, fmap, components, fmap.free(components))
         inside = fmap.interior(start)
         if not np.array_equal(inside, start):
@@ -290,6 +290,11 @@ def _per_target(x, count: int) -> list:
     return out
 
 
+def covered_pixels(renderer, shape, supersample) -> np.ndarray:
+    """``shape`` (H, W) bool: the pixels some geometry covers in one of their samples (a fit's default mask)."""
+    return np.asarray(renderer.covered).reshape(shape[0], supersample, shape[1], supersample).any(axis=(1, 3))
+
+
 def pixel_data(scenes, renderers, targets, mask, weights, *, supersample, allow_negative, dtype) -> tuple:
     """``(targets, idx, sqrtw)``, one entry per scene: the fitted pixels' values, indices and weights.
 
@@ -302,7 +307,7 @@ def pixel_data(scenes, renderers, targets, mask, weights, *, supersample, allow_
         shape = (s.camera.height, s.camera.width)
         where = "target" if len(scenes) == 1 else f"target {k}"
         tt = checked_target(t, shape + (3,), where, allow_negative)
-        covered = np.asarray(r.gbuffer.hit).reshape(shape[0], supersample, shape[1], supersample).any(axis=(1, 3))
+        covered = covered_pixels(r, shape, supersample)
         m = covered if masks[k] is None else _checked_mask(masks[k], shape, "mask" if len(scenes) == 1 else f"mask {k}")
         w = np.ones(shape + (3,)) if wlist[k] is None else _checked_weights(wlist[k], shape, "weights")
         if not np.any(m):

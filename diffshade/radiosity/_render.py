@@ -207,6 +207,11 @@ class RadiosityRenderer(eqx.Module):
         indirect = kd / jnp.pi * jnp.einsum("hwn,nc->hwc", self.gather, reflected)
         return self.direct(params) + self.film(indirect)
 
+    @property
+    def covered(self) -> np.ndarray:
+        """Which samples of the film's layout see a surface (``gbuffer.hit``): what a fit's default mask reads."""
+        return np.asarray(self.gbuffer.hit)
+
     def display(self, B):
         """The patch image of radiosities ``B`` (N, 3): radiance ``B / pi`` of the patch each pixel sees (no gather)."""
         L = B / jnp.pi

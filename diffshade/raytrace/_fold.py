@@ -51,18 +51,24 @@ from .._xla import device_array
 from ..shading import evaluate
 from ._tree import REFLECTED, RayTree
 
-__all__ = ["NodeArrays", "Node", "node_arrays", "descend", "fold", "changed", "BARY_SLACK"]
+__all__ = ["NodeArrays", "LocalArrays", "Node", "node_arrays", "local_arrays", "descend", "fold", "bucket"]
+
+
+def bucket(n: int) -> int:
+    """``n`` rounded up to a power of two (at least 64): the padded sizes, so that a tree traced again reuses the compiled fold."""
+    return max(64, 1 << max(int(n) - 1, 0).bit_length())
 
 
 class NodeArrays(eqx.Module):
-    """One level's recorded structure as device arrays (the shading stage's constants).
+    """The tree's recorded structure as device arrays (the shading stage's constants), ``(L, N, ...)``.
 
-    Per node: ``parent``, ``reflected`` (bool: a reflected, not a transmitted, ray),
-    ``shape``, ``hit``, ``front``, ``tir`` (totally reflected when traced), ``transmits``
-    (its material's ``kt`` is not zero), ``on_sphere``; the triangle's ``v0``,
-    ``normal``, edges ``e1``, ``e2``, the inverse of their Gram determinant
-    ``inv_gram`` and ``vertex_normals`` (N, 3, 3); the sphere's ``centre``,
-    ``radius`` and ``root`` (-1 near, +1 far); ``visibility`` and ``crossed`` as in ``_tree.Level``.
+    Level ``k``'s nodes are row ``k``, padded to a common ``N = bucket(largest
+    level)`` with nodes that hit nothing. Per node: ``parent`` (its index in
+    row ``k - 1``), ``reflected`` (bool: a reflected, not a transmitted, ray),
+    ``shape``, ``hit``, ``front``, ``on_sphere``; the triangle's ``v0``,
+    ``normal``, edges ``e1``, ``e2``, their Gram entries ``gram`` and its
+    inverse determinant ``inv_gram``, ``vertex_normals`` (3, 3); the sphere's
+    ``centre``, ``radius`` and ``root`` (-1 near, +1 far).
     """
 
     parent: jnp.ndarray
@@ -70,8 +76,6 @@ class NodeArrays(eqx.Module):
     shape: jnp.ndarray
     hit: jnp.ndarray
     front: jnp.ndarray
-    tir: jnp.ndarray
-    transmits: jnp.ndarray
     on_sphere: jnp.ndarray
     v0: jnp.ndarray
     normal: jnp.ndarray
@@ -83,57 +87,97 @@ class NodeArrays(eqx.Module):
     centre: jnp.ndarray
     radius: jnp.ndarray
     root: jnp.ndarray
+
+    @property
+    def width(self) -> int:
+        return int(self.parent.shape[1])
+
+
+class LocalArrays(eqx.Module):
+    """What the local model reads at every node, the levels end to end (one ``evaluate`` call), padded to a bucket.
+
+    ``index`` into the flattened ``(L * N)`` nodes of ``NodeArrays``; ``shape``
+    and ``lit`` (hit from the front; False on padding) per node; ``visibility``
+    and ``crossed`` per light as in ``_tree.Level``.
+    """
+
+    index: jnp.ndarray
+    shape: jnp.ndarray
+    lit: jnp.ndarray
     visibility: tuple | None
     crossed: tuple | None
 
 
-def node_arrays(tree: RayTree, materials, dtype) -> tuple:
-    """The tree's levels as ``NodeArrays`` of ``dtype`` (floats) on the device."""
-    prims = tree.prims
-    transmits = np.array([m.has_transmission for m in materials])
-    out = []
-    for lv in tree.levels:
-        n = lv.face.shape[0]
-        f = np.where(lv.face >= 0, lv.face, 0)
-        s = np.where(lv.sphere >= 0, lv.sphere, 0)
-        on_face = lv.face >= 0
-        if prims.faces.shape[0]:
-            tri = prims.vertices[prims.faces[f]]  # (N, 3, 3)
-            vn = prims.vertex_normals[prims.faces[f]]
-            normal = prims.face_normals[f]
+def _pad(x, n, value):
+    """``x`` padded along its first axis to ``n`` with ``value``."""
+    x = np.asarray(x)
+    return np.concatenate([x, np.full((n - x.shape[0], *x.shape[1:]), value, dtype=x.dtype)]) if n > x.shape[0] else x
+
+
+def local_arrays(tree: RayTree, dtype) -> LocalArrays:
+    """The tree's nodes, all levels end to end, as ``LocalArrays``."""
+    levels = tree.levels
+    width = bucket(max(lv.shape.shape[0] for lv in levels))
+    index = np.concatenate([k * width + np.arange(lv.shape.shape[0]) for k, lv in enumerate(levels)])
+    m = bucket(index.size)
+    cat = lambda xs, fill: device_array(_pad(np.concatenate(xs), m, fill), dtype)  # noqa: E731
+    per_light = lambda field, fill: None if getattr(levels[0], field) is None else tuple(  # noqa: E731
+        cat([getattr(lv, field)[k] for lv in levels], fill) for k in range(len(getattr(levels[0], field))))
+    return LocalArrays(
+        index=device_array(_pad(index, m, 0), np.int32),
+        shape=device_array(_pad(np.concatenate([lv.shape for lv in levels]), m, 0), np.int32),
+        lit=device_array(_pad(np.concatenate([lv.hit & lv.front for lv in levels]), m, False)),
+        visibility=per_light("visibility", 1.0),
+        crossed=per_light("crossed", 0.0),
+    )
+
+
+def _level_fields(prims, lv) -> dict:
+    """One level's ``NodeArrays`` fields as numpy (unpadded)."""
+    n = lv.face.shape[0]
+    f = np.where(lv.face >= 0, lv.face, 0)
+    s = np.where(lv.sphere >= 0, lv.sphere, 0)
+    on_face = lv.face >= 0
+    if prims.faces.shape[0]:
+        tri, vn, normal = prims.vertices[prims.faces[f]], prims.vertex_normals[prims.faces[f]], prims.face_normals[f]
+    else:
+        tri, vn, normal = np.zeros((n, 3, 3)), np.zeros((n, 3, 3)), np.zeros((n, 3))
+    mask3 = on_face[:, None]
+    v0 = np.where(mask3, tri[:, 0], 0.0)
+    e1 = np.where(mask3, tri[:, 1] - tri[:, 0], 0.0)
+    e2 = np.where(mask3, tri[:, 2] - tri[:, 0], 0.0)
+    d00, d01, d11 = (np.einsum("nc,nc->n", a, b) for a, b in ((e1, e1), (e1, e2), (e2, e2)))
+    det = d00 * d11 - d01 * d01
+    centre, radius = (prims.centres[s], prims.radii[s]) if prims.radii.size else (np.zeros((n, 3)), np.ones(n))
+    on_sphere = lv.sphere >= 0
+    return dict(
+        parent=np.maximum(lv.parent, 0), reflected=lv.branch == REFLECTED, shape=lv.shape, hit=lv.hit, front=lv.front,
+        on_sphere=on_sphere, v0=v0, normal=np.where(mask3, normal, 0.0), e1=e1, e2=e2,
+        gram=np.stack([d00, d01, d11], axis=1), inv_gram=np.where(det > 0, 1.0 / np.where(det > 0, det, 1.0), 0.0),
+        vertex_normals=np.where(on_face[:, None, None], vn, 0.0),
+        centre=np.where(on_sphere[:, None], centre, 0.0), radius=np.where(on_sphere, radius, 1.0), root=lv.root,
+    )  # fmt: skip
+
+
+#: The padding of each field: a node that hits nothing, of finite everything (its gradients must be finite too).
+_PAD = dict(parent=0, reflected=False, shape=0, hit=False, front=False, on_sphere=False, v0=0.0, normal=0.0, e1=0.0,
+            e2=0.0, gram=0.0, inv_gram=0.0, vertex_normals=0.0, centre=0.0, radius=1.0, root=0.0)
+
+
+def node_arrays(tree: RayTree, dtype) -> NodeArrays:
+    """The tree's levels as one ``NodeArrays`` of ``dtype`` (floats) on the device, each level padded to a bucket."""
+    per_level = [_level_fields(tree.prims, lv) for lv in tree.levels]
+    width = bucket(max(lv.shape.shape[0] for lv in tree.levels))
+    fields = {}
+    for name, fill in _PAD.items():
+        stacked = np.stack([_pad(f[name], width, fill) for f in per_level])
+        if stacked.dtype == bool:
+            fields[name] = device_array(stacked)
+        elif np.issubdtype(stacked.dtype, np.integer) and name != "root":
+            fields[name] = device_array(stacked, np.int32)
         else:
-            tri, vn, normal = np.zeros((n, 3, 3)), np.zeros((n, 3, 3)), np.zeros((n, 3))
-        mask3 = on_face[:, None]
-        v0 = np.where(mask3, tri[:, 0], 0.0)
-        e1 = np.where(mask3, tri[:, 1] - tri[:, 0], 0.0)
-        e2 = np.where(mask3, tri[:, 2] - tri[:, 0], 0.0)
-        d00, d01, d11 = (np.einsum("nc,nc->n", a, b) for a, b in ((e1, e1), (e1, e2), (e2, e2)))
-        det = d00 * d11 - d01 * d01
-        inv = np.where(det > 0, 1.0 / np.where(det > 0, det, 1.0), 0.0)
-        if prims.radii.size:
-            centre, radius = prims.centres[s], prims.radii[s]
-        else:
-            centre, radius = np.zeros((n, 3)), np.ones(n)
-        on_sphere = lv.sphere >= 0
-        fl = lambda a: device_array(np.asarray(a, np.float64), dtype)  # noqa: E731
-        out.append(NodeArrays(
-            parent=device_array(np.maximum(lv.parent, 0), np.int32),
-            reflected=device_array(lv.branch == REFLECTED),
-            shape=device_array(lv.shape, np.int32),
-            hit=device_array(lv.hit),
-            front=device_array(lv.front),
-            tir=device_array(lv.tir),
-            transmits=device_array(transmits[lv.shape]),
-            on_sphere=device_array(on_sphere),
-            v0=fl(v0), normal=fl(np.where(mask3, normal, 0.0)), e1=fl(e1), e2=fl(e2),
-            gram=fl(np.stack([d00, d01, d11], axis=1)), inv_gram=fl(inv),
-            vertex_normals=fl(np.where(on_face[:, None, None], vn, 0.0)),
-            centre=fl(np.where(on_sphere[:, None], centre, 0.0)), radius=fl(np.where(on_sphere, radius, 1.0)),
-            root=fl(lv.root),
-            visibility=None if lv.visibility is None else tuple(fl(v) for v in lv.visibility),
-            crossed=None if lv.crossed is None else tuple(fl(c) for c in lv.crossed),
-        ))  # fmt: skip
-    return tuple(out)
+            fields[name] = device_array(np.asarray(stacked, np.float64), dtype)
+    return NodeArrays(**fields)
 
 
 def _hits(a: NodeArrays, o, d):
@@ -160,7 +204,7 @@ def _hits(a: NodeArrays, o, d):
     return p, n_geo, n_shade
 
 
-def _visibility(a: NodeArrays, params, transparent):
+def _visibility(a: LocalArrays, params, transparent):
     """Per light the nodes' visibility: the opaque one, times each crossed transparent shape's ``kt`` (RGB then)."""
     if a.visibility is None:
         return None
@@ -175,22 +219,21 @@ def _visibility(a: NodeArrays, params, transparent):
 
 
 def _weights(params, shape, cos_i, front, dtype):
-    """``(w_r (N, 3), w_t (N, 3), eta (N,), tir (N,))`` at the nodes: module docstring's weights."""
+    """``(w_r (N, 3), w_t (N, 3), eta (N,))`` at the nodes: module docstring's weights."""
     mats = params.materials
     kr = jnp.stack([m.kr for m in mats])[shape]
     kt = jnp.stack([m.kt for m in mats])[shape]
     ior = jnp.stack([jnp.asarray(m.ior, dtype) for m in mats])[shape]
     eta = jnp.where(front, 1.0 / ior, ior)
-    tir = total_internal_reflection(cos_i, eta)
-    F = jnp.where(tir, 1.0, 0.0)
+    F = jnp.where(total_internal_reflection(cos_i, eta), 1.0, 0.0)
     fresnel = np.array([m.fresnel for m in mats])
     if fresnel.any():
         F = jnp.where(jnp.asarray(fresnel)[shape], fresnel_dielectric(cos_i, eta), F)
-    return kr + kt * F[:, None], kt * (1.0 - F[:, None]), eta, tir
+    return kr + kt * F[:, None], kt * (1.0 - F[:, None]), eta
 
 
 class Node(NamedTuple):
-    """One level's rays and hits, recomputed from the parameters (``descend``)."""
+    """The rays and hits of the nodes, recomputed from the parameters (``descend``): ``(L, N, ...)`` each."""
 
     o: jnp.ndarray
     d: jnp.ndarray
@@ -199,65 +242,64 @@ class Node(NamedTuple):
     n_shade: jnp.ndarray
     w_r: jnp.ndarray
     w_t: jnp.ndarray
-    tir: jnp.ndarray
 
 
-def descend(levels: tuple, params, *, origin, directions, eps):
-    """Every level's ``Node``, from the camera rays down (module docstring)."""
+def _node(a: NodeArrays, o, d, params, dtype):
+    """``(Node of one level, what its children read)`` for rays ``o + t d`` on the level's recorded primitives."""
+    p, n_geo, n_shade = _hits(a, o, d)
+    side = jnp.where(a.front, 1.0, -1.0)
+    n_face = side[:, None] * n_shade  # the shading normal on the ray's side
+    cos_i = jnp.clip(-dot3(d, n_face), 0.0, 1.0)
+    w_r, w_t, eta = _weights(params, a.shape, cos_i, a.front, dtype)
+    return Node(o, d, p, n_geo, n_shade, w_r, w_t), (d, p, n_geo, n_face, eta, side)
+
+
+def _rays(a: NodeArrays, above, eps):
+    """``(o, d)`` of one level's rays, from their parents' hits ``above``."""
+    d_p, p_p, g_p, n_p, eta_p, side_p = (x[a.parent] for x in above)
+    transmitted, _ = refract(d_p, n_p, eta_p)
+    d = jax.vmap(safe_normalize)(jnp.where(a.reflected[:, None], reflect(d_p, n_p), transmitted))
+    o = p_p + (eps * jnp.where(a.reflected, 1.0, -1.0) * side_p)[:, None] * g_p
+    return o, d
+
+
+def descend(levels: NodeArrays, params, *, origin, directions, eps) -> Node:
+    """Every level's ``Node``, from the camera rays down: level 0, then one ``lax.scan`` step per level."""
     dtype = directions.dtype
-    o, d = jnp.broadcast_to(origin, directions.shape), directions
-    out, above = [], None
-    for k, a in enumerate(levels):
-        if k:  # this level's rays leave their parents' hits
-            d_p, p_p, g_p, n_p, eta_p, side_p = (x[a.parent] for x in above)
-            transmitted, _ = refract(d_p, n_p, eta_p)
-            d = jax.vmap(safe_normalize)(jnp.where(a.reflected[:, None], reflect(d_p, n_p), transmitted))
-            o = p_p + (eps * jnp.where(a.reflected, 1.0, -1.0) * side_p)[:, None] * g_p
-        p, n_geo, n_shade = _hits(a, o, d)
-        side = jnp.where(a.front, 1.0, -1.0)
-        n_face = side[:, None] * n_shade  # the shading normal on the ray's side
-        cos_i = jnp.clip(-dot3(d, n_face), 0.0, 1.0)
-        w_r, w_t, eta, tir = _weights(params, a.shape, cos_i, a.front, dtype)
-        out.append(Node(o, d, p, n_geo, n_shade, w_r, w_t, tir))
-        above = (d, p, n_geo, n_face, eta, side)
-    return out
+    first, above = _node(jax.tree_util.tree_map(lambda x: x[0], levels), jnp.broadcast_to(origin, directions.shape),
+                         directions, params, dtype)
+
+    def step(above, a):
+        node, below = _node(a, *_rays(a, above, eps), params, dtype)
+        return below, node
+
+    rest = jax.tree_util.tree_map(lambda x: x[1:], levels)
+    _, deeper = jax.lax.scan(step, above, rest)
+    return jax.tree_util.tree_map(lambda x, y: jnp.concatenate([x[None], y]), first, deeper)
 
 
-def fold(levels: tuple, params, *, effects, origin, directions, eps, transparent, emitters):
-    """The radiance ``(N0, 3)`` of every camera ray: the tree folded (module docstring)."""
+def fold(levels: NodeArrays, local: LocalArrays, params, *, effects, origin, directions, eps, transparent, emitters):
+    """The radiance ``(N, 3)`` of every (padded) camera ray: the tree folded (module docstring).
+
+    The local model runs once over every node of every level (``local``), the
+    levels end to end; the fold is a reverse ``lax.scan`` over the levels.
+    """
     nodes = descend(levels, params, origin=origin, directions=directions, eps=eps)
-    radiance = None
-    for k in range(len(levels) - 1, -1, -1):  # deepest level first
-        a, x = levels[k], nodes[k]
-        amb, dif, spe = evaluate(x.p, x.n_shade, -x.d, a.shape, params, effects, _visibility(a, params, transparent))
-        local = amb + dif + spe
-        for light_index, shape_index in emitters:  # an area light's own surface
-            local = local + jnp.where((a.shape == shape_index)[:, None], params.lights[light_index].intensity, 0.0)
-        local = jnp.where((a.hit & a.front)[:, None], local, 0.0)
-        if radiance is not None:
-            child = levels[k + 1]
-            w = jnp.where(child.reflected[:, None], x.w_r[child.parent], x.w_t[child.parent])
-            local = local + jax.ops.segment_sum(w * radiance, child.parent, num_segments=local.shape[0])
-        radiance = local
+    L, N = levels.parent.shape
+    flat = lambda x: x.reshape(L * N, *x.shape[2:])[local.index]  # noqa: E731
+    amb, dif, spe = evaluate(flat(nodes.p), flat(nodes.n_shade), -flat(nodes.d), local.shape, params, effects,
+                             _visibility(local, params, transparent))
+    own = amb + dif + spe
+    for light_index, shape_index in emitters:  # an area light's own surface
+        own = own + jnp.where((local.shape == shape_index)[:, None], params.lights[light_index].intensity, 0.0)
+    own = jnp.where(local.lit[:, None], own, 0.0)
+    own = jnp.zeros((L * N, 3), own.dtype).at[local.index].add(own).reshape(L, N, 3)  # padding adds 0
+
+    def up(below, level):  # a level's radiance, from the one below it
+        own_k, w_r, w_t, parent, reflected = level
+        w = jnp.where(reflected[:, None], w_r[parent], w_t[parent])
+        return own_k + jax.ops.segment_sum(w * below, parent, num_segments=N), None
+
+    deeper = (own[:-1], nodes.w_r[:-1], nodes.w_t[:-1], levels.parent[1:], levels.reflected[1:])
+    radiance, _ = jax.lax.scan(up, own[-1], deeper, reverse=True)
     return radiance
-
-
-#: ``changed``'s slack on a recomputed hit's barycentrics: a hit this far outside its triangle still counts as on it.
-BARY_SLACK = 1e-6
-
-
-def changed(levels: tuple, params, *, origin, directions, eps):
-    """How many hit nodes' structure ``params`` change: a hit off its triangle or sphere, or total internal reflection flipped."""
-    count = jnp.zeros((), jnp.int32)
-    for a, x in zip(levels, descend(levels, params, origin=origin, directions=directions, eps=eps)):
-        w = x.p - a.v0
-        d20, d21 = dot3(w, a.e1), dot3(w, a.e2)
-        b1 = (a.gram[:, 2] * d20 - a.gram[:, 1] * d21) * a.inv_gram
-        b2 = (a.gram[:, 0] * d21 - a.gram[:, 1] * d20) * a.inv_gram
-        off_face = ~a.on_sphere & ((b1 < -BARY_SLACK) | (b2 < -BARY_SLACK) | (b1 + b2 > 1.0 + BARY_SLACK))
-        oc = x.o - a.centre
-        b = -dot3(oc, x.d)
-        off_sphere = a.on_sphere & (b * b - (dot3(oc, oc) - a.radius * a.radius) < 0)
-        flipped = a.transmits & (x.tir != a.tir)
-        count = count + jnp.sum(a.hit & (off_face | off_sphere | flipped))
-    return count

@@ -11,9 +11,11 @@ The structure of the tree (which primitive each node hits, which nodes are
 totally reflected, which lights each node sees) was traced with the
 parameters given to ``prepare``; a call with other values recomputes every hit
 point, direction and weight on that structure. ``RayTracer.changed(params)``
-counts the nodes whose structure those values would change (a hit that leaves
-its triangle, a ray that misses its sphere, total internal reflection that
-starts or stops): prepare again where it is not zero.
+traces the tree again with those values (on the host, the geometry stage's
+cost) and counts the samples whose tree differs (``_tree.changed_samples``: a
+ray that hits another primitive or nothing, total internal reflection that
+starts or stops, a branch the cutoff now keeps, a shadow ray blocked or
+cleared): prepare again where it is not zero. A ray-traced ``fit`` does so.
 
 Neighbours: _tree.py, _fold.py, ``diffshade.render`` (``Film``, and
 ``render(method="raytrace")``, which comes here).
@@ -32,8 +34,9 @@ from .._validate import positive_int, shading_dtype
 from .._xla import device_array, enable_compilation_cache
 from ..render import Film, cast_floats
 from ..scene import AREA_LIGHTS, EFFECTS, Scene, ShadingParams, as_rfilter, effects as scene_effects
-from ._fold import changed, fold, node_arrays
-from ._tree import DEFAULT_CUTOFF, DEFAULT_DEPTH, RayTree, trace_tree
+from ..visibility import checked_pixel_indices
+from ._fold import fold, local_arrays, node_arrays
+from ._tree import DEFAULT_CUTOFF, DEFAULT_DEPTH, RayTree, changed_samples, trace_tree
 
 __all__ = ["RayTracer", "prepare"]
 
@@ -42,20 +45,21 @@ class RayTracer(eqx.Module):
     """The shading stage of one traced ray tree: call it with ``ShadingParams`` for the image ``(H, W, 3)``.
 
     Attributes:
-        levels: the tree's levels as device arrays (``_fold.NodeArrays``).
-        origin, directions: the camera rays (level 0).
+        levels: the tree's levels as device arrays (``_fold.NodeArrays``, padded to a bucket).
+        local: every node's local-model inputs, the levels end to end (``_fold.LocalArrays``).
+        origin, directions: the camera rays (level 0; padded as ``levels``).
         film: how the samples become pixels (``render.Film``).
-        cut: (samples,) numpy: per sample, the path weight the depth and cutoff left
-            out (``_tree.RayTree.cut``); ``cut_bound`` its largest value.
         effects: the effect set compiled in; ``depth``, ``cutoff``: the tree's.
         shape_count: the number of shapes (one material each) it was traced for.
+        host: the scene, the options and the traced tree (``_Host``): what tracing
+            again (``at_pixels``, ``changed``) needs, kept out of the compiled function.
     """
 
     levels: tuple
+    local: object
     origin: jnp.ndarray
     directions: jnp.ndarray
     film: Film
-    cut: np.ndarray
     eps: float = eqx.field(static=True)
     transparent: tuple = eqx.field(static=True)
     emitters: tuple = eqx.field(static=True)
@@ -63,6 +67,7 @@ class RayTracer(eqx.Module):
     depth: int = eqx.field(static=True)
     cutoff: float = eqx.field(static=True)
     shape_count: int = eqx.field(static=True)
+    host: object = eqx.field(static=True, default=None)
 
     @property
     def dtype(self):
@@ -70,15 +75,41 @@ class RayTracer(eqx.Module):
 
     @property
     def cut_bound(self) -> float:
-        """The largest share of a sample's radiance (relative to the brightest ray) the depth and cutoff left out."""
-        return float(self.cut.max(initial=0.0))
+        """The largest path weight of a sample that the depth and cutoff left out (``_tree.RayTree.cut``).
+
+        The share of its radiance, relative to the brightest ray, that may be missing.
+        """
+        return float(self.host.tree.cut.max(initial=0.0))
+
+    @property
+    def pixels(self) -> int | None:
+        """None for the whole image; else the number of pixels a tracer from ``at_pixels`` shades."""
+        return self.film.pixels
+
+    @property
+    def covered(self) -> np.ndarray:
+        """Which of the film's samples (its layout) see a surface: bool numpy, what a fit's default mask reads."""
+        return np.asarray(self.levels.hit[0, : int(np.prod(self.film.layout))]).reshape(self.film.layout)
+
+    def at_pixels(self, idx) -> "RayTracer":
+        """The tree of the pixels ``idx`` alone (flat indices into this tracer's image, or its ``pixels``): traced again there."""
+        return self.host.at_pixels(np.asarray(idx))
 
     def __call__(self, params: ShadingParams):
         return _trace(self, self._checked(params))
 
     def changed(self, params: ShadingParams) -> int:
-        """How many nodes' recorded structure ``params`` would change (module docstring); 0: this tree holds."""
-        return int(_changed(self, self._checked(params)))
+        """How many samples' trees differ when traced again with ``params`` (module docstring); 0: this tree holds."""
+        return int(np.sum(self.changed_samples(params)))
+
+    def changed_samples(self, params: ShadingParams) -> np.ndarray:
+        """``(samples,)`` bool: the film samples whose tree differs when traced again with ``params``."""
+        return self.host.changed(self._checked(params))
+
+    def changed_pixels(self, params: ShadingParams) -> np.ndarray:
+        """Which pixels read a sample whose tree ``params`` change: bool, the image's ``(H, W)`` or ``(pixels,)``."""
+        flags = jnp.asarray(self.changed_samples(params), self.dtype)  # (samples,), unpadded
+        return np.asarray(self.film(flags.reshape(*self.film.layout, 1)))[..., 0] > 0  # the film's weights are >= 0
 
     def _checked(self, params) -> ShadingParams:
         if isinstance(params, Scene):
@@ -92,18 +123,49 @@ class RayTracer(eqx.Module):
 
 def _trace_impl(tracer: RayTracer, params):
     params = cast_floats(params, tracer.dtype)
-    radiance = fold(tracer.levels, params, effects=tracer.effects, origin=tracer.origin, directions=tracer.directions,
+    radiance = fold(tracer.levels, tracer.local, params, effects=tracer.effects, origin=tracer.origin, directions=tracer.directions,
                     eps=tracer.eps, transparent=tracer.transparent, emitters=tracer.emitters)
-    return tracer.film(radiance.reshape(*tracer.film.layout, 3))
-
-
-def _changed_impl(tracer: RayTracer, params):
-    params = cast_floats(params, tracer.dtype)
-    return changed(tracer.levels, params, origin=tracer.origin, directions=tracer.directions, eps=tracer.eps)
+    samples = int(np.prod(tracer.film.layout))
+    return tracer.film(radiance[:samples].reshape(*tracer.film.layout, 3))
 
 
 _trace = eqx.filter_jit(_trace_impl)
-_changed = eqx.filter_jit(_changed_impl)
+
+
+def _pad_rays(directions, n):
+    """``(n, 3)``: the camera rays' unit directions, padded with ``+z`` (rays that hit nothing, by the tree's padding)."""
+    pad = np.zeros((n - directions.shape[0], 3))
+    pad[:, 2] = 1.0
+    return np.concatenate([directions, pad])
+
+
+class _Host:
+    """What a ``RayTracer`` traces again with, on the host: the scene, ``prepare``'s options, the tree, the pixels.
+
+    A static field of the tracer that the compiled fold never reads: all hosts
+    compare equal, so that a tree traced again (a fit's) with the same padded
+    sizes reuses the compiled fold instead of compiling it anew.
+    """
+
+    def __eq__(self, other):
+        return isinstance(other, _Host)
+
+    def __hash__(self):
+        return 0
+
+    def __init__(self, scene, options, tree, pixels, trace_options):
+        self.scene, self.options, self.tree, self.pixels, self.trace_options = scene, options, tree, pixels, trace_options
+
+    def at_pixels(self, idx):
+        whole = idx if self.pixels is None else self.pixels[checked_pixel_indices(idx, 1, self.pixels.size)]
+        return prepare(self.scene, **self.options, pixels=whole)
+
+    def changed(self, params) -> np.ndarray:
+        o = self.options
+        again = trace_tree(self.scene.with_params(params), depth=o["depth"], cutoff=o["cutoff"],
+                           supersample=o["supersample"], transparent_shadows=o["transparent_shadows"],
+                           backend=o["backend"], **self.trace_options)
+        return changed_samples(self.tree, again)
 
 
 def prepare(
@@ -124,7 +186,7 @@ def prepare(
 
     Args:
         depth: the tree's deepest level (0: camera rays only; default ``DEFAULT_DEPTH``).
-        cutoff: a branch whose path weight is below this is not traced (reported in ``cut``).
+        cutoff: a branch whose path weight is below this is not traced (reported in ``cut_bound``).
         supersample, rfilter, dtype, backend, pixels: as the raster's ``render.prepare``
             (``backend`` picks the ray queries' back-end for every ray).
         transparent_shadows: ``"opaque"`` (as Mitsuba) or ``"attenuate"`` (Whitted's k_t).
@@ -160,12 +222,17 @@ def prepare(
         names = [s.name for s in scene.shapes]
         emitters = tuple((k, names.index(light.shape)) for k, light in enumerate(scene.lights)
                          if isinstance(light, AREA_LIGHTS) and light.shape)
+    host = _Host(scene, dict(depth=depth, cutoff=cutoff, supersample=supersample, rfilter=rfilter, dtype=dtype,
+                             backend=backend, transparent_shadows=transparent_shadows, effects=effects),
+                 tree, None if pixels is None else np.asarray(film.ids[0] if film.ids is not None else pixels).reshape(-1),
+                 dict(shadows=shadows, samples=index))
+    levels = node_arrays(tree, dtype)
     return RayTracer(
-        levels=node_arrays(tree, scene.materials, dtype),
+        levels=levels,
+        local=local_arrays(tree, dtype),
         origin=device_array(tree.origin, dtype),
-        directions=device_array(tree.directions, dtype),
+        directions=device_array(_pad_rays(tree.directions, levels.width), dtype),
         film=film,
-        cut=tree.cut,
         eps=float(tree.prims.eps),
         transparent=tuple(int(t) for t in tree.transparent),
         emitters=emitters,
@@ -173,4 +240,5 @@ def prepare(
         depth=int(depth),
         cutoff=float(cutoff),
         shape_count=len(scene.shapes),
+        host=host,
     )

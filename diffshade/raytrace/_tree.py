@@ -58,7 +58,7 @@ from ..visibility import (
     sphere_extent,
 )
 
-__all__ = ["Primitives", "Level", "RayTree", "primitives", "trace_tree", "TRANSPARENT_SHADOWS", "DEFAULT_DEPTH",
+__all__ = ["Primitives", "Level", "RayTree", "primitives", "trace_tree", "changed_samples", "TRANSPARENT_SHADOWS", "DEFAULT_DEPTH",
            "DEFAULT_CUTOFF", "REFLECTED", "TRANSMITTED"]
 
 #: ``render(method="raytrace", transparent_shadows=...)``: Mitsuba's convention, or Whitted's k_t.
@@ -379,4 +379,41 @@ def _etas(materials, shape, front):
     """``n_i / n_t`` at nodes on ``shape`` (indices into ``materials``), entering where ``front``."""
     ior = np.array([float(np.asarray(m.ior)) for m in materials])[shape]
     return np.where(front, 1.0 / ior, ior)
+
+
+def _records(tree: RayTree) -> np.ndarray:
+    """One int64 row per node: sample, level, path, and everything the tree records of it (``changed_samples``).
+
+    ``path`` names the node within its sample's tree: the parent's times 3 plus
+    the branch (1 reflected, 2 transmitted), wrapping in int64; the shadow
+    visibilities enter as a hash of their 0/1 entries.
+    """
+    rows, path = [], None
+    rng = np.random.default_rng(0)
+    for k, lv in enumerate(tree.levels):
+        path = np.zeros(lv.parent.shape, np.int64) if k == 0 else path[lv.parent] * 3 + lv.branch
+        fields = [lv.sample, np.full(lv.parent.shape, k), path, lv.face, lv.sphere, lv.root, lv.shape, lv.hit, lv.front, lv.tir]
+        for block in (lv.visibility or ()) + (lv.crossed or ()):
+            bits = (np.asarray(block).reshape(block.shape[0], -1) > 0.5).astype(np.uint64)
+            weights = rng.integers(1, 2**62, size=bits.shape[1], dtype=np.int64).astype(np.uint64)
+            fields.append((bits * weights[None, :]).sum(axis=1, dtype=np.uint64).view(np.int64))
+        rows.append(np.stack([np.asarray(f, np.int64) for f in fields], axis=1))
+    return np.concatenate(rows)
+
+
+def changed_samples(old: RayTree, new: RayTree) -> np.ndarray:
+    """``(N0,)`` bool: the samples whose tree differs between two traces of the same samples.
+
+    A node added, lost or different (another primitive, side, total internal
+    reflection, a shadow ray blocked or cleared) in a sample's tree changes it;
+    the two traces must be of the same film samples (``trace_tree``'s ``samples``).
+    """
+    a, b = _records(old), _records(new)
+    if a.shape[1] != b.shape[1] or old.directions.shape != new.directions.shape:
+        raise ValueError("changed_samples compares two traces of the same samples and lights")
+    _, inverse, counts = np.unique(np.concatenate([a, b]), axis=0, return_inverse=True, return_counts=True)
+    lonely = counts[inverse.reshape(-1)] == 1  # a row in one tree only
+    out = np.zeros(old.directions.shape[0], bool)
+    out[np.concatenate([a[:, 0], b[:, 0]])[lonely]] = True
+    return out
 

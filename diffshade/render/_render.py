@@ -137,6 +137,11 @@ class Renderer(eqx.Module):
     def pixels(self) -> int | None:
         return self.film.pixels
 
+    @property
+    def covered(self) -> np.ndarray:
+        """Which samples of the film's layout see a surface (``gbuffer.hit``): what a fit's default mask reads."""
+        return np.asarray(self.gbuffer.hit)
+
     def at_pixels(self, idx) -> "Renderer":
         """The same shading stage run on the pixels ``idx`` alone: its images are ``(len(idx), 3)``.
 
