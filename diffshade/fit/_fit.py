@@ -276,9 +276,11 @@ def _retrace(call: dict, provisional, masks, changed: int) -> "FitResult | None"
     scenes = list(provisional.scenes) if several else provisional.scenes[0]
     token = _RETRACES.set(rounds + 1)
     try:
-        return fit(**{**call, "scene": scenes, "mask": masks if several else masks[0], "init": "start"})
+        again = fit(**{**call, "scene": scenes, "mask": masks if several else masks[0], "init": "start"})
     finally:
         _RETRACES.reset(token)
+    again.retraces += 1
+    return again
 
 
 class _Start(NamedTuple):

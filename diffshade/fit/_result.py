@@ -48,6 +48,9 @@ class FitResult:
             solver's start, after the exponent scan).
         sigma: the residual noise estimate ``s`` (in the weighted image units).
         scenes: the scenes with the fitted values in; ``images()`` renders them.
+        retraces: how many times a ray-traced fit traced its tree again at an
+            optimum and restarted there (``fit(method="raytrace")``); the other
+            fields are those of the last round.
     """
 
     params: dict
@@ -69,6 +72,7 @@ class FitResult:
     start_loss: float = math.nan
     scenes: tuple = field(default=(), repr=False)
     renderers: tuple = field(default=(), repr=False)
+    retraces: int = 0
 
     @property
     def scene(self):
