@@ -1,0 +1,260 @@
+"""The Whitted ray tracer against Mitsuba 3: a mirror ball and a glass ball on a diffuse floor, before a wall.
+
+The issue's "agreement with Mitsuba within its noise" check of ``method="raytrace"``.
+The scene is written as a Mitsuba scene dict (``conductor`` with ``material``
+``none``, ``dielectric`` with ``int_ior`` 1.5, two ``diffuse`` rectangles) and,
+independently, as a diffshade ``Scene`` by hand (``Phong(kr=1)``, ``Phong(kt=1,
+ior=1.5, fresnel=True)``, ``lambertian``, the analytic spheres), under (a) a point
+light and (b) a rectangle area light.
+
+The reference is written here on Mitsuba's own ray casts and BSDFs (``llvm_ad_rgb``,
+vectorised over every sample): per pixel ``SPP`` jittered sub-pixel positions
+(stratified, a box filter), camera rays from the sensor (``Sensor.sample_ray``),
+``Scene.ray_intersect``, and at each hit:
+
+- a delta BSDF (mirror, glass) spawns its lobes with Mitsuba's ``BSDF.sample``, the
+  one lobe forced at a time (``sample1`` 0 picks reflection, just below 1
+  refraction, or reflection under total internal reflection): each child carries
+  ``pdf x weight``, so the tree is the *mean* of Mitsuba's stochastic choice, the
+  Fresnel-weighted tree, traced deterministically to the same depth as
+  diffshade's (``DEPTH``). Mitsuba's refraction weight holds the radiance scaling
+  ``eta^-2`` at each crossing; every path here ends outside the glass, so the
+  factors of entering and leaving cancel, as diffshade (which has none) assumes.
+- a non-delta BSDF (the diffuse floor and wall) adds the direct light and ends the
+  path: ``Scene.sample_emitter_direction`` (its shadow ray, ``ray_test``, is blocked
+  by the glass as diffshade's default ``transparent_shadows="opaque"`` is) times
+  ``BSDF.eval``; for the area light the mean of ``m x m`` emitter samples per
+  camera sample (``LIGHT_STRATA``: stratified over the luminaire, which Mitsuba's
+  ``rectangle`` samples uniformly by area). Direct light only: diffshade's local
+  model has no indirect bounce.
+- a ray that escapes returns 0 (no environment emitter in either).
+
+Two conventions are set alike on both sides:
+
+- ``ext_ior`` 1 (Mitsuba's default is air, 1.000277; diffshade's outside is vacuum).
+- The luminaire is not seen: no emission is added where a ray hits the emitter,
+  and diffshade's ``AreaLight`` has no shape (``shape=""``). Seen, it would be a
+  spot ~40 times the floor's radiance and about a pixel wide in the mirror ball,
+  an edge that 4 x 4 samples resolve to a quarter of a pixel: a sampling error
+  far above the bound, not a model error. The rectangle stays in Mitsuba's scene
+  (nothing lies beyond it, so a ray that hits it is black either way, as
+  diffshade's ray that misses everything is).
+
+Measures (``io.metrics``, ``helpers.mc_agreement``) on interior pixels
+(``scene_interior_mask``: primary silhouettes excluded), against the mean of two
+references of independent seeds, whose difference measures the reference's noise:
+the issue's bounds ``rel_rmse < 3 %`` and ``median_rel < 0.5 %``, and the noise
+itself well below them.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+import diffshade as ds
+from diffshade import raytrace
+from diffshade.io.metrics import image_errors, scene_interior_mask
+
+import mitsuba as mi
+import drjit as dr
+
+from helpers import mc_agreement
+
+g = ds.geometry
+VARIANT = "llvm_ad_rgb"
+WIDTH, HEIGHT = 48, 32
+FOV = 50.0  # degrees, along x
+EYE, TARGET = (0.0, 1.4, 4.6), (0.0, 0.45, 0.0)
+DEPTH = 4  # levels 0 .. 4 on both sides
+SPP = 64  # jittered sub-pixel positions per pixel (8 x 8 strata)
+LIGHT_STRATA = {"point": 1, "area": 3}  # m: m x m stratified emitter samples per camera sample
+SUPERSAMPLE = 4
+AREA_SAMPLES = 144  # diffshade's deterministic 12 x 12 grid on the luminaire
+SEEDS = (0, 1)
+MEDIAN_BOUND = 0.005
+RMSE_BOUND = 0.03
+#: |sum(diffshade - reference)| / sum(reference): the edges that 4 x 4 point samples resolve
+#: to a quarter pixel (in the mirror ball most), which move the mean far less than the RMSE.
+#: Measured: -3.4e-4 +- 0.7e-4 (point), +0.9e-4 +- 0.7e-4 (area).
+BIAS_ALLOWANCE = 2e-3
+IOR = 1.5
+
+FLOOR_RHO = (0.6, 0.55, 0.45)
+WALL_RHO = (0.35, 0.45, 0.6)
+MIRROR = ((-0.75, 0.55, 0.0), 0.55)
+GLASS = ((0.8, 0.5, 0.45), 0.5)
+POINT = ((1.8, 3.2, 2.6), (40.0, 38.0, 34.0))  # Mitsuba's intensity
+AREA_TO_WORLD = g.look_at_matrix((-0.6, 3.4, 1.4), (0.0, 0.0, 0.3), (0.0, 0.0, -1.0)) @ g.scale(0.5)
+AREA_RADIANCE = (14.0, 13.0, 12.0)
+
+FLOOR_TO_WORLD = g.rotate((1, 0, 0), -90) @ g.scale((3.0, 3.0, 1.0))
+WALL_TO_WORLD = g.translate((0.0, 1.8, -1.6)) @ g.scale((3.0, 1.8, 1.0))
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _llvm(_variant_before_the_module):
+    """Mitsuba in ``VARIANT`` for the module (conftest restores the variant before it)."""
+    _variant_before_the_module.set_variant(VARIANT)
+    yield
+    _case.cache_clear()
+
+
+# --------------------------------------------------------------------------- the two scenes
+
+
+def _T(matrix):
+    return mi.ScalarTransform4f(np.asarray(matrix, dtype=np.float64).tolist())
+
+
+def _rgb(v):
+    return {"type": "rgb", "value": [float(x) for x in np.broadcast_to(v, 3)]}
+
+
+def mitsuba_dict(light: str) -> dict:
+    """The scene as a Mitsuba scene dict (the direct-light reference needs no integrator)."""
+    d = {
+        "type": "scene",
+        "sensor": {"type": "perspective", "fov": FOV, "fov_axis": "x", "to_world": _T(g.look_at_matrix(EYE, TARGET, (0, 1, 0))),
+                   "film": {"type": "hdrfilm", "width": WIDTH, "height": HEIGHT, "rfilter": {"type": "box"}}},
+        "floor": {"type": "rectangle", "to_world": _T(FLOOR_TO_WORLD), "bsdf": {"type": "diffuse", "reflectance": _rgb(FLOOR_RHO)}},
+        "wall": {"type": "rectangle", "to_world": _T(WALL_TO_WORLD), "bsdf": {"type": "diffuse", "reflectance": _rgb(WALL_RHO)}},
+        "mirror": {"type": "sphere", "center": list(MIRROR[0]), "radius": MIRROR[1],
+                   "bsdf": {"type": "conductor", "material": "none"}},
+        "glass": {"type": "sphere", "center": list(GLASS[0]), "radius": GLASS[1],
+                  "bsdf": {"type": "dielectric", "int_ior": IOR, "ext_ior": 1.0}},
+    }
+    if light == "point":
+        d["light"] = {"type": "point", "position": list(POINT[0]), "intensity": _rgb(POINT[1])}
+    else:
+        d["light"] = {"type": "rectangle", "to_world": _T(AREA_TO_WORLD), "bsdf": {"type": "diffuse", "reflectance": _rgb(0.0)},
+                      "emitter": {"type": "area", "radiance": _rgb(AREA_RADIANCE)}}
+    return d
+
+
+def diffshade_scene(light: str) -> ds.Scene:
+    """The same scene written by hand in diffshade's terms (module docstring)."""
+    camera = ds.Camera.look_at(EYE, TARGET, (0.0, 1.0, 0.0), fov=FOV, fov_axis="x", width=WIDTH, height=HEIGHT)
+    mirror = ds.Phong(kd=0.0, ka=0.0, ks=0.0, kr=1.0)
+    glass = ds.Phong(kd=0.0, ka=0.0, ks=0.0, kt=1.0, ior=IOR, fresnel=True)
+    shapes = [
+        ds.Shape(g.rectangle(FLOOR_TO_WORLD), ds.lambertian(FLOOR_RHO), "floor"),
+        ds.Shape(g.rectangle(WALL_TO_WORLD), ds.lambertian(WALL_RHO), "wall"),
+        ds.Shape(g.icosphere(*MIRROR), mirror, "mirror", sphere=MIRROR),
+        ds.Shape(g.icosphere(*GLASS), glass, "glass", sphere=GLASS),
+    ]
+    if light == "point":
+        lights = [ds.PointLight(POINT[0], intensity=np.asarray(POINT[1]) / math.pi)]
+    else:  # the luminaire unseen (module docstring): no shape
+        lights = [ds.AreaLight.from_to_world(AREA_TO_WORLD, intensity=AREA_RADIANCE, samples=AREA_SAMPLES)]
+    return ds.Scene(camera, shapes, lights)
+
+
+# --------------------------------------------------------------------------- the reference
+
+
+def _to_numpy(v) -> np.ndarray:
+    """A Dr.Jit 3-vector (already evaluated) as an (N, 3) float64 array."""
+    return np.stack([np.asarray(v[k], np.float64) for k in range(3)], axis=-1)
+
+
+def _vector(cls, a):
+    return cls(*(mi.Float(np.ascontiguousarray(a[:, k], np.float32)) for k in range(3)))
+
+
+#: ``BSDF.sample``'s ``sample1`` for each lobe: 0 picks reflection, just below 1 refraction
+#: (reflection again under total internal reflection, or on the mirror: then dropped).
+LOBE_SAMPLES = (0.0, float(np.nextafter(np.float32(1.0), np.float32(0.0))))
+
+
+def mitsuba_reference(light: str, seed: int, spp: int = SPP, depth: int = DEPTH) -> np.ndarray:
+    """The direct-light Whitted tree on Mitsuba's ray casts and BSDFs (module docstring): (H, W, 3) float64."""
+    scene = mi.load_dict(mitsuba_dict(light))
+    rng = np.random.default_rng(seed)
+    k = math.isqrt(spp)
+    if k * k != spp:
+        raise ValueError(f"spp must be a square (k x k strata), got {spp}")
+    # per pixel k x k strata, one jittered position in each
+    row, col, a, b = (x.ravel() for x in np.meshgrid(np.arange(HEIGHT), np.arange(WIDTH), np.arange(k), np.arange(k), indexing="ij"))
+    u = (col + (a + rng.random(a.size)) / k) / WIDTH
+    v = (row + (b + rng.random(b.size)) / k) / HEIGHT
+    pixel = row * WIDTH + col
+    ray, _ = scene.sensors()[0].sample_ray(mi.Float(0.0), mi.Float(0.5), mi.Point2f(mi.Float(u), mi.Float(v)),
+                                           mi.Point2f(0.5, 0.5))
+    dr.eval(ray)
+    o, d = _to_numpy(ray.o), _to_numpy(ray.d)
+    weight = np.ones((pixel.size, 3))
+    image = np.zeros((HEIGHT * WIDTH, 3))
+    ctx = mi.BSDFContext()
+    m = LIGHT_STRATA[light]
+    light_samples = m * m
+    for level in range(depth + 1):
+        n = pixel.size
+        if n == 0:
+            break
+        rays = mi.Ray3f(_vector(mi.Point3f, o), _vector(mi.Vector3f, d))
+        si = scene.ray_intersect(rays)
+        bsdf = si.bsdf(rays)
+        valid = si.is_valid()
+        delta = valid & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Delta)
+        smooth = valid & ~delta
+        direct = mi.Color3f(0.0)
+        for j in range(light_samples):  # stratified: one jittered sample in each cell of an m x m grid
+            sample = mi.Point2f(mi.Float((j % m + rng.random(n)) / m), mi.Float((j // m + rng.random(n)) / m))
+            ds_, spec = scene.sample_emitter_direction(si, sample, True, smooth)
+            direct += dr.select(smooth, bsdf.eval(ctx, si, si.to_local(ds_.d), smooth) * spec, 0.0)
+        lobes = []
+        if level < depth:
+            for s1 in LOBE_SAMPLES:
+                bs, w = bsdf.sample(ctx, si, mi.Float(s1), mi.Point2f(0.5, 0.5), delta)
+                lobes.append((w * bs.pdf, mi.has_flag(bs.sampled_type, mi.BSDFFlags.Transmission), si.spawn_ray(si.to_world(bs.wo))))
+        dr.eval(direct, delta, lobes)
+        np.add.at(image, pixel, weight * _to_numpy(direct) / light_samples)
+        children = []
+        for j, (w, transmitted, spawned) in enumerate(lobes):
+            w = _to_numpy(w)
+            keep = np.asarray(delta, bool) & (w.max(axis=1) > 0)
+            if j:  # the second lobe only where it is a refraction (the first gave the reflection, or the only lobe)
+                keep &= np.asarray(transmitted, bool)
+            idx = np.flatnonzero(keep)
+            children.append((pixel[idx], weight[idx] * w[idx], _to_numpy(spawned.o)[idx], _to_numpy(spawned.d)[idx]))
+        if not children:
+            break
+        pixel, weight, o, d = (np.concatenate([c[j] for c in children]) for j in range(4))
+    return image.reshape(HEIGHT, WIDTH, 3) / spp
+
+
+# --------------------------------------------------------------------------- the comparison
+
+
+@functools.cache
+def _case(light):
+    scene = diffshade_scene(light)
+    with warnings.catch_warnings():
+        # the depth leaves out the deeper internal reflections of the glass: on both sides alike
+        warnings.filterwarnings("ignore", "raytrace: the depth", UserWarning)
+        tracer = raytrace.prepare(scene, depth=DEPTH, cutoff=0.0, supersample=SUPERSAMPLE, rfilter="box")
+    image = np.asarray(tracer(scene.params), np.float64)
+    refs = [mitsuba_reference(light, seed) for seed in SEEDS]
+    return scene, image, refs
+
+
+@pytest.mark.parametrize("light", ("point", "area"))
+def test_raytrace_agrees_with_mitsuba(light):
+    scene, image, (ref_a, ref_b) = _case(light)
+    mask = scene_interior_mask(scene)
+    assert mask.sum() > 0.5 * mask.size
+    e = image_errors(image, ref_a, mask, reference2=ref_b)
+    noise = image_errors(ref_a, ref_b, mask)  # two independent references: their difference is noise only
+    agreement = mc_agreement(image, ref_a, mask, b2=ref_b)
+    print(f"{light}: {e}; reference noise: rel. RMSE {e.noise_rel_rmse:.2e}, median {noise.median_rel / 2:.2e}; {agreement}")
+    # the reference resolves the bounds: its own noise (of the mean of two: half their difference) is far below them
+    assert e.noise_rel_rmse < RMSE_BOUND / 4, e
+    assert noise.median_rel / 2 < MEDIAN_BOUND / 2, noise
+    assert e.rel_rmse < RMSE_BOUND, e
+    assert e.median_rel < MEDIAN_BOUND, e
+    assert abs(agreement.bias) < BIAS_ALLOWANCE + 4 * agreement.bias_se, agreement
