@@ -122,6 +122,7 @@ LONGEST_FIRST = (
     "tests/test_mitsuba.py",
     "tests/test_raytrace.py",
     "tests/test_raytrace_fit.py",
+    "tests/test_raytrace_mitsuba.py",
     "tests/test_fit.py",
     "tests/test_area_light.py",
     "tests/test_radiosity_solve.py",

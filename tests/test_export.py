@@ -89,7 +89,8 @@ def _assert_round_trip(scene, back):
 def test_round_trip_of_builtin_scenes(name):
     kwargs = {"level": 2} if name != "floor" else {}
     scene = ds.scenes.builtin(name, width=24, height=16, **kwargs)
-    _assert_round_trip(scene, load(to_mitsuba(scene)))
+    # a mirror or glass ball goes to Mitsuba as its analytic sphere: load tessellates it again, at its level
+    _assert_round_trip(scene, load(to_mitsuba(scene), sphere_level=kwargs.get("level", ds.scenes.DEFAULT_SPHERE_LEVEL)))
 
 
 LAMP_TO_WORLD = translate((0.0, 3.0, 0.5)) @ rotate((1.0, 0.0, 0.0), 90.0) @ scale((0.5, 0.3, 1.0))

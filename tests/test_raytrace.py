@@ -300,8 +300,8 @@ def test_bad_material_values_are_named():
 @pytest.fixture(scope="module")
 def whitted():
     scene = ds.scenes.builtin("whitted", width=32, height=24)
-    with pytest.warns(UserWarning, match="leave out"):  # light trapped in the glass block by total internal reflection
-        tracer = raytrace.prepare(scene, transparent_shadows="attenuate")
+    tracer = raytrace.prepare(scene, transparent_shadows="attenuate")  # the default depth: no warning of a cut
+    assert tracer.cut_mean < raytrace.CUT_WARNING
     tree = raytrace.trace_tree(scene, transparent_shadows="attenuate")
     names = [s.name for s in scene.shapes]
     top = tree.levels[0]
@@ -353,7 +353,7 @@ def test_whitted_the_glass_block_totally_reflects_inside(whitted):
 def test_whitted_the_mirror_ball_shows_what_it_reflects(whitted):
     scene, tracer, _, _, seen = whitted
     image = np.asarray(tracer(scene.params)).reshape(-1, 3)
-    matte = ds.Phong(kd=0.05, ks=0.0, ka=0.05, kr=1e-12)  # the same tree, the mirror all but off
+    matte = ds.Phong(kd=0.0, ks=0.0, ka=0.0, kr=1e-12)  # the same tree, the mirror all but off: black
     dull = np.asarray(tracer(_with(scene, mirror_ball=matte))).reshape(-1, 3)
     m = seen["mirror_ball"]
     assert np.all(image[m].sum(axis=1) >= dull[m].sum(axis=1)) and np.mean(image[m] - dull[m]) > 0.01

@@ -73,7 +73,7 @@ EYE, TARGET = (0.0, 1.4, 4.6), (0.0, 0.45, 0.0)
 DEPTH = 4  # levels 0 .. 4 on both sides
 SPP = 64  # jittered sub-pixel positions per pixel (8 x 8 strata)
 LIGHT_STRATA = {"point": 1, "area": 3}  # m: m x m stratified emitter samples per camera sample
-SUPERSAMPLE = 4
+SUPERSAMPLE = 8  # a mirror ball minifies the whole room: 4 x 4 leaves ~1% of pixel integration on its pixels
 AREA_SAMPLES = 144  # diffshade's deterministic 12 x 12 grid on the luminaire
 SEEDS = (0, 1)
 MEDIAN_BOUND = 0.005
@@ -258,3 +258,26 @@ def test_raytrace_agrees_with_mitsuba(light):
     assert e.rel_rmse < RMSE_BOUND, e
     assert e.median_rel < MEDIAN_BOUND, e
     assert abs(agreement.bias) < BIAS_ALLOWANCE + 4 * agreement.bias_se, agreement
+
+
+#: On a ball's own pixels: allowances for the bias (sum(diffshade - reference) / sum(reference)) and the model's
+#: relative RMSE beyond the reference's noise (``mc_agreement``), each plus 4 standard errors. Measured at 8 x 8
+#: samples: glass bias -0.01 % and -0.03 %, RMSE 0.27 % and 0.30 % (so ior 1.45 instead of 1.5, bias -0.52 % and
+#: RMSE 2.9 %, and Fresnel off, +3.5 %, fail); mirror bias within +-0.1 %, RMSE 1.2 % (point) and 0.5 % (area):
+#: its minified reflection of the whole room, which 8 x 8 samples per pixel resolve to about 1 %.
+OBJECT_ALLOWANCES = {"glass": (0.002, 0.01), "mirror": (0.005, 0.03)}
+
+
+@pytest.mark.parametrize("light", ("point", "area"))
+@pytest.mark.parametrize("shape", ("mirror", "glass"))
+def test_the_mirror_and_the_glass_agree_on_their_own_pixels(light, shape):
+    # the whole image's bounds hardly see the balls (about 70 of 1142 interior pixels each): a wrong index of
+    # refraction or Fresnel off on the glass would pass them; the ball's own pixels do not
+    scene, image, (ref_a, ref_b) = _case(light)
+    seen = raytrace.trace_tree(scene, depth=0).levels[0]
+    names = [s.name for s in scene.shapes]
+    on = (seen.hit & (seen.shape == names.index(shape))).reshape(HEIGHT, WIDTH) & scene_interior_mask(scene)
+    assert on.sum() >= 30
+    agreement = mc_agreement(image, ref_a, on, b2=ref_b)
+    print(f"{light}, {shape} ({int(on.sum())} pixels): {agreement}")
+    assert agreement.within(*OBJECT_ALLOWANCES[shape]), agreement

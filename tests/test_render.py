@@ -398,8 +398,10 @@ class TestErrors:
             ds.render(scene, shading="toon")
         with pytest.raises(ValueError, match="method"):
             ds.render(scene, method="pathtrace")
-        with pytest.raises(NotImplementedError, match="raytrace"):
-            ds.render(scene, method="raytrace")
+        with pytest.raises(ValueError, match="depth must be an integer"):  # checked, mirrors in the scene or not
+            ds.render(scene, method="raytrace", depth=-1)
+        with pytest.raises(TypeError, match="unexpected options"):
+            ds.render(scene, method="raytrace", count=4)
         with pytest.raises(ValueError, match="supersample"):
             ds.render(scene, supersample=0)
         with pytest.raises(TypeError, match="Scene"):

@@ -11,11 +11,12 @@ Neighbours: ``diffshade.visibility`` (the ray queries), ``diffshade.shading``
 (the local model at every node), ``diffshade.render`` (the film).
 """
 
-from ._render import RayTracer as RayTracer, prepare as prepare
+from ._render import CUT_WARNING as CUT_WARNING, RayTracer as RayTracer, prepare as prepare
 from ._tree import (
     DEFAULT_CUTOFF as DEFAULT_CUTOFF,
     DEFAULT_DEPTH as DEFAULT_DEPTH,
     TRANSPARENT_SHADOWS as TRANSPARENT_SHADOWS,
+    check_options as check_options,
     changed_samples as changed_samples,
     RayTree as RayTree,
     primitives as primitives,

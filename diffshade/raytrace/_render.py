@@ -38,7 +38,13 @@ from ..visibility import checked_pixel_indices
 from ._fold import fold, local_arrays, node_arrays
 from ._tree import DEFAULT_CUTOFF, DEFAULT_DEPTH, RayTree, changed_samples, trace_tree
 
-__all__ = ["RayTracer", "prepare"]
+__all__ = ["RayTracer", "prepare", "CUT_WARNING"]
+
+#: ``prepare`` warns when the path weight the depth and cutoff leave out, averaged over the samples, is above
+#: this: a bound, in units of the brightest ray's radiance, on the image's mean radiance left out. Its largest
+#: value is no guide (a ray trapped in a glass block by total internal reflection keeps a weight near 1 however
+#: deep the tree, while it sees only the block's dark inside).
+CUT_WARNING = 0.01
 
 
 class RayTracer(eqx.Module):
@@ -72,6 +78,11 @@ class RayTracer(eqx.Module):
     @property
     def dtype(self):
         return self.directions.dtype
+
+    @property
+    def cut_mean(self) -> float:
+        """The path weight the depth and cutoff left out, averaged over the samples (what ``prepare`` warns of)."""
+        return float(self.host.tree.cut.mean()) if self.host.tree.cut.size else 0.0
 
     @property
     def cut_bound(self) -> float:
@@ -211,10 +222,11 @@ def prepare(
     shadows = "shadows" in effects and bool(scene.lights)
     tree: RayTree = trace_tree(scene, depth=depth, cutoff=cutoff, supersample=supersample, samples=index,
                                shadows=shadows, transparent_shadows=transparent_shadows, backend=backend)
-    if tree.cut.max(initial=0.0) > 0.01:
+    if tree.cut.mean() > CUT_WARNING:
         warnings.warn(
-            f"raytrace: the depth {depth} and cutoff {cutoff:g} leave out up to {tree.cut.max():.3g} of a sample's "
-            "radiance (the path weight of the rays not traced, relative to the brightest ray); raise depth= for more",
+            f"raytrace: the depth {depth} and cutoff {cutoff:g} leave out {tree.cut.mean():.3g} of a sample's path weight "
+            f"on average (up to {tree.cut.max():.3g}): the share of its radiance, relative to the brightest ray, that "
+            "the rays not traced may carry; raise depth= for more",
             stacklevel=3,
         )
     emitters = ()

@@ -58,7 +58,7 @@ from ..visibility import (
     sphere_extent,
 )
 
-__all__ = ["Primitives", "Level", "RayTree", "primitives", "trace_tree", "changed_samples", "TRANSPARENT_SHADOWS", "DEFAULT_DEPTH",
+__all__ = ["Primitives", "Level", "RayTree", "primitives", "trace_tree", "changed_samples", "check_options", "TRANSPARENT_SHADOWS", "DEFAULT_DEPTH",
            "DEFAULT_CUTOFF", "REFLECTED", "TRANSMITTED"]
 
 #: ``render(method="raytrace", transparent_shadows=...)``: Mitsuba's convention, or Whitted's k_t.
@@ -244,7 +244,8 @@ def _weights(material, cos_i, front):
     return w_r, w_t, tir
 
 
-def _check_options(depth, cutoff, transparent_shadows, backend):
+def check_options(depth=DEFAULT_DEPTH, cutoff=DEFAULT_CUTOFF, transparent_shadows="opaque", backend="auto"):
+    """A ValueError naming the first bad option of the ray tracer (``prepare``'s and ``render``'s)."""
     if isinstance(depth, bool) or not isinstance(depth, (int, np.integer)) or depth < 0:
         raise ValueError(f"raytrace: depth must be an integer >= 0 (0: camera rays only), got {depth!r}")
     if not (isinstance(cutoff, (int, float)) and np.isfinite(cutoff) and 0.0 <= cutoff < 1.0):
@@ -291,7 +292,7 @@ def trace_tree(scene: Scene, *, depth: int = DEFAULT_DEPTH, cutoff: float = DEFA
         transparent_shadows: ``"opaque"`` or ``"attenuate"``.
         backend: ``"auto"``, ``"jax"`` or ``"mitsuba"`` (``ray_backend``).
     """
-    _check_options(depth, cutoff, transparent_shadows, backend)
+    check_options(depth, cutoff, transparent_shadows, backend)
     prims = primitives(scene)
     materials = scene.materials
     n_shapes = len(scene.shapes)

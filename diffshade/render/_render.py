@@ -525,6 +525,9 @@ def render(
         if set(options) - known:
             raise TypeError(f"render(method='raytrace') got unexpected options {sorted(set(options) - known)}; "
                             f"it takes {sorted(known)}")
+        from ..raytrace import check_options  # noqa: PLC0415 (raytrace imports render)
+
+        check_options(**options, backend=backend)
         if not traced:  # no mirror, no transparency: no secondary rays, the rasterizer's image (and cost)
             options = {}
     if options:

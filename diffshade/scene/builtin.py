@@ -94,7 +94,7 @@ def _diffuse_scene(width=256, height=256, level=DEFAULT_SPHERE_LEVEL):
     )
 
 
-def _whitted_scene(width=256, height=192, level=4):
+def _whitted_scene(width=256, height=192, level=DEFAULT_SPHERE_LEVEL):
     glass = Phong(kd=0.0, ks=0.0, ka=0.0, kt=1.0, ior=1.5, fresnel=True)
 
     def ball(centre, radius, material, name):
@@ -106,7 +106,7 @@ def _whitted_scene(width=256, height=192, level=4):
         shapes=[
             ball((-1.7, -0.3, 0.2), 0.7, glass, "glass_ball"),  # 1: reflects and refracts
             Shape(box(translate((-0.1, -0.55, 1.9)) @ rotate((0.0, 1.0, 0.0), 30.0) @ scale(0.45)), glass, name="glass_block"),  # 2
-            ball((1.8, -0.3, -0.3), 0.7, Phong(kd=0.05, ks=0.0, ka=0.05, kr=0.85), "mirror_ball"),  # 3: reflects
+            ball((1.8, -0.3, -0.3), 0.7, Phong(kd=0.0, ks=0.0, ka=0.0, kr=0.85), "mirror_ball"),  # 3: reflects
             Shape(_floor(), Phong(kd=(0.65, 0.6, 0.5), ks=0.1, n=20.0), name="floor"),  # 4: diffuses
             Shape(box(translate((0.2, -0.5, -1.6)) @ scale(0.5)), lambertian((0.7, 0.2, 0.15)), name="blocker"),  # 5
             Shape(sheet, Phong(kd=(0.05, 0.15, 0.25), ka=0.0, ks=0.0, kt=0.6), name="sheet"),  # 6: attenuates
