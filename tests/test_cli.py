@@ -147,6 +147,17 @@ def test_render_supersample_matches_the_library(tmp_path):
     np.testing.assert_allclose(ss, np.asarray(ref), rtol=F32_EPS, atol=0.0)
 
 
+def test_render_method_raytrace_matches_the_library(tmp_path, capsys):
+    out = tmp_path / "whitted.npy"
+    argv = ["render", "whitted", "-o", str(out), "--width", "12", "--height", "9", "--method", "raytrace", "--depth", "2",
+            "--supersample", "1"]
+    assert main(argv) == 0
+    assert "ray depth 2" in capsys.readouterr().out
+    with pytest.warns(UserWarning, match="leave out"):
+        ref = ds.render(ds.scenes.builtin("whitted", width=12, height=9), method="raytrace", depth=2, supersample=1)
+    np.testing.assert_allclose(np.load(out), np.asarray(ref), rtol=F32_EPS, atol=0.0)
+
+
 # --------------------------------------------------------------------------- demo and scenes
 
 

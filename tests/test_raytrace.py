@@ -391,3 +391,18 @@ def test_whitted_the_floor_diffuses_as_the_rasterizer_shades_it(whitted):
     with pytest.warns(UserWarning, match="does not simulate"):
         raster = np.asarray(ds.render(scene, supersample=1)).reshape(-1, 3)
     np.testing.assert_allclose(traced_img[clean], raster[clean], rtol=2e-3)
+
+
+def test_the_default_raytraced_render_refines_only_its_edges():
+    # as the raster's default: one ray tree per pixel, then 4 x 4 trees at the pixels where that image has an edge
+    from diffshade.render import edge_pixels
+
+    scene = ds.scenes.builtin("whitted", width=64, height=48)  # edges under half the image: refined alone
+    coarse = np.asarray(ds.render(scene, method="raytrace", depth=3, supersample=1))
+    default = np.asarray(ds.render(scene, method="raytrace", depth=3))
+    edges = np.zeros(coarse.shape[:2], bool).reshape(-1)
+    edges[edge_pixels(coarse, reach=scene.camera.rfilter.reach)] = True
+    edges = edges.reshape(coarse.shape[:2])
+    assert 0 < edges.sum() < edges.size
+    np.testing.assert_array_equal(default[~edges], coarse[~edges])
+    assert np.abs(default[edges] - coarse[edges]).max() > 0

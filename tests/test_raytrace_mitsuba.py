@@ -53,6 +53,8 @@ import functools
 import math
 import warnings
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -281,3 +283,19 @@ def test_the_mirror_and_the_glass_agree_on_their_own_pixels(light, shape):
     agreement = mc_agreement(image, ref_a, on, b2=ref_b)
     print(f"{light}, {shape} ({int(on.sum())} pixels): {agreement}")
     assert agreement.within(*OBJECT_ALLOWANCES[shape]), agreement
+
+
+def test_the_index_of_refraction_is_fitted_from_mitsubas_render():
+    # Mitsuba's dielectric registers its eta as non-differentiable: diffshade recovers it from Mitsuba's image,
+    # on the glass ball's own pixels, starting 0.1 away (the fit traces its tree again where the start's changes)
+    scene, _, (ref_a, ref_b) = _case("point")
+    seen = raytrace.trace_tree(scene, depth=0).levels[0]
+    names = [s.name for s in scene.shapes]
+    glass = (seen.hit & (seen.shape == names.index("glass"))).reshape(HEIGHT, WIDTH) & scene_interior_mask(scene)
+    start = scene.with_material("glass", ds.Phong(kd=0.0, ks=0.0, ka=0.0, kt=1.0, ior=IOR - 0.1, fresnel=True))
+    with jax.enable_x64(True):
+        result = ds.fit(start, 0.5 * (ref_a + ref_b), ["glass.ior"], method="raytrace", mask=glass, dtype=jnp.float64,
+                        method_options={"depth": DEPTH, "cutoff": 0.0}, supersample=SUPERSAMPLE, rfilter="box")
+    print(result.params, result.stderr, result.retraces)
+    assert abs(result.params["glass.ior"] - IOR) < 1e-3
+    assert result.stderr["glass.ior"] < 1e-3

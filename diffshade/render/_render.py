@@ -530,7 +530,7 @@ def render(
         check_options(**options, backend=backend)
         if not traced:  # no mirror, no transparency: no secondary rays, the rasterizer's image (and cost)
             options = {}
-    if options:
+    if options and method == "raster":
         raise TypeError(f"render(method='raster') got unexpected options {sorted(options)}")
     rfilter = scene.camera.rfilter if rfilter is None else as_rfilter(rfilter, "render")
 
