@@ -60,10 +60,10 @@ import pytest
 
 import diffshade as ds
 from diffshade import raytrace
+from diffshade.mitsuba import whitted_reference
 from diffshade.io.metrics import image_errors, scene_interior_mask
 
 import mitsuba as mi
-import drjit as dr
 
 from helpers import mc_agreement
 
@@ -159,75 +159,10 @@ def diffshade_scene(light: str) -> ds.Scene:
 # --------------------------------------------------------------------------- the reference
 
 
-def _to_numpy(v) -> np.ndarray:
-    """A Dr.Jit 3-vector (already evaluated) as an (N, 3) float64 array."""
-    return np.stack([np.asarray(v[k], np.float64) for k in range(3)], axis=-1)
-
-
-def _vector(cls, a):
-    return cls(*(mi.Float(np.ascontiguousarray(a[:, k], np.float32)) for k in range(3)))
-
-
-#: ``BSDF.sample``'s ``sample1`` for each lobe: 0 picks reflection, just below 1 refraction
-#: (reflection again under total internal reflection, or on the mirror: then dropped).
-LOBE_SAMPLES = (0.0, float(np.nextafter(np.float32(1.0), np.float32(0.0))))
-
-
 def mitsuba_reference(light: str, seed: int, spp: int = SPP, depth: int = DEPTH) -> np.ndarray:
-    """The direct-light Whitted tree on Mitsuba's ray casts and BSDFs (module docstring): (H, W, 3) float64."""
-    scene = mi.load_dict(mitsuba_dict(light))
-    rng = np.random.default_rng(seed)
-    k = math.isqrt(spp)
-    if k * k != spp:
-        raise ValueError(f"spp must be a square (k x k strata), got {spp}")
-    # per pixel k x k strata, one jittered position in each
-    row, col, a, b = (x.ravel() for x in np.meshgrid(np.arange(HEIGHT), np.arange(WIDTH), np.arange(k), np.arange(k), indexing="ij"))
-    u = (col + (a + rng.random(a.size)) / k) / WIDTH
-    v = (row + (b + rng.random(b.size)) / k) / HEIGHT
-    pixel = row * WIDTH + col
-    ray, _ = scene.sensors()[0].sample_ray(mi.Float(0.0), mi.Float(0.5), mi.Point2f(mi.Float(u), mi.Float(v)),
-                                           mi.Point2f(0.5, 0.5))
-    dr.eval(ray)
-    o, d = _to_numpy(ray.o), _to_numpy(ray.d)
-    weight = np.ones((pixel.size, 3))
-    image = np.zeros((HEIGHT * WIDTH, 3))
-    ctx = mi.BSDFContext()
-    m = LIGHT_STRATA[light]
-    light_samples = m * m
-    for level in range(depth + 1):
-        n = pixel.size
-        if n == 0:
-            break
-        rays = mi.Ray3f(_vector(mi.Point3f, o), _vector(mi.Vector3f, d))
-        si = scene.ray_intersect(rays)
-        bsdf = si.bsdf(rays)
-        valid = si.is_valid()
-        delta = valid & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Delta)
-        smooth = valid & ~delta
-        direct = mi.Color3f(0.0)
-        for j in range(light_samples):  # stratified: one jittered sample in each cell of an m x m grid
-            sample = mi.Point2f(mi.Float((j % m + rng.random(n)) / m), mi.Float((j // m + rng.random(n)) / m))
-            ds_, spec = scene.sample_emitter_direction(si, sample, True, smooth)
-            direct += dr.select(smooth, bsdf.eval(ctx, si, si.to_local(ds_.d), smooth) * spec, 0.0)
-        lobes = []
-        if level < depth:
-            for s1 in LOBE_SAMPLES:
-                bs, w = bsdf.sample(ctx, si, mi.Float(s1), mi.Point2f(0.5, 0.5), delta)
-                lobes.append((w * bs.pdf, mi.has_flag(bs.sampled_type, mi.BSDFFlags.Transmission), si.spawn_ray(si.to_world(bs.wo))))
-        dr.eval(direct, delta, lobes)
-        np.add.at(image, pixel, weight * _to_numpy(direct) / light_samples)
-        children = []
-        for j, (w, transmitted, spawned) in enumerate(lobes):
-            w = _to_numpy(w)
-            keep = np.asarray(delta, bool) & (w.max(axis=1) > 0)
-            if j:  # the second lobe only where it is a refraction (the first gave the reflection, or the only lobe)
-                keep &= np.asarray(transmitted, bool)
-            idx = np.flatnonzero(keep)
-            children.append((pixel[idx], weight[idx] * w[idx], _to_numpy(spawned.o)[idx], _to_numpy(spawned.d)[idx]))
-        if not children:
-            break
-        pixel, weight, o, d = (np.concatenate([c[j] for c in children]) for j in range(4))
-    return image.reshape(HEIGHT, WIDTH, 3) / spp
+    """The direct-light Whitted tree on Mitsuba's ray casts and BSDFs (``diffshade.mitsuba.whitted_reference``)."""
+    return whitted_reference(mitsuba_dict(light), spp=spp, depth=depth, seed=seed, light_strata=LIGHT_STRATA[light],
+                                        variant=VARIANT)
 
 
 # --------------------------------------------------------------------------- the comparison
@@ -299,3 +234,10 @@ def test_the_index_of_refraction_is_fitted_from_mitsubas_render():
     print(result.params, result.stderr, result.retraces)
     assert abs(result.params["glass.ior"] - IOR) < 1e-3
     assert result.stderr["glass.ior"] < 1e-3
+
+
+@pytest.mark.parametrize("kw, match", [({"spp": 10}, "spp must be a square"), ({"depth": -1}, "depth must be"),
+                                       ({"light_strata": 0}, "light_strata must be")])
+def test_the_references_bad_options_are_named(kw, match):
+    with pytest.raises(ValueError, match=match):
+        whitted_reference(mitsuba_dict("point"), **kw)

@@ -6,6 +6,8 @@
   (``_export.py``).
 - ``reference(scene, spp)``: Mitsuba's render of the scene in diffshade's units,
   one emitter per pass (``_export.py``); ``reference_passes`` gives the passes.
+- ``whitted_reference(scene_dict)``: the direct-light Whitted tree on Mitsuba's
+  ray casts and BSDFs, the ray tracer's reference (``_whitted.py``).
 - ``compare`` / ``comparison_figure`` / ``error_table``: diffshade against the
   reference (``_compare.py``, ``diffshade compare``).
 - ``register(variant)``: diffshade's Mitsuba plugins (the ``phong`` BSDF and the
@@ -57,3 +59,4 @@ from ._export import (  # noqa: E402
     to_mitsuba as to_mitsuba,
 )
 from ._load import load as load  # noqa: E402
+from ._whitted import whitted_reference as whitted_reference  # noqa: E402
