@@ -406,3 +406,17 @@ def test_the_default_raytraced_render_refines_only_its_edges():
     assert 0 < edges.sum() < edges.size
     np.testing.assert_array_equal(default[~edges], coarse[~edges])
     assert np.abs(default[edges] - coarse[edges]).max() > 0
+
+
+def test_the_paths_of_a_hall_of_mirrors_bounce_between_the_planes():
+    mirror = ds.Phong(kd=0.0, ks=0.0, ka=0.3, kr=0.5)
+    scene = ds.Scene(looking_down(0.0), [ds.Shape(plane(-1.0, +1), mirror, "a"), ds.Shape(plane(1.0, -1), mirror, "b")],
+                     ambient=ds.AmbientLight(1.0))
+    centre_pixel = 4  # of the 3 x 3 film: its ray is the axis
+    with pytest.warns(UserWarning, match="leave out"):
+        tracer = raytrace.prepare(scene, depth=4, cutoff=0.0, pixels=[centre_pixel])
+    paths = tracer.paths(scene.params)
+    assert [len(p["hit"]) for p in paths] == [1] * 5
+    z = [float(p["point"][0, 2]) for p in paths]
+    np.testing.assert_allclose(z, [-1.0, 1.0, -1.0, 1.0, -1.0], atol=1e-6)
+    np.testing.assert_allclose(paths[1]["origin"][0, 2], -1.0 + tracer.eps, rtol=1e-9)  # leaves the mirror eps above it

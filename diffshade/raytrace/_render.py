@@ -35,8 +35,8 @@ from .._xla import device_array, enable_compilation_cache
 from ..render import Film, cast_floats
 from ..scene import AREA_LIGHTS, EFFECTS, Scene, ShadingParams, as_rfilter, effects as scene_effects
 from ..visibility import checked_pixel_indices
-from ._fold import fold, local_arrays, node_arrays
-from ._tree import DEFAULT_CUTOFF, DEFAULT_DEPTH, RayTree, changed_samples, trace_tree
+from ._fold import descend, fold, local_arrays, node_arrays
+from ._tree import DEFAULT_CUTOFF, DEFAULT_DEPTH, REFLECTED, RayTree, changed_samples, trace_tree
 
 __all__ = ["RayTracer", "prepare", "CUT_WARNING"]
 
@@ -109,6 +109,23 @@ class RayTracer(eqx.Module):
     def __call__(self, params: ShadingParams):
         return _trace(self, self._checked(params))
 
+    def paths(self, params: ShadingParams) -> list:
+        """The tree's rays with ``params``, per level: ``{"origin", "hit", "point", "parent", "reflected"}`` (numpy).
+
+        ``origin`` and ``point`` (N, 3): where each ray starts and the point it
+        hits (meaningless where ``hit`` is False), ``parent`` the index of its
+        ray in the level above, ``reflected`` whether it is the reflected (not
+        the transmitted) child. For drawing a pixel's ray tree (``prepare(...,
+        pixels=[i])``); the fold itself never leaves the device.
+        """
+        nodes = _descend(self, self._checked(params))
+        out = []
+        for k, level in enumerate(self.host.tree.levels):
+            n = level.parent.shape[0]
+            out.append({"origin": np.asarray(nodes.o[k, :n]), "hit": level.hit, "point": np.asarray(nodes.p[k, :n]),
+                        "parent": level.parent, "reflected": level.branch == REFLECTED})
+        return out
+
     def changed(self, params: ShadingParams) -> int:
         """How many samples' trees differ when traced again with ``params`` (module docstring); 0: this tree holds."""
         return int(np.sum(self.changed_samples(params)))
@@ -140,7 +157,13 @@ def _trace_impl(tracer: RayTracer, params):
     return tracer.film(radiance[:samples].reshape(*tracer.film.layout, 3))
 
 
+def _descend_impl(tracer: RayTracer, params):
+    params = cast_floats(params, tracer.dtype)
+    return descend(tracer.levels, params, origin=tracer.origin, directions=tracer.directions, eps=tracer.eps)
+
+
 _trace = eqx.filter_jit(_trace_impl)
+_descend = eqx.filter_jit(_descend_impl)
 
 
 def _pad_rays(directions, n):
