@@ -192,7 +192,7 @@ def _prism(ior):
     red = ds.Phong(kd=0.0, ks=0.0, ka=(1.0, 0.0, 0.0))
     green = ds.Phong(kd=0.0, ks=0.0, ka=(0.0, 1.0, 0.0))
     slope = g.rectangle(g.translate((0.0, 0.0, -1.0)) @ g.rotate((1, 0, 0), 135) @ g.scale(3.0))  # normal (0, -1, -1)/sqrt 2
-    wall = g.rectangle(g.translate((0.0, 4.0, -1.0)) @ g.rotate((1, 0, 0), 90) @ g.scale(BIG))  # normal -y
+    wall = g.rectangle(g.translate((0.0, 4.0, -1.0)) @ g.rotate((1, 0, 0), 90) @ g.scale((100.0, 0.5, 1.0)))  # normal -y
     floor = plane(-20.0, +1)
     cam = looking_down(3.0, size=1, fov=1.0)
     shapes = [ds.Shape(plane(0.0, +1, size=3.0), glass, "top"), ds.Shape(slope, glass, "slope"),

@@ -105,7 +105,8 @@ def _whitted_scene(width=256, height=192, level=DEFAULT_SPHERE_LEVEL):
         camera=_camera(width, height, origin=(0.0, 2.2, 7.0), target=(0.0, -0.4, 0.0), fov=45.0),
         shapes=[
             ball((-1.7, -0.3, 0.2), 0.7, glass, "glass_ball"),  # 1: reflects and refracts
-            Shape(box(translate((-0.1, -0.55, 1.9)) @ rotate((0.0, 1.0, 0.0), 30.0) @ scale(0.45)), glass, name="glass_block"),  # 2
+            # 2 (its bottom a hair above the floor: a face in the floor's plane would tie with it)
+            Shape(box(translate((-0.1, -0.54, 1.9)) @ rotate((0.0, 1.0, 0.0), 30.0) @ scale(0.45)), glass, name="glass_block"),
             ball((1.8, -0.3, -0.3), 0.7, Phong(kd=0.0, ks=0.0, ka=0.0, kr=0.85), "mirror_ball"),  # 3: reflects
             Shape(_floor(), Phong(kd=(0.65, 0.6, 0.5), ks=0.1, n=20.0), name="floor"),  # 4: diffuses
             Shape(box(translate((0.2, -0.5, -1.6)) @ scale(0.5)), lambertian((0.7, 0.2, 0.15)), name="blocker"),  # 5
