@@ -63,6 +63,7 @@ FILES = {
     "film": "film.json",
     "rtol": "accuracy_on_request.json",
     "default": "default_render.json",
+    "rt": "raytrace.json",
 }
 
 
@@ -940,6 +941,36 @@ def t_default_render_cost(R):
     return table(["film", "pixels refined", "1 sample", "**default**", f"{s} x {s} everywhere"], rows)
 
 
+# raytrace.json
+# ----------------------------------------------------------------------------------
+
+
+def _rt_row(r, first):
+    return [first, _pct(r["rel_rmse"]), sci(r["cut_mean"]), ratio(r["cut"]), r["nodes"], sec(r["trace_s"]), sec(r["first_s"]),
+            ms(r["warm_ms"])]
+
+
+_RT_HEADER = ["rel. RMSE vs depth 12", "cut, mean", "cut, largest", "nodes", "trace [s]", "first call [s]", "warm [ms]"]
+
+
+def t_raytrace_depth(R):
+    default = R["rt"]["config"]["default_depth"]
+    rows = [_rt_row(r, f"**{r['depth']}** (default)" if r["depth"] == default else str(r["depth"])) for r in R["rt"]["depth"]]
+    return table(["depth", *_RT_HEADER], rows)
+
+
+def t_raytrace_cutoff(R):
+    default = R["rt"]["config"]["default_cutoff"]
+    rows = [_rt_row(r, f"**{r['cutoff']:g}** (default)" if r["cutoff"] == default else f"{r['cutoff']:g}")
+            for r in R["rt"]["cutoff"]]
+    return table([f"cutoff (depth {R['rt']['config']['cutoff_depth']})", *_RT_HEADER], rows)
+
+
+def t_raytrace_backend(R):
+    rows = [[f"`{r['backend']}`", sec(r["trace_s"]), sec(r["first_s"]), ms(r["warm_ms"])] for r in R["rt"]["backend"]]
+    return table(["back-end (default depth)", "trace [s]", "first call [s]", "warm [ms]"], rows)
+
+
 def _perf_checks(R):
     """The per-call checks of perf_shading.json's run (float32 or float64) where they cost the largest share."""
     return max((r["call_checks"] for r in R["perf"]["runs"].values()), key=lambda c: c["share"])
@@ -1265,6 +1296,9 @@ TABLES = {
     "film": t_film,
     "rtol": t_rtol,
     "default-render": t_default_render,
+    "raytrace-depth": t_raytrace_depth,
+    "raytrace-cutoff": t_raytrace_cutoff,
+    "raytrace-backend": t_raytrace_backend,
     "default-render-cost": t_default_render_cost,
     "default-render-threshold": t_default_render_threshold,
     "backend-primary": t_backend_primary,
@@ -1422,6 +1456,13 @@ def _ss_level_error(R):
 
 
 VALUES = {
+    # ray tracing
+    "rt.size": lambda R: "{} x {}".format(*R["rt"]["config"]["size"]),
+    "rt.backend_diff": lambda R: short(R["rt"]["backend_rel_diff"]),
+    "rt.fit_error": lambda R: short(R["rt"]["fit"]["error"]),
+    "rt.fit_seconds": lambda R: f"{R['rt']['fit']['seconds']:.0f}",
+    "rt.fit_retraces": lambda R: str(R["rt"]["fit"]["retraces"]),
+    "rt.default_rmse": lambda R: _pct(next(r for r in R["rt"]["depth"] if r["depth"] == R["rt"]["config"]["default_depth"])["rel_rmse"]),
     # accuracy
     "acc.phong_ms_range": lambda R: _range(
         [next(iter(v.values()))["ms_per_frame_float32"] for k, v in _meshes(R["acc"]).items() if k[3] == "phong"]
