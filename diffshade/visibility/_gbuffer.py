@@ -10,9 +10,11 @@ geometry, camera and light positions fixed, so the shading stage
 (``diffshade.shading``) takes these arrays as constants.
 
 Every ray goes through the one ray-query interface (``_backends.py``):
-``gbuffer`` asks ``ray_backend(backend, ..., query="primary").primary(camera)``,
+``gbuffer`` asks ``ray_backend(backend, ..., query="primary").primary(camera,
+pixels=samples)`` (the whole film, or some of its samples),
 ``shadow_visibility`` asks ``occluded`` of the rays it builds from each light's
-own ``shadow_targets()`` (no dispatch on the light's type here); the offsets
+own ``shadow_targets()`` (no dispatch on the light's type here), over the mesh
+and any analytic spheres it is given (the ray tracer's); the offsets
 come from ``_epsilons.py``. ``sphere_gbuffer`` is the exact analytic sphere
 (ray/sphere per pixel, no mesh): the reference that tessellated spheres are
 measured against.
