@@ -136,7 +136,7 @@ def test_solver_step_evaluates_residuals_and_jacobian(sphere_target):
     values, xi0, _ = problem.fitted_values(opts.scenes, opts.params, (), {})
     spec = problem.Spec(values, False, False)
     renderers = fit_mod._renderers(opts, "raster", None, 1, "auto", None)
-    data = fit_mod._data(opts, spec, renderers, None, None, 1, False, None)
+    _, data = fit_mod._data(opts, spec, renderers, None, None, 1, False, None)
     pieces = loop_mod.Pieces(spec, opts.solver, data, jax.numpy.asarray(spec.u_from_xi(xi0)), opts.dtype)
     r, J = pieces.evaluate(xi0)
     residual = pieces.jacobian_on(data)
@@ -173,7 +173,7 @@ def test_the_first_state_traces_no_shading_and_the_step_traces_it_once(sphere_ta
     values, xi0, _ = problem.fitted_values(opts.scenes, opts.params, (), {})
     spec = problem.Spec(values, False, opts.solver.minimiser)
     renderers = fit_mod._renderers(opts, "raster", None, 1, "auto", None)
-    data = fit_mod._data(opts, spec, renderers, None, None, 1, False, None)
+    _, data = fit_mod._data(opts, spec, renderers, None, None, 1, False, None)
     y0 = jax.numpy.asarray(spec.u_from_xi(xi0))
     traced = []
     real = problem.residuals_xi
