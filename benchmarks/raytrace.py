@@ -83,7 +83,7 @@ def one(scene, **options):
     timing = time_call(lambda: tracer(scene.params), repeats=5)
     image = np.asarray(tracer(scene.params))
     return {"trace_s": trace_s, "first_s": timing["first_call_ms"] / 1e3, "warm_ms": timing["median_ms"],
-            "cut": tracer.cut_bound, "cut_mean": tracer.cut_mean}, image
+            "cut": tracer.cut_bound, "cut_rms": tracer.cut_rms}, image
 
 
 def node_count(scene, **options):

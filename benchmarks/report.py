@@ -946,11 +946,11 @@ def t_default_render_cost(R):
 
 
 def _rt_row(r, first):
-    return [first, _pct(r["rel_rmse"]), sci(r["cut_mean"]), ratio(r["cut"]), r["nodes"], sec(r["trace_s"]), sec(r["first_s"]),
+    return [first, _pct(r["rel_rmse"]), sci(r["cut_rms"]), ratio(r["cut"]), r["nodes"], sec(r["trace_s"]), sec(r["first_s"]),
             ms(r["warm_ms"])]
 
 
-_RT_HEADER = ["rel. RMSE vs depth 12", "cut, mean", "cut, largest", "nodes", "trace [s]", "first call [s]", "warm [ms]"]
+_RT_HEADER = ["rel. RMSE vs depth 12", "cut, RMS", "cut, largest", "nodes", "trace [s]", "first call [s]", "warm [ms]"]
 
 
 def t_raytrace_depth(R):
@@ -1462,6 +1462,8 @@ VALUES = {
     "rt.fit_error": lambda R: short(R["rt"]["fit"]["error"]),
     "rt.fit_seconds": lambda R: f"{R['rt']['fit']['seconds']:.0f}",
     "rt.fit_retraces": lambda R: str(R["rt"]["fit"]["retraces"]),
+    **{f"rt.{key}_{d}": (lambda R, d=d, key=key: _pct(next(r for r in R["rt"]["depth"] if r["depth"] == d)[
+        "rel_rmse" if key == "rmse" else "cut_rms"])) for d in (5, 8) for key in ("rmse", "cut_rms")},
     "rt.default_rmse": lambda R: _pct(next(r for r in R["rt"]["depth"] if r["depth"] == R["rt"]["config"]["default_depth"])["rel_rmse"]),
     # accuracy
     "acc.phong_ms_range": lambda R: _range(

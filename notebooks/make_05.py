@@ -105,7 +105,7 @@ level adds what the mirrors and the glass pass on.
 
 code(r"""
 scene = ds.scenes.builtin("whitted", width=192, height=144)
-depths = (0, 1, 2, 5)
+depths = (0, 1, 2, 8)
 fig, axes = plt.subplots(1, len(depths) + 1, figsize=(3.2 * (len(depths) + 1), 2.8))
 for ax, depth in zip(axes, depths):
     t0 = time.perf_counter()
@@ -114,24 +114,24 @@ for ax, depth in zip(axes, depths):
         image = ds.render(scene, method="raytrace", depth=depth, supersample=2)
     show(ax, image, f"depth {depth} ({time.perf_counter() - t0:.1f} s)")
 attenuated = ds.render(scene, method="raytrace", transparent_shadows="attenuate", supersample=2)
-show(axes[-1], attenuated, 'depth 5, "attenuate" shadows')
+show(axes[-1], attenuated, 'depth 8, "attenuate" shadows')
 plt.tight_layout()
 """)
 
 md(r"""
 The sheet's shadow on the floor (right of the glass block) is dark with
 Mitsuba's convention and lit at $k_t = 0.6$ of the light with Whitted's. The
-tree stops at the depth asked for; `RayTracer.cut_bound` and `cut_mean` bound
-what the branches not traced may carry (their path weight), and `prepare` warns
-when the mean is above 1%.
+tree stops at the depth asked for; `RayTracer.cut_bound` and `cut_rms` report
+the path weight of the branches not traced (the largest, and the RMS over the
+samples), and `prepare` warns when the RMS is above 1%.
 """)
 
 code(r"""
-for depth in (2, 5, 8):
+for depth in (2, 5, 8, 12):
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*leave out.*")
         tracer = raytrace.prepare(scene, depth=depth)
-    print(f"depth {depth}: path weight left out, mean {tracer.cut_mean:.2e}, largest {tracer.cut_bound:.2f}")
+    print(f"depth {depth}: path weight left out, RMS {tracer.cut_rms:.2e}, largest {tracer.cut_bound:.2f}")
 """)
 
 md(r"""

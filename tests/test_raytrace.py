@@ -301,7 +301,7 @@ def test_bad_material_values_are_named():
 def whitted():
     scene = ds.scenes.builtin("whitted", width=32, height=24)
     tracer = raytrace.prepare(scene, transparent_shadows="attenuate")  # the default depth: no warning of a cut
-    assert tracer.cut_mean < raytrace.CUT_WARNING
+    assert tracer.cut_rms < raytrace.CUT_WARNING
     tree = raytrace.trace_tree(scene, transparent_shadows="attenuate")
     names = [s.name for s in scene.shapes]
     top = tree.levels[0]

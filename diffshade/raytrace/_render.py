@@ -40,10 +40,10 @@ from ._tree import DEFAULT_CUTOFF, DEFAULT_DEPTH, REFLECTED, RayTree, changed_sa
 
 __all__ = ["RayTracer", "prepare", "CUT_WARNING"]
 
-#: ``prepare`` warns when the path weight the depth and cutoff leave out, averaged over the samples, is above
-#: this: a bound, in units of the brightest ray's radiance, on the image's mean radiance left out. Its largest
-#: value is no guide (a ray trapped in a glass block by total internal reflection keeps a weight near 1 however
-#: deep the tree, while it sees only the block's dark inside).
+#: ``prepare`` warns when the path weight the depth and cutoff leave out, RMS over the samples, is above this. It
+#: is an indicator of the relative RMSE the cut leaves, not a bound (that would need the radiance the rays not
+#: traced carry): benchmarks/raytrace.py sets the two side by side, docs/benchmarks.md §10. The largest value is no guide (a ray trapped in a glass block by total internal
+#: reflection keeps a weight near 1 however deep the tree, while it sees only the block's dark inside).
 CUT_WARNING = 0.01
 
 
@@ -80,9 +80,10 @@ class RayTracer(eqx.Module):
         return self.directions.dtype
 
     @property
-    def cut_mean(self) -> float:
-        """The path weight the depth and cutoff left out, averaged over the samples (what ``prepare`` warns of)."""
-        return float(self.host.tree.cut.mean()) if self.host.tree.cut.size else 0.0
+    def cut_rms(self) -> float:
+        """The path weight the depth and cutoff left out, RMS over the samples (what ``prepare`` warns of)."""
+        cut = self.host.tree.cut
+        return float(np.sqrt(np.mean(cut**2))) if cut.size else 0.0
 
     @property
     def cut_bound(self) -> float:
@@ -245,10 +246,11 @@ def prepare(
     shadows = "shadows" in effects and bool(scene.lights)
     tree: RayTree = trace_tree(scene, depth=depth, cutoff=cutoff, supersample=supersample, samples=index,
                                shadows=shadows, transparent_shadows=transparent_shadows, backend=backend)
-    if tree.cut.mean() > CUT_WARNING:
+    rms = float(np.sqrt(np.mean(tree.cut**2))) if tree.cut.size else 0.0
+    if rms > CUT_WARNING:
         warnings.warn(
-            f"raytrace: the depth {depth} and cutoff {cutoff:g} leave out {tree.cut.mean():.3g} of a sample's path weight "
-            f"on average (up to {tree.cut.max():.3g}): the share of its radiance, relative to the brightest ray, that "
+            f"raytrace: the depth {depth} and cutoff {cutoff:g} leave out {rms:.3g} of a sample's path weight, RMS over "
+            f"the samples (up to {tree.cut.max():.3g}): the share of its radiance, relative to the brightest ray, that "
             "the rays not traced may carry; raise depth= for more",
             stacklevel=3,
         )

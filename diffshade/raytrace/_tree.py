@@ -63,8 +63,9 @@ __all__ = ["Primitives", "Level", "RayTree", "primitives", "trace_tree", "change
 
 #: ``render(method="raytrace", transparent_shadows=...)``: Mitsuba's convention, or Whitted's k_t.
 TRANSPARENT_SHADOWS = ("opaque", "attenuate")
-#: The tree's default depth: levels 0 (camera rays) to 5.
-DEFAULT_DEPTH = 5
+#: The tree's default depth: levels 0 (camera rays) to 8. On the built-in ``whitted`` scene depth 5 leaves over ten
+#: times the error of depth 8 against a depth-12 tree, for about 30 % less time (benchmarks/raytrace.py, docs/benchmarks.md §10).
+DEFAULT_DEPTH = 8
 #: Branches whose path weight is below this are not traced (their weight is reported in ``RayTree.cut``).
 DEFAULT_CUTOFF = 1e-4
 #: ``Level.branch`` of a camera ray, a reflected ray and a transmitted ray.
