@@ -75,7 +75,10 @@ EYE, TARGET = (0.0, 1.4, 4.6), (0.0, 0.45, 0.0)
 DEPTH = 4  # levels 0 .. 4 on both sides
 SPP = 64  # jittered sub-pixel positions per pixel (8 x 8 strata)
 LIGHT_STRATA = {"point": 1, "area": 3}  # m: m x m stratified emitter samples per camera sample
-SUPERSAMPLE = 8  # a mirror ball minifies the whole room: 4 x 4 leaves ~1% of pixel integration on its pixels
+#: Samples per pixel per axis: a mirror ball minifies the whole room, and 4 x 4 leaves ~1% of pixel integration on
+#: its pixels under the point light's sharp shadows; under the area light's soft ones 4 x 4 holds its bounds, and
+#: 8 x 8 with 144 light samples per node would take over 2 GB.
+SUPERSAMPLE = {"point": 8, "area": 4}
 AREA_SAMPLES = 144  # diffshade's deterministic 12 x 12 grid on the luminaire
 SEEDS = (0, 1)
 MEDIAN_BOUND = 0.005
@@ -174,7 +177,7 @@ def _case(light):
     with warnings.catch_warnings():
         # the depth leaves out the deeper internal reflections of the glass: on both sides alike
         warnings.filterwarnings("ignore", "raytrace: the depth", UserWarning)
-        tracer = raytrace.prepare(scene, depth=DEPTH, cutoff=0.0, supersample=SUPERSAMPLE, rfilter="box")
+        tracer = raytrace.prepare(scene, depth=DEPTH, cutoff=0.0, supersample=SUPERSAMPLE[light], rfilter="box")
     image = np.asarray(tracer(scene.params), np.float64)
     refs = [mitsuba_reference(light, seed) for seed in SEEDS]
     return scene, image, refs
@@ -198,10 +201,10 @@ def test_raytrace_agrees_with_mitsuba(light):
 
 
 #: On a ball's own pixels: allowances for the bias (sum(diffshade - reference) / sum(reference)) and the model's
-#: relative RMSE beyond the reference's noise (``mc_agreement``), each plus 4 standard errors. Measured at 8 x 8
-#: samples: glass bias -0.01 % and -0.03 %, RMSE 0.27 % and 0.30 % (so ior 1.45 instead of 1.5, bias -0.52 % and
-#: RMSE 2.9 %, and Fresnel off, +3.5 %, fail); mirror bias within +-0.1 %, RMSE 1.2 % (point) and 0.5 % (area):
-#: its minified reflection of the whole room, which 8 x 8 samples per pixel resolve to about 1 %.
+#: relative RMSE beyond the reference's noise (``mc_agreement``), each plus 4 standard errors. Measured (point light
+#: at 8 x 8 samples, area light at 4 x 4): glass bias -0.01 % and -0.05 %, RMSE 0.27 % and 0.73 % (ior 1.45 instead
+#: of 1.5, bias -0.52 %, and Fresnel off, +3.5 %, fail); mirror bias within +-0.1 %, RMSE 1.2 % and 1.3 %: its
+#: minified reflection of the whole room, which those samples per pixel resolve to about 1 %.
 OBJECT_ALLOWANCES = {"glass": (0.002, 0.01), "mirror": (0.005, 0.03)}
 
 
@@ -230,7 +233,7 @@ def test_the_index_of_refraction_is_fitted_from_mitsubas_render():
     start = scene.with_material("glass", ds.Phong(kd=0.0, ks=0.0, ka=0.0, kt=1.0, ior=IOR - 0.1, fresnel=True))
     with jax.enable_x64(True):
         result = ds.fit(start, 0.5 * (ref_a + ref_b), ["glass.ior"], method="raytrace", mask=glass, dtype=jnp.float64,
-                        method_options={"depth": DEPTH, "cutoff": 0.0}, supersample=SUPERSAMPLE, rfilter="box")
+                        method_options={"depth": DEPTH, "cutoff": 0.0}, supersample=SUPERSAMPLE["point"], rfilter="box")
     print(result.params, result.stderr, result.retraces)
     assert abs(result.params["glass.ior"] - IOR) < 1e-3
     assert result.stderr["glass.ior"] < 1e-3
