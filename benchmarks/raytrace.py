@@ -27,7 +27,16 @@ Sweeps:
    casts in float32);
 4. **fit**: ``fit(method="raytrace")`` of a glass ball's ``ior`` from a
    diffshade render at 1.5, starting at 1.4, 32 x 24: the re-traces (the
-   tree traced again at an optimum), ``|ior - 1.5|`` and the seconds.
+   tree traced again at an optimum), ``|ior - 1.5|`` and the seconds;
+5. **bundles**: the ray bundles from the lights (``bundles=``, rays per light,
+   and ``bundle_width=``, the kernel's radius) on a plane mirror beside a
+   floor under a point light, 48 x 48, where the light the mirror reflects onto
+   the floor is exactly what the light's mirror image sends (rendered by the
+   rasterizer, no mirror): the error is the relative RMSE of the bundles' light
+   (the image with them minus the image without) over the floor's pixels
+   ``BUNDLE_MARGIN`` clear of the mirror, and its mean bias; ``trace_s`` is
+   ``prepare`` with its bundles, ``warm_ms`` a call. And the cost of the
+   default bundles on ``whitted``.
 
 Usage:
     python benchmarks/raytrace.py            # ~2 min on 2 cores
@@ -83,7 +92,7 @@ def one(scene, **options):
     timing = time_call(lambda: tracer(scene.params), repeats=5)
     image = np.asarray(tracer(scene.params))
     return {"trace_s": trace_s, "first_s": timing["first_call_ms"] / 1e3, "warm_ms": timing["median_ms"],
-            "cut": tracer.cut_bound, "cut_rms": tracer.cut_rms}, image
+            "cut": tracer.cut_bound, "cut_rms": tracer.cut_rms, "bundle_width": tracer.bundle_width}, image
 
 
 def node_count(scene, **options):
@@ -99,7 +108,8 @@ def main(argv=None):
     depths = (0, 1, 2, 4) if args.quick else DEPTHS
     scene = ds.scenes.builtin("whitted", width=size[0], height=size[1])
     config = {"scene": "whitted", "size": size, "reference_depth": REFERENCE_DEPTH, "cutoff_depth": CUTOFF_DEPTH,
-              "default_depth": raytrace.DEFAULT_DEPTH, "default_cutoff": raytrace.DEFAULT_CUTOFF}
+              "default_depth": raytrace.DEFAULT_DEPTH, "default_cutoff": raytrace.DEFAULT_CUTOFF,
+              "default_bundles": raytrace.DEFAULT_BUNDLES}
     with warnings.catch_warnings():  # the depth's "leave out" warning is what the sweep measures (``cut``)
         warnings.filterwarnings("ignore", message=".*leave out.*")
         rows = sweeps(scene, size, depths, config, args.quick)
@@ -141,8 +151,54 @@ def sweeps(scene, size, depths, config, quick) -> dict:
 
     fit_row = fit_ior(quick=quick)
     log(f"fit: {fit_row}")
+    bundle_rows = bundle_sweep(quick)
+    whitted = {}
+    for rays in (0, raytrace.DEFAULT_BUNDLES):
+        whitted[str(rays)], _ = one(scene, bundles=rays)
+        log(f"whitted with bundles={rays}: {whitted[str(rays)]}")
     return {"reference": ref_row, "depth": depth_rows, "cutoff": cutoff_rows, "backend": backend_rows,
-            "backend_rel_diff": backend_diff, "fit": fit_row}
+            "backend_rel_diff": backend_diff, "fit": fit_row, "bundles": bundle_rows, "whitted_bundles": whitted}
+
+
+#: The bundles' sweep: rays per light, and kernel widths (None: the default, from the rays' density).
+BUNDLE_RAYS = (4096, 16384, 65536, 262144)
+BUNDLE_WIDTHS = (None, 0.05, 0.1, 0.2)
+#: Floor pixels this far (scene units) from the mirror's foot are compared (a kernel there reaches past the floor's corner).
+BUNDLE_MARGIN = 0.3
+
+
+def mirror_floor(res, with_mirror=True, image=False):
+    """A floor (z = 0, kd 0.5) and a mirror (x = 1, kr 0.8) under a point light; or, ``image``, the floor alone under
+    the light's mirror image (intensity 0.8, at x = 2): the closed form of what the mirror reflects."""
+    g = ds.geometry
+    floor = ds.Shape(g.rectangle(g.scale(4.0)), ds.Phong(kd=0.5, ks=0.0, ka=0.0), name="floor")
+    mirror = ds.Shape(g.rectangle(g.translate((1.0, 0.0, 3.0)) @ g.rotate((0.0, 1.0, 0.0), -90.0) @ g.scale((3.0, 3.0, 1.0))),
+                      ds.Phong(kd=0.0, ks=0.0, ka=0.0, kr=0.8), name="mirror")
+    cam = ds.Camera.look_at((0.0, 0.0, 5.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), fov=40.0, width=res, height=res)
+    light = ds.PointLight((2.0, 0.0, 1.0), intensity=0.8) if image else ds.PointLight((0.0, 0.0, 1.0), intensity=1.0)
+    return ds.Scene(cam, [floor, mirror] if with_mirror else [floor], lights=[light])
+
+
+def bundle_sweep(quick: bool) -> list:
+    res = 48
+    scene = mirror_floor(res)
+    plain = np.asarray(raytrace.prepare(scene, dtype=jnp.float64)(scene.params))
+    reference = np.asarray(ds.render(mirror_floor(res, with_mirror=False, image=True), supersample=1, dtype=jnp.float64))
+    o, d = scene.camera.rays(np.float64)
+    d = d.reshape(res, res, 3)
+    x = np.asarray(o)[0] + (-np.asarray(o)[2] / d[..., 2]) * d[..., 0]
+    inside = np.broadcast_to((x < 1.0 - BUNDLE_MARGIN)[..., None], reference.shape)
+    rows = []
+    for rays in BUNDLE_RAYS[:2] if quick else BUNDLE_RAYS:
+        for width in BUNDLE_WIDTHS:
+            row, image = one(scene, bundles=rays, bundle_width=width)
+            err = (image - plain - reference)[inside]
+            row.update(rays=rays, width=width, width_used=row["bundle_width"],
+                       rel_rmse=float(np.sqrt(np.mean(err**2) / np.mean(reference[inside] ** 2))),
+                       bias=float(err.mean() / reference[inside].mean()))
+            rows.append(row)
+            log(f"bundles {rays}, width {width}: {row}")
+    return rows
 
 
 def glass_ball(ior, width, height):

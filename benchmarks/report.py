@@ -971,6 +971,17 @@ def t_raytrace_backend(R):
     return table(["back-end (default depth)", "trace [s]", "first call [s]", "warm [ms]"], rows)
 
 
+def t_raytrace_bundles(R):
+    default = R["rt"]["config"].get("default_bundles")
+    rows = []
+    for r in R["rt"]["bundles"]:
+        rays = f"**{r['rays']}** (`True`)" if r["rays"] == default and r["width"] is None else str(r["rays"])
+        width = f"default: {r['width_used']:.3f}" if r["width"] is None else f"{r['width']:g}"
+        rows.append([rays, width, _pct(r["rel_rmse"]), _pct(r["bias"]), sec(r["trace_s"]), sec(r["first_s"]), ms(r["warm_ms"])])
+    return table(["rays per light", "kernel width", "rel. RMSE vs mirror image", "bias", "prepare [s]", "first call [s]",
+                  "warm [ms]"], rows)
+
+
 def _perf_checks(R):
     """The per-call checks of perf_shading.json's run (float32 or float64) where they cost the largest share."""
     return max((r["call_checks"] for r in R["perf"]["runs"].values()), key=lambda c: c["share"])
@@ -1299,6 +1310,7 @@ TABLES = {
     "raytrace-depth": t_raytrace_depth,
     "raytrace-cutoff": t_raytrace_cutoff,
     "raytrace-backend": t_raytrace_backend,
+    "raytrace-bundles": t_raytrace_bundles,
     "default-render-cost": t_default_render_cost,
     "default-render-threshold": t_default_render_threshold,
     "backend-primary": t_backend_primary,
@@ -1460,6 +1472,12 @@ VALUES = {
     "rt.size": lambda R: "{} x {}".format(*R["rt"]["config"]["size"]),
     "rt.backend_diff": lambda R: short(R["rt"]["backend_rel_diff"]),
     "rt.fit_error": lambda R: short(R["rt"]["fit"]["error"]),
+    "rt.bundles_default_rmse": lambda R: _pct(next(r for r in R["rt"]["bundles"] if r["rays"] == R["rt"]["config"]["default_bundles"]
+                                                   and r["width"] is None)["rel_rmse"]),
+    "rt.whitted_warm_plain": lambda R: ms(R["rt"]["whitted_bundles"]["0"]["warm_ms"]),
+    "rt.whitted_warm_bundles": lambda R: ms(R["rt"]["whitted_bundles"][str(R["rt"]["config"]["default_bundles"])]["warm_ms"]),
+    "rt.whitted_trace_plain": lambda R: sec(R["rt"]["whitted_bundles"]["0"]["trace_s"]),
+    "rt.whitted_trace_bundles": lambda R: sec(R["rt"]["whitted_bundles"][str(R["rt"]["config"]["default_bundles"])]["trace_s"]),
     "rt.fit_seconds": lambda R: f"{R['rt']['fit']['seconds']:.0f}",
     "rt.fit_retraces": lambda R: str(R["rt"]["fit"]["retraces"]),
     **{f"rt.{key}_{d}": (lambda R, d=d, key=key: _pct(next(r for r in R["rt"]["depth"] if r["depth"] == d)[

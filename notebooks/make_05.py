@@ -338,6 +338,44 @@ samples per pixel, on the 70 pixels of the glass ball: what limits it is
 Mitsuba's noise, which the standard error reports.
 """)
 
+md(r"""
+## 6. Ray bundles from the lights: the seed's comparison
+
+The tree sees a light only along straight shadow rays, so the floor under the
+glass ball is in its shadow and the floor beside the mirror ball gets nothing
+off it. The seed's light-side method traces a bundle of rays from each light
+through the mirrors and the glass; where one lands on a diffuse surface it
+lights it (a caustic map, gathered with a smooth kernel: `bundles=True`, or
+`bundles=N` rays per light, and `bundle_width=` its radius). Left the camera's
+tree alone, middle with the bundles, right the light they add.
+""")
+
+code(r"""
+scene = ds.scenes.builtin("whitted", width=192, height=144)
+t0 = time.perf_counter()
+alone = np.asarray(ds.render(scene, method="raytrace", supersample=2))
+t1 = time.perf_counter()
+tracer = raytrace.prepare(scene, supersample=2, bundles=True)
+both = np.asarray(tracer(scene.params))
+t2 = time.perf_counter()
+fig, axes = plt.subplots(1, 3, figsize=(12, 3.2))
+show(axes[0], alone, f"the tree alone ({t1 - t0:.1f} s)")
+show(axes[1], both, f"with {raytrace.DEFAULT_BUNDLES} rays per light ({t2 - t1:.1f} s)")
+show(axes[2], 4.0 * (both - alone), "the light the bundles add (x 4)")
+plt.tight_layout()
+print(f"kernel width {tracer.bundle_width:.3f} (scene units)")
+""")
+
+md(r"""
+The glass ball focuses the second light into a bright spot inside its shadow,
+the glass block lights the floor inside its own, and the mirror ball throws a
+ring of reflected light around itself. The bundles' light is a differentiable
+function of `ior`, `kr`, `kt` and the lights' intensities (the deposits are
+recomputed on their recorded paths, like the tree's nodes); `docs/benchmarks.md`
+§10 measures rays and kernel width against the closed form of a plane mirror's
+reflected light.
+""")
+
 code(r"""
 print(f"notebook ran in {time.perf_counter() - T_START:.0f} s")
 """)

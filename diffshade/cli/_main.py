@@ -81,7 +81,7 @@ from ..io import (
     write_image,
     write_json,
 )
-from ..raytrace import DEFAULT_DEPTH
+from ..raytrace import DEFAULT_BUNDLES, DEFAULT_DEPTH
 from ..render import EDGE_SUPERSAMPLE, prepare, render as render_scene
 from ..scene import Phong, Scene
 from ..scene import builtin as scenes
@@ -206,10 +206,12 @@ def _cmd_render(args) -> int:
     if args.method == "raytrace":
         if args.shading != "phong":
             raise UserError("--method raytrace shades every ray's hit (phong shading); leave --shading out")
-        image = _block(render_scene(scene, method="raytrace", depth=args.depth, supersample=args.supersample))
+        image = _block(render_scene(scene, method="raytrace", depth=args.depth, supersample=args.supersample,
+                                    bundles=args.bundles))
         t1 = t2 = time.perf_counter()
         samples = (f"1 sample/pixel, {EDGE_SUPERSAMPLE}x{EDGE_SUPERSAMPLE} at edges" if args.supersample is None
                    else f"{args.supersample}x{args.supersample} samples/pixel") + f", ray depth {args.depth}"
+        samples += f", ray bundles of {args.bundles} rays per light" if args.bundles else ""
         timing = "ray tree and its fold incl. compilation"
     elif args.supersample is None:  # the default render: its edges refined (render/_accuracy.py)
         image = _block(render_scene(scene, shading=args.shading))
@@ -808,6 +810,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="raster (local models over a G-buffer, the default) or raytrace (Whitted's ray tree: mirrors, glass)")
     p.add_argument("--depth", type=nonnegative_int_arg, default=DEFAULT_DEPTH, metavar="D",
                    help=f"with --method raytrace: the ray tree's depth (default: {DEFAULT_DEPTH})")
+    p.add_argument("--bundles", type=nonnegative_int_arg, default=0, metavar="N",
+                   help=f"with --method raytrace: N rays per light traced from the lights through mirrors and glass onto "
+                        f"diffuse surfaces (caustics; {DEFAULT_BUNDLES} is a good start; default: 0, none)")
     p.set_defaults(run=_cmd_render)
 
     _add_fit_parser(sub)

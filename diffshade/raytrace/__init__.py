@@ -11,6 +11,7 @@ Neighbours: ``diffshade.visibility`` (the ray queries), ``diffshade.shading``
 (the local model at every node), ``diffshade.render`` (the film).
 """
 
+from ._bundles import DEFAULT_BUNDLES as DEFAULT_BUNDLES
 from ._render import CUT_WARNING as CUT_WARNING, RayTracer as RayTracer, prepare as prepare
 from ._tree import (
     DEFAULT_CUTOFF as DEFAULT_CUTOFF,

@@ -278,11 +278,13 @@ def descend(levels: NodeArrays, params, *, origin, directions, eps) -> Node:
     return jax.tree_util.tree_map(lambda x, y: jnp.concatenate([x[None], y]), first, deeper)
 
 
-def fold(levels: NodeArrays, local: LocalArrays, params, *, effects, origin, directions, eps, transparent, emitters):
+def fold(levels: NodeArrays, local: LocalArrays, params, *, effects, origin, directions, eps, transparent, emitters,
+         bundles=None):
     """The radiance ``(N, 3)`` of every (padded) camera ray: the tree folded (module docstring).
 
     The local model runs once over every node of every level (``local``), the
     levels end to end; the fold is a reverse ``lax.scan`` over the levels.
+    ``bundles`` (``_bundles.Bundles``): the light the ray bundles bring, ``k_d E``, joins the local term.
     """
     nodes = descend(levels, params, origin=origin, directions=directions, eps=eps)
     L, N = levels.parent.shape
@@ -290,6 +292,11 @@ def fold(levels: NodeArrays, local: LocalArrays, params, *, effects, origin, dir
     amb, dif, spe = evaluate(flat(nodes.p), flat(nodes.n_shade), -flat(nodes.d), local.shape, params, effects,
                              _visibility(local, params, transparent))
     own = amb + dif + spe
+    if bundles is not None:
+        from ._bundles import irradiance  # noqa: PLC0415 (_bundles builds on this module)
+
+        kd = jnp.stack([m.kd for m in params.materials])[local.shape]
+        own = own + kd * irradiance(bundles, params, flat(nodes.p))
     for light_index, shape_index in emitters:  # an area light's own surface
         own = own + jnp.where((local.shape == shape_index)[:, None], params.lights[light_index].intensity, 0.0)
     own = jnp.where(local.lit[:, None], own, 0.0)

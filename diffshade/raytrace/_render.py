@@ -24,6 +24,7 @@ Neighbours: _tree.py, _fold.py, ``diffshade.render`` (``Film``, and
 from __future__ import annotations
 
 import warnings
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -35,8 +36,21 @@ from .._xla import device_array, enable_compilation_cache
 from ..render import Film, cast_floats
 from ..scene import AREA_LIGHTS, EFFECTS, Scene, ShadingParams, as_rfilter, effects as scene_effects
 from ..visibility import checked_pixel_indices
+from ._bundles import (
+    DEFAULT_BUNDLES,
+    PAIR_MARGIN,
+    auto_width,
+    bundle_arrays,
+    deposit_keys,
+    moved,
+    node_keys,
+    node_normals,
+    pairs,
+    receives,
+    trace_bundles,
+)
 from ._fold import descend, fold, local_arrays, node_arrays
-from ._tree import DEFAULT_CUTOFF, DEFAULT_DEPTH, REFLECTED, RayTree, changed_samples, trace_tree
+from ._tree import DEFAULT_CUTOFF, DEFAULT_DEPTH, REFLECTED, RayTree, changed_samples, check_options, trace_tree
 
 __all__ = ["RayTracer", "prepare", "CUT_WARNING"]
 
@@ -57,6 +71,7 @@ class RayTracer(eqx.Module):
         film: how the samples become pixels (``render.Film``).
         effects: the effect set compiled in; ``depth``, ``cutoff``: the tree's.
         shape_count: the number of shapes (one material each) it was traced for.
+        bundles: None, or the ray bundles from the lights and their kernel (``_bundles.Bundles``).
         host: the scene, the options and the traced tree (``_Host``): what tracing
             again (``at_pixels``, ``changed``) needs, kept out of the compiled function.
     """
@@ -74,6 +89,12 @@ class RayTracer(eqx.Module):
     cutoff: float = eqx.field(static=True)
     shape_count: int = eqx.field(static=True)
     host: object = eqx.field(static=True, default=None)
+    bundles: object = None
+
+    @property
+    def bundle_width(self) -> float | None:
+        """The ray bundles' kernel width ``h`` in scene units (``bundle_width=``, or the one chosen); None without bundles."""
+        return None if self.bundles is None else self.bundles.width
 
     @property
     def dtype(self):
@@ -153,7 +174,7 @@ class RayTracer(eqx.Module):
 def _trace_impl(tracer: RayTracer, params):
     params = cast_floats(params, tracer.dtype)
     radiance = fold(tracer.levels, tracer.local, params, effects=tracer.effects, origin=tracer.origin, directions=tracer.directions,
-                    eps=tracer.eps, transparent=tracer.transparent, emitters=tracer.emitters)
+                    eps=tracer.eps, transparent=tracer.transparent, emitters=tracer.emitters, bundles=tracer.bundles)
     samples = int(np.prod(tracer.film.layout))
     return tracer.film(radiance[:samples].reshape(*tracer.film.layout, 3))
 
@@ -190,6 +211,7 @@ class _Host:
 
     def __init__(self, scene, options, tree, pixels, trace_options):
         self.scene, self.options, self.tree, self.pixels, self.trace_options = scene, options, tree, pixels, trace_options
+        self.bundles = None  # ``_BundleState`` of the bundles traced, where there are some
 
     def at_pixels(self, idx):
         whole = idx if self.pixels is None else self.pixels[checked_pixel_indices(idx, 1, self.pixels.size)]
@@ -197,10 +219,42 @@ class _Host:
 
     def changed(self, params) -> np.ndarray:
         o = self.options
-        again = trace_tree(self.scene.with_params(params), depth=o["depth"], cutoff=o["cutoff"],
-                           supersample=o["supersample"], transparent_shadows=o["transparent_shadows"],
-                           backend=o["backend"], **self.trace_options)
-        return changed_samples(self.tree, again)
+        scene = self.scene.with_params(params)
+        again = trace_tree(scene, depth=o["depth"], cutoff=o["cutoff"], supersample=o["supersample"],
+                           transparent_shadows=o["transparent_shadows"], backend=o["backend"], **self.trace_options)
+        out = changed_samples(self.tree, again)
+        if self.bundles is not None:
+            out |= self.bundles.changed(scene, again, o)
+        return out
+
+
+class _BundleState:
+    """What ``changed`` needs of the bundles traced: the trace, the kernel width, the pairs and their receivers."""
+
+    def __init__(self, trace, width, receiver, source, receivers):
+        self.trace, self.width, self.receiver, self.source, self.receivers = trace, width, receiver, source, receivers
+
+    def changed(self, scene, tree, o) -> np.ndarray:
+        """``(N0,)`` bool: the camera samples whose light from the bundles the traced pairs no longer model.
+
+        Those that paired with a deposit of an emitted ray whose path changed,
+        and those whose receiver is now within ``h`` of a deposit that is new, or
+        that it (or the deposit) moved more than half the pairs' slack
+        ``(PAIR_MARGIN - 1) h`` towards: a pair the trace could not have found.
+        """
+        out = np.zeros(tree.directions.shape[0], bool)
+        new = trace_bundles(scene, tree.prims, rays=o["bundles"], depth=o["depth"], cutoff=o["cutoff"], backend=o["backend"])
+        old = self.trace
+        rays = (changed_samples(old.tree, new.tree) if old.tree.levels and new.tree.levels
+                else np.full(old.emission.light.size, bool(old.tree.levels) != bool(new.tree.levels)))
+        out[self.receivers.sample[self.receiver[rays[old.ray[self.source]]]]] = True
+        now = _receivers(scene, tree)
+        slack = 0.5 * (PAIR_MARGIN - 1.0) * self.width
+        dep_moved = moved(deposit_keys(old), old.points, deposit_keys(new), new.points) > slack
+        recv_moved = moved(self.receivers.keys, self.receivers.points, now.keys, now.points) > slack
+        r, q = pairs(now.points, now.normals, now.shapes, new, self.width, margin=1.0)
+        out[now.sample[r[dep_moved[q] | rays[new.ray[q]] | recv_moved[r]]]] = True
+        return out
 
 
 def prepare(
@@ -216,6 +270,8 @@ def prepare(
     effects=None,
     fitted=(),
     pixels=None,
+    bundles: int = 0,
+    bundle_width=None,
 ) -> RayTracer:
     """Trace ``scene``'s ray tree and return its compiled fold (module docstring).
 
@@ -226,6 +282,10 @@ def prepare(
             (``backend`` picks the ray queries' back-end for every ray).
         transparent_shadows: ``"opaque"`` (as Mitsuba) or ``"attenuate"`` (Whitted's k_t).
         effects, fitted: as the raster's (``effects`` default ``scene.effects`` widened by ``fitted``).
+        bundles: rays per light of the ray bundles from the lights (``_bundles``: the light a
+            diffuse surface gets off mirrors and through glass); ``True``: ``DEFAULT_BUNDLES``;
+            0 (the default): none, Whitted's tree alone (what Mitsuba's path tracer shows of a point light).
+        bundle_width: the bundles' kernel width ``h`` in scene units; None picks it from the rays' density.
     """
     enable_compilation_cache()
     if not isinstance(scene, Scene):
@@ -243,6 +303,8 @@ def prepare(
     index = None
     if pixels is not None:
         index, film = film.at_pixels(pixels, dtype)
+    check_options(depth, cutoff, transparent_shadows, backend, bundles, bundle_width)
+    bundles = DEFAULT_BUNDLES if bundles is True else int(bundles)
     shadows = "shadows" in effects and bool(scene.lights)
     tree: RayTree = trace_tree(scene, depth=depth, cutoff=cutoff, supersample=supersample, samples=index,
                                shadows=shadows, transparent_shadows=transparent_shadows, backend=backend)
@@ -260,7 +322,8 @@ def prepare(
         emitters = tuple((k, names.index(light.shape)) for k, light in enumerate(scene.lights)
                          if isinstance(light, AREA_LIGHTS) and light.shape)
     host = _Host(scene, dict(depth=depth, cutoff=cutoff, supersample=supersample, rfilter=rfilter, dtype=dtype,
-                             backend=backend, transparent_shadows=transparent_shadows, effects=effects),
+                             backend=backend, transparent_shadows=transparent_shadows, effects=effects,
+                             bundles=bundles, bundle_width=bundle_width),
                  tree, None if pixels is None else np.asarray(film.ids[0] if film.ids is not None else pixels).reshape(-1),
                  dict(shadows=shadows, samples=index))
     levels = node_arrays(tree, dtype)
@@ -278,4 +341,52 @@ def prepare(
         cutoff=float(cutoff),
         shape_count=len(scene.shapes),
         host=host,
+        bundles=_bundles(scene, tree, bundles, bundle_width, depth, cutoff, backend, dtype, host) if bundles else None,
     )
+
+
+class _Receivers(NamedTuple):
+    """The camera tree's lit nodes on shapes the bundles light (numpy): ``index`` into its ``LocalArrays``,
+    ``points``, ``normals``, ``shapes``, ``sample`` (the film sample of each), ``keys`` (``_bundles.node_keys``)."""
+
+    index: np.ndarray
+    points: np.ndarray
+    normals: np.ndarray
+    shapes: np.ndarray
+    sample: np.ndarray
+    keys: np.ndarray
+
+
+def _receivers(scene: Scene, tree: RayTree) -> _Receivers:
+    """The camera tree's ``_Receivers``."""
+    diffuse = receives(scene.materials)
+    masks = [lv.hit & lv.front & diffuse[lv.shape] for lv in tree.levels]
+    offsets = np.cumsum([0] + [lv.parent.shape[0] for lv in tree.levels])
+    cat = lambda xs: np.concatenate(list(xs))  # noqa: E731
+    return _Receivers(
+        index=cat(o + np.flatnonzero(m) for o, m in zip(offsets, masks)),
+        points=cat(p[m] for p, m in zip(tree.points, masks)),
+        normals=cat(node_normals(tree.prims, lv, p)[m] for lv, p, m in zip(tree.levels, tree.points, masks)),
+        shapes=cat(lv.shape[m] for lv, m in zip(tree.levels, masks)),
+        sample=cat(lv.sample[m] for lv, m in zip(tree.levels, masks)),
+        keys=node_keys(tree.levels, masks),
+    )
+
+
+def _bundles(scene, tree, rays, width, depth, cutoff, backend, dtype, host):
+    """The ray bundles (``_bundles``) traced from the lights and paired with the camera tree's receivers; None if they bring nothing."""
+    odd = [k for k, light in enumerate(scene.lights) if getattr(light, "attenuation", None) is not None
+           and any(float(np.asarray(getattr(light.attenuation, f))) != v for f, v in (("c", 0.0), ("l", 0.0), ("q", 1.0)))]
+    if odd:
+        warnings.warn(f"raytrace: the ray bundles spread the light of lights {odd} by the inverse-square law; their "
+                      "Attenuation (not the default) is not applied to the light they carry", stacklevel=4)
+    trace = trace_bundles(scene, tree.prims, rays=rays, depth=depth, cutoff=cutoff, backend=backend)
+    if not trace.deposit.size:
+        warnings.warn("raytrace: the ray bundles reach no diffuse surface off a mirror or through glass "
+                      "(no shape reflects or transmits, or none lights a kd > 0 surface): they add nothing", stacklevel=4)
+        return None
+    h = auto_width(trace) if width is None else float(width)
+    receivers = _receivers(scene, tree)
+    r, q = pairs(receivers.points, receivers.normals, receivers.shapes, trace, h)
+    host.bundles = _BundleState(trace, h, r, q, receivers)
+    return bundle_arrays(trace, receivers.index[r], q, h, dtype)

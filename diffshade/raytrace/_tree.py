@@ -58,7 +58,7 @@ from ..visibility import (
     sphere_extent,
 )
 
-__all__ = ["Primitives", "Level", "RayTree", "primitives", "trace_tree", "changed_samples", "check_options", "TRANSPARENT_SHADOWS", "DEFAULT_DEPTH",
+__all__ = ["Primitives", "Level", "RayTree", "primitives", "trace_tree", "trace_rays", "changed_samples", "check_options", "TRANSPARENT_SHADOWS", "DEFAULT_DEPTH",
            "DEFAULT_CUTOFF", "REFLECTED", "TRANSMITTED"]
 
 #: ``render(method="raytrace", transparent_shadows=...)``: Mitsuba's convention, or Whitted's k_t.
@@ -170,6 +170,7 @@ class RayTree(NamedTuple):
             (depth or cutoff); 0 where the tree is complete.
         transparent (T,): the shapes whose ``kt`` attenuates shadow rays (``"attenuate"``).
         depth, cutoff: what it was traced with.
+        points: per level, the hit points (numpy, float64) of its rays as traced (where they miss, meaningless).
     """
 
     levels: tuple
@@ -180,6 +181,7 @@ class RayTree(NamedTuple):
     transparent: np.ndarray
     depth: int
     cutoff: float
+    points: tuple = ()
 
 
 def _hit_geometry(prims: Primitives, o, d, hits):
@@ -245,7 +247,8 @@ def _weights(material, cos_i, front):
     return w_r, w_t, tir
 
 
-def check_options(depth=DEFAULT_DEPTH, cutoff=DEFAULT_CUTOFF, transparent_shadows="opaque", backend="auto"):
+def check_options(depth=DEFAULT_DEPTH, cutoff=DEFAULT_CUTOFF, transparent_shadows="opaque", backend="auto", bundles=0,
+                  bundle_width=None):
     """A ValueError naming the first bad option of the ray tracer (``prepare``'s and ``render``'s)."""
     if isinstance(depth, bool) or not isinstance(depth, (int, np.integer)) or depth < 0:
         raise ValueError(f"raytrace: depth must be an integer >= 0 (0: camera rays only), got {depth!r}")
@@ -255,6 +258,13 @@ def check_options(depth=DEFAULT_DEPTH, cutoff=DEFAULT_CUTOFF, transparent_shadow
         raise ValueError(f"raytrace: transparent_shadows must be one of {TRANSPARENT_SHADOWS}, got {transparent_shadows!r}")
     if backend not in GEOMETRY_BACKENDS:
         raise ValueError(f"raytrace: unknown geometry back-end {backend!r}; choose one of {GEOMETRY_BACKENDS}")
+    if not isinstance(bundles, (int, np.integer)) or bundles < 0:  # True: the default count
+        raise ValueError(f"raytrace: bundles must be an integer >= 0 (rays per light; 0: none) or True, got {bundles!r}")
+    if bundle_width is not None and not (isinstance(bundle_width, (int, float)) and np.isfinite(bundle_width) and bundle_width > 0):
+        raise ValueError(f"raytrace: bundle_width must be a number > 0 (the kernel's radius, in scene units) or None, got {bundle_width!r}")
+    if bundles and transparent_shadows == "attenuate":
+        raise ValueError("raytrace: bundles= and transparent_shadows='attenuate' both bring the light through transparent "
+                         "shapes (the bundles refracted, the shadow rays straight): choose one")
 
 
 def _visibility(prims, n_shapes, transparent, p, n_geo, n_shade, mask, lights, backend, mode):
@@ -303,25 +313,37 @@ def trace_tree(scene: Scene, *, depth: int = DEFAULT_DEPTH, cutoff: float = DEFA
     cam = cam if s == 1 else cam.with_film(cam.width * s, cam.height * s)
     origin, dirs = cam.rays(np.float64, pixels=samples)
     dirs = dirs.reshape(-1, 3)
-    n0 = dirs.shape[0]
     _, t_far = cam.clip_range(dirs)
-    n_prims = prims.faces.shape[0] + prims.radii.size
     lights = scene.lights if shadows else ()
 
     o = np.broadcast_to(np.asarray(origin, np.float64), dirs.shape).copy()
-    d, tmax = dirs, np.asarray(t_far, np.float64)
+    levels, cut, points = trace_rays(prims, materials, n_shapes, transparent, o, dirs, np.asarray(t_far, np.float64),
+                                depth=depth, cutoff=cutoff, lights=lights, backend=backend, mode=transparent_shadows)
+    return RayTree(tuple(levels), prims, np.asarray(origin, np.float64), dirs, cut, transparent, int(depth), float(cutoff),
+                   points)
+
+
+def trace_rays(prims: Primitives, materials, n_shapes: int, transparent, o, d, tmax, *, depth: int, cutoff: float,
+               lights=(), backend: str = "auto", mode: str = "opaque"):
+    """The tree of the rays ``o + t d`` (``t < tmax``): its levels, the weight cut per ray, and the hit points per level.
+
+    The loop of ``trace_tree``, for any first rays: the camera's, or the ray
+    bundles' from the lights (``_bundles.py``, with no ``lights``: no shadow
+    rays). Returns ``(levels, cut (N0,), points)``, ``points[k]`` the hit points
+    (numpy, float64) of level ``k``'s rays (meaningless where they miss).
+    """
+    n_prims = prims.faces.shape[0] + prims.radii.size
+    n0 = d.shape[0]
+    # one back-end for every level, chosen by the first level's work (the JAX one builds its triangle table once)
+    rays = ray_backend(backend, prims.vertices, prims.faces, work=float(n0) * n_prims, query="closest_hit",
+                       spheres=prims.spheres) if n_prims else None
     parent, branch = np.full(n0, -1), np.full(n0, CAMERA)
     sample, weight = np.arange(n0), np.ones(n0)
     cut = np.zeros(n0)
-    levels = []
+    levels, points = [], []
     for level in range(depth + 1):
         n = d.shape[0]
-        if n_prims:
-            rays = ray_backend(backend, prims.vertices, prims.faces, work=float(n) * n_prims, query="closest_hit",
-                               spheres=prims.spheres)
-            hits = rays.closest_hit(o, d, tmax)
-        else:
-            hits = None
+        hits = rays.closest_hit(o, d, tmax) if rays is not None else None
         hit = np.zeros(n, bool) if hits is None else np.asarray(hits.face_id >= 0) | np.asarray(hits.sphere_id >= 0)
         face = np.full(n, -1) if hits is None else np.asarray(hits.face_id)
         sph = np.full(n, -1) if hits is None else np.asarray(hits.sphere_id)
@@ -344,7 +366,8 @@ def trace_tree(scene: Scene, *, depth: int = DEFAULT_DEPTH, cutoff: float = DEFA
             if at.any() and (m.has_reflection or m.has_transmission):
                 w_r[at], w_t[at], tir[at] = _weights(m, cos_i[at], front[at])
         lit = hit & front
-        vis, crossed = _visibility(prims, n_shapes, transparent, p, n_geo, n_shade, lit, lights, backend, transparent_shadows)
+        vis, crossed = _visibility(prims, n_shapes, transparent, p, n_geo, n_shade, lit, lights, backend, mode)
+        points.append(p)
         levels.append(Level(parent, branch, sample, face, sph, root, shape, hit, front, tir & hit, vis, crossed))
         # the next level's rays: a branch of weight 0 is not there; one below the cutoff, or past the depth, is cut
         children = []
@@ -374,7 +397,7 @@ def trace_tree(scene: Scene, *, depth: int = DEFAULT_DEPTH, cutoff: float = DEFA
         weight = np.concatenate([c[4] for c in children])
         sample = sample[parent]
         tmax = np.full(d.shape[0], np.inf)
-    return RayTree(tuple(levels), prims, np.asarray(origin, np.float64), dirs, cut, transparent, int(depth), float(cutoff))
+    return tuple(levels), cut, tuple(points)
 
 
 def _etas(materials, shape, front):

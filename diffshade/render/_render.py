@@ -475,7 +475,9 @@ def render(
     across patches, ``"flat"`` shows one value per patch; ``options`` such as
     ``count=``, ``samples=``, ``solver=`` go to it).
     ``method="raytrace"`` is Whitted's ray tree (``diffshade.raytrace``;
-    ``options`` ``depth=``, ``cutoff=``, ``transparent_shadows=``): mirrors,
+    ``options`` ``depth=``, ``cutoff=``, ``transparent_shadows=``, and
+    ``bundles=``, ``bundle_width=`` for the ray bundles from the lights, the
+    light a diffuse surface gets off mirrors and through glass): mirrors,
     refraction and transparency; a scene with no ``kr`` and no ``kt`` has no
     secondary rays, and is the rasterizer's image. ``supersample`` samples per
     pixel in x and y are combined by the film's ``rfilter`` (default the
@@ -521,7 +523,7 @@ def render(
     if method == "raytrace":
         if shading not in (None, "phong"):
             raise ValueError(f"render(method='raytrace') shades every node per ray (Phong shading); got shading={shading!r}")
-        known = {"depth", "cutoff", "transparent_shadows"}
+        known = {"depth", "cutoff", "transparent_shadows", "bundles", "bundle_width"}
         if set(options) - known:
             raise TypeError(f"render(method='raytrace') got unexpected options {sorted(set(options) - known)}; "
                             f"it takes {sorted(known)}")
