@@ -197,3 +197,10 @@ def write_cbox_xml(folder, size: int = 32, integrator: bool = False) -> Path:
     path = folder / "cbox.xml"
     path.write_text("\n".join(xml))
     return path
+
+
+def fresnel_angles(theta_i, n_rel):
+    """(R_s, R_p) by Fresnel's sine and tangent laws, ``n_rel = n_t / n_i`` (numpy; 0 < theta_i < pi/2, no TIR)."""
+    theta_t = np.arcsin(np.sin(theta_i) / n_rel)
+    minus, plus = theta_i - theta_t, theta_i + theta_t
+    return (np.sin(minus) / np.sin(plus)) ** 2, (np.tan(minus) / np.tan(plus)) ** 2

@@ -101,8 +101,8 @@ def test_rtol_and_explicit_settings_do_not_mix():
         ds.render(scene, return_info=True)
     with pytest.raises(TypeError, match="rtol= chooses supersample itself"):
         ds.render(scene, rtol=0.01, supersample=2)
-    with pytest.raises(NotImplementedError, match="rtol= chooses the raster's and radiosity's settings"):
-        ds.render(scene, rtol=0.01, method="raytrace")
+    # a scene with no mirror and no glass: the ray tracer's rtol render is the rasterizer's (its depth: tests/test_raytrace_rtol.py)
+    np.testing.assert_array_equal(ds.render(scene, rtol=0.05, method="raytrace"), ds.render(scene, rtol=0.05))
 
 
 def _midpoint_coverage_errors(normals, offsets, s):

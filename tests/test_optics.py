@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from diffshade import _numerics as nm
-from helpers import central_difference
+from helpers import central_difference, fresnel_angles
 
 N_GLASS = 1.5
 AIR_TO_GLASS = 1.0 / N_GLASS
@@ -25,13 +25,6 @@ ETA_345, COS_345 = 1.25, 0.6
 NORMAL = jnp.array([0.0, 0.0, 1.0])
 #: A fixed direction to project refracted vectors on: a scalar for jax.grad.
 PROBE = jnp.array([0.3, -0.5, 0.7])
-
-
-def fresnel_angles(theta_i, n_rel):
-    """(R_s, R_p) by Fresnel's sine and tangent laws, ``n_rel = n_t / n_i`` (numpy; 0 < theta_i < pi/2, no TIR)."""
-    theta_t = np.arcsin(np.sin(theta_i) / n_rel)
-    minus, plus = theta_i - theta_t, theta_i + theta_t
-    return (np.sin(minus) / np.sin(plus)) ** 2, (np.tan(minus) / np.tan(plus)) ** 2
 
 
 def incident(theta):

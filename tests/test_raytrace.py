@@ -16,7 +16,7 @@ import pytest
 
 import diffshade as ds
 from diffshade import raytrace
-from helpers import central_difference
+from helpers import central_difference, fresnel_angles
 
 g = ds.geometry
 BIG = 100.0  # half-size of the planes that stand in for infinite ones
@@ -420,3 +420,42 @@ def test_the_paths_of_a_hall_of_mirrors_bounce_between_the_planes():
     z = [float(p["point"][0, 2]) for p in paths]
     np.testing.assert_allclose(z, [-1.0, 1.0, -1.0, 1.0, -1.0], atol=1e-6)
     np.testing.assert_allclose(paths[1]["origin"][0, 2], -1.0 + tracer.eps, rtol=1e-9)  # leaves the mirror eps above it
+
+
+def _grazing(theta_deg, ior, height=0.01, gap=0.05):
+    """A camera ray ``theta`` from the normal onto a glass interface (z = 0), ``height`` above it, under a grey ceiling and
+    above a darker floor, each ``gap`` from it. Small, so that the rays' offset (1e-4 of the scene's extent, about
+    ``gap tan theta``) stays well inside the gaps."""
+    theta = np.radians(theta_deg)
+    d = np.array([np.sin(theta), 0.0, -np.cos(theta)])
+    origin = np.array([0.0, 0.0, height])
+    cam = ds.Camera.look_at(tuple(origin), tuple(origin + d), (0.0, 0.0, 1.0), fov=0.01, width=1, height=1)
+    far = (height + gap) * np.tan(theta) + 1.0  # the planes reach past where the rays land
+    glass = ds.Phong(kd=0.0, ks=0.0, ka=0.0, kt=1.0, ior=ior, fresnel=True)
+    shapes = [ds.Shape(plane(0.0, +1, size=far), glass, "glass"), ds.Shape(plane(gap, -1, size=far), ds.Phong(kd=0.0, ks=0.0, ka=0.6), "ceiling"),
+              ds.Shape(plane(-gap, +1, size=far), ds.Phong(kd=0.0, ks=0.0, ka=0.3), "floor")]
+    return ds.Scene(cam, shapes, ambient=ds.AmbientLight(1.0))
+
+
+@pytest.mark.parametrize("theta_deg", [89.0, 89.9])
+def test_at_grazing_incidence_the_tree_reflects_fresnels_share_and_its_gradient_is_right(theta_deg):
+    """Grazing incidence on a dielectric, through a rendered tree: F -> 1, the value Fresnel's, the gradient in ior finite."""
+    ior = 1.5
+    scene = _grazing(theta_deg, ior)
+    with jax.enable_x64(True):
+        tracer = raytrace.prepare(scene, depth=1, cutoff=0.0, dtype=jnp.float64)
+
+        def f(n):
+            mats = list(scene.params.materials)
+            mats[0] = ds.Phong(kd=0.0, ks=0.0, ka=0.0, kt=1.0, ior=n, fresnel=True)
+            return jnp.sum(tracer(scene.params._replace(materials=tuple(mats)))[..., 0])
+
+        value, grad = jax.value_and_grad(f)(jnp.float64(ior))
+        fd = central_difference(lambda x: f(jnp.float64(x[0])), np.array([ior]), h=1e-6)[0]
+        assert tracer.changed(scene.params) == 0
+    rs, rp = fresnel_angles(np.radians(theta_deg), ior)
+    F = 0.5 * (rs + rp)
+    assert F > 0.9
+    np.testing.assert_allclose(float(value), 0.6 * F + 0.3 * (1.0 - F), rtol=1e-6)
+    assert np.isfinite(float(grad)) and float(grad) != 0.0
+    np.testing.assert_allclose(float(grad), fd, rtol=1e-5)

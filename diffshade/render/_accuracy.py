@@ -51,6 +51,20 @@ returned.
 Measured in ``benchmarks/accuracy_on_request.py`` (docs/benchmarks.md): the
 estimate against the true error, and the chosen settings against the cheapest.
 
+**The ray tree's depth** (``render(method="raytrace", rtol=)``) is chosen first,
+at one sample per pixel, from ``RAYTRACE_DEPTHS``. It is not a sample spacing:
+a deeper tree only adds light (every node's term is >= 0), so the images grow
+towards the converged one and the differences ``d_k`` between successive
+levels are the terms of a series. The error of stopping at level ``k`` is
+``d_k`` plus the tail after it, estimated as a geometric one from the next
+difference, ``d_{k+1} / (1 - q)`` with ``q = d_{k+1} / d_k`` (capped at
+``DEPTH_RATIO_CAP``): a slow tail behind a fast first drop (rays that total
+internal reflection traps in a glass block) shows in ``d_{k+1}``, not in
+``d_k``. At the next-to-last level it is ``d_k / (1 - q)`` with the ratio before
+it; the last level's own error is taken as half its difference. It takes the share
+``rtol / sqrt(3)``; the area samples and the supersampling share what is left
+as above.
+
 **The default render** (``render(scene)``, no ``supersample``, no ``rtol``)
 refines without pilots: one sample per pixel, then ``EDGE_SUPERSAMPLE x
 EDGE_SUPERSAMPLE`` samples at the pixels where that image has an edge
@@ -84,7 +98,7 @@ from ..io.metrics import image_errors
 from ..scene import AREA_LIGHTS, Scene
 
 __all__ = [
-    "RenderInfo", "RtolNotReachedWarning", "SUPERSAMPLES", "AREA_SAMPLES", "RADIOSITY_COUNTS", "render_to_rtol", "relative_rmse",
+    "RenderInfo", "RtolNotReachedWarning", "SUPERSAMPLES", "AREA_SAMPLES", "RADIOSITY_COUNTS", "RAYTRACE_DEPTHS", "render_to_rtol", "relative_rmse",
     "EDGE_SUPERSAMPLE", "EDGE_THRESHOLD", "edge_pixels", "render_refining_edges",
 ]  # fmt: skip
 
@@ -96,6 +110,10 @@ AREA_SAMPLES = (16, 64, 256, 1024)
 #: and radiosity's first-order error in it with them), and the finest supersampling of the gather.
 RADIOSITY_COUNTS = (250, 1000, 4000)
 RADIOSITY_MAX_SUPERSAMPLE = 4
+#: ``render(method="raytrace", rtol=)``: the tree depths tried (each twice the last), and what the ratio of two
+#: successive differences is capped at in the tail's estimate (module docstring).
+RAYTRACE_DEPTHS = (1, 2, 4, 8, 16)
+DEPTH_RATIO_CAP = 0.9
 #: What one step of either knob divides the error by (first-order convergence, a doubled sample spacing).
 STEP_FACTOR = 2.0
 #: ``d_k / e_k`` for errors that add in quadrature, the finer one ``1 / STEP_FACTOR`` of the coarser.
@@ -146,9 +164,13 @@ class RenderInfo(NamedTuple):
         met: ``error_estimate <= rtol``.
         renders: how many images it rendered to choose.
         seconds: the wall time of all of them.
-        steps: ``(supersample, area_samples or count, relative RMSE to the next level)`` of every pilot pair.
+        steps: ``(supersample, area_samples or count, relative RMSE to the next level)`` of every pilot pair;
+            with ``method="raytrace"`` the depth's come first, as ``(supersample, area_samples, depth, relative RMSE
+            to the next depth)``.
         count: radiosity's patch count chosen (``method="radiosity"``); None for the raster.
         error_count: the patch count's part of ``error_estimate`` (0 for the raster).
+        depth: the ray tree's depth chosen (``method="raytrace"``); None otherwise.
+        error_depth: the depth's part of ``error_estimate`` (0 otherwise).
     """
 
     rtol: float
@@ -163,6 +185,8 @@ class RenderInfo(NamedTuple):
     steps: tuple
     count: int | None = None
     error_count: float = 0.0
+    depth: int | None = None
+    error_depth: float = 0.0
 
 
 def relative_rmse(image, reference) -> float:
@@ -263,8 +287,39 @@ def _choose(levels, at, share, steps):
     return levels[-1], current, steps[-1][1] / math.sqrt(1.0 + STEP_FACTOR**2)
 
 
+def _choose_depth(levels, at, share, steps):
+    """The first depth whose tail's estimate is within ``share``: ``(depth, image, error)`` (module docstring).
+
+    ``e_k = d_k + d_{k+1} / (1 - q)``, ``q = d_{k+1} / d_k``: the next difference is
+    rendered before level ``k`` is accepted, so that a slow tail behind a fast
+    first drop (rays trapped by total internal reflection) is seen; at the
+    next-to-last level, ``e_k = d_k / (1 - q)`` with the ratio before it.
+    """
+    images, diffs = [at(levels[0])], []
+
+    def diff(k):  # d_k, rendering level k + 1 when it is first needed
+        while len(diffs) <= k:
+            images.append(at(levels[len(images)]))
+            diffs.append(relative_rmse(images[-2], images[-1]))
+            steps.append((levels[len(diffs) - 1], diffs[-1]))
+        return diffs[k]
+
+    def ratio(a, b):
+        return min(a / b, DEPTH_RATIO_CAP) if b > 0.0 else 0.0
+
+    e = math.inf
+    for k in range(len(levels) - 1):
+        if k + 2 < len(levels):
+            e = diff(k) + diff(k + 1) / (1.0 - ratio(diff(k + 1), diff(k)))
+        else:
+            e = diff(k) / (1.0 - (0.5 if k == 0 else ratio(diff(k), diff(k - 1))))
+        if e <= share:
+            return levels[k], images[k], e
+    return levels[-1], images[-1], (diff(len(levels) - 2) * 0.5 if len(levels) > 1 else math.inf)
+
+
 def render_to_rtol(scene: Scene, rtol, render_at, *, max_supersample: int = SUPERSAMPLES[-1],
-                   max_area_samples: int = AREA_SAMPLES[-1], counts=None):
+                   max_area_samples: int = AREA_SAMPLES[-1], counts=None, depths=None):
     """``(image, RenderInfo)``: the cheapest levels whose estimated error is within ``rtol`` (module docstring).
 
     Args:
@@ -275,6 +330,8 @@ def render_to_rtol(scene: Scene, rtol, render_at, *, max_supersample: int = SUPE
         max_supersample, max_area_samples: the finest levels tried.
         counts: None for the raster; radiosity's patch counts to try (``RADIOSITY_COUNTS``), the
             knob chosen first in place of the area samples (its light is the patches').
+        depths: None, or the ray tree's depths to try (``RAYTRACE_DEPTHS``): ``render_at`` is then
+            ``callable(scene, supersample, depth)``, and the depth is chosen before the other knobs.
     """
     rtol = positive_number(rtol, "rtol", where="render")
     t0 = time.perf_counter()
@@ -286,49 +343,66 @@ def render_to_rtol(scene: Scene, rtol, render_at, *, max_supersample: int = SUPE
         knob_levels, knob_name = ([S for S in AREA_SAMPLES if S <= max_area_samples] if has_area else [None]), "area samples"
     renders, steps = 0, []
 
+    depth, e_depth, depth_steps = None, 0.0, []
+
     def image(s, K):
         nonlocal renders
         renders += 1
         if counts is not None:
             return np.asarray(render_at(scene, s, K))
+        if depths is not None:
+            return np.asarray(render_at(scene if K is None else _with_area_samples(scene, K), s, depth))
         return np.asarray(render_at(scene if K is None else _with_area_samples(scene, K), s))
 
     cache = {}
 
     def at(s, K):
-        if (s, K) not in cache:
-            cache[(s, K)] = image(s, K)
-        return cache[(s, K)]
+        if (s, K, depth) not in cache:
+            cache[(s, K, depth)] = image(s, K)
+        return cache[(s, K, depth)]
+
+    if depths is not None:  # the tree's depth first, at one sample per pixel and the fewest area samples
+
+        def at_depth(d):
+            nonlocal depth
+            depth = d
+            return at(supersamples[0], knob_levels[0])
+
+        depth, _, e_depth = _choose_depth(list(depths), at_depth, rtol / math.sqrt(3.0), depth_steps)
+        depth_steps = [(supersamples[0], knob_levels[0], d, diff) for d, diff in depth_steps]
+    budget = math.sqrt(max(rtol * rtol - e_depth * e_depth, 0.0))
 
     first = at(supersamples[0], knob_levels[0])
-    if counts is None and _largest_neighbour_step(first) <= rtol:  # nothing for finer samples to resolve
+    if counts is None and _largest_neighbour_step(first) <= budget:  # nothing for finer samples to resolve
         est = 0.5 * _largest_neighbour_step(first)
-        info = RenderInfo(rtol, supersamples[0], knob_levels[0], est, est, 0.0, True, renders,
-                          time.perf_counter() - t0, ())
+        total = math.sqrt(est * est + e_depth * e_depth)
+        info = RenderInfo(rtol, supersamples[0], knob_levels[0], total, est, 0.0, total <= rtol, renders,
+                          time.perf_counter() - t0, tuple(depth_steps), depth=depth, error_depth=e_depth)
         return first, info
 
     e_knob, K = 0.0, knob_levels[0]
     if len(knob_levels) > 1:
-        K, _, e_knob = _choose(knob_levels, lambda K_: at(supersamples[0], K_), rtol / math.sqrt(2.0), steps)
+        K, _, e_knob = _choose(knob_levels, lambda K_: at(supersamples[0], K_), budget / math.sqrt(2.0), steps)
         knob_steps = [(supersamples[0], K_, d) for K_, d in steps]
         steps.clear()
     else:
         knob_steps = []
-    left = math.sqrt(max(rtol * rtol - e_knob * e_knob, 0.0)) if e_knob < rtol else 0.0
+    left = math.sqrt(max(budget * budget - e_knob * e_knob, 0.0)) if e_knob < budget else 0.0
     s, result, e_ss = _choose(supersamples, lambda s_: at(s_, K), max(left, 0.0), steps)
     ss_steps = [(s_, K, d) for s_, d in steps]
-    estimate = math.sqrt(e_knob * e_knob + e_ss * e_ss)
+    estimate = math.sqrt(e_knob * e_knob + e_ss * e_ss + e_depth * e_depth)
     met = estimate <= rtol
     if not met:
         has_knob = len(knob_levels) > 1
+        deepest = "" if depths is None else f", depth {depths[-1]} (its part {e_depth:.3g})"
         warnings.warn(
             f"render: rtol={rtol:g} is not reached within supersample {supersamples[-1]} and "
-            f"{knob_levels[-1] if has_knob else 'no'} {knob_name}; the best estimate is a relative RMSE of "
+            f"{knob_levels[-1] if has_knob else 'no'} {knob_name}{deepest}; the best estimate is a relative RMSE of "
             f"{estimate:.3g} (supersampling {e_ss:.3g}, {knob_name} {e_knob:.3g})",
             RtolNotReachedWarning,
             stacklevel=3,
         )
     area, e_area, count, e_count = (None, 0.0, K, e_knob) if counts is not None else (K, e_knob, None, 0.0)
     info = RenderInfo(rtol, s, area, estimate, e_ss, e_area, met, renders, time.perf_counter() - t0,
-                      tuple(knob_steps + ss_steps), count, e_count)
+                      tuple(depth_steps + knob_steps + ss_steps), count, e_count, depth, e_depth)
     return result, info

@@ -461,8 +461,8 @@ def render(
     ``rtol`` asks for an accuracy instead of settings: the relative RMSE over
     covered pixels against the converged image. The cheapest ``supersample``
     and area-light ``samples`` (radiosity: patch ``count`` and the gather's
-    ``supersample``) whose estimated error is within it are chosen from pilot
-    renders (``_accuracy.py``); with
+    ``supersample``; the ray tracer: its ``depth`` too) whose estimated error is
+    within it are chosen from pilot renders (``_accuracy.py``); with
     ``return_info=True`` the result is ``(image, RenderInfo)``: the settings
     chosen and the error estimate. A ``rtol`` the finest settings miss is a
     ``RtolNotReachedWarning`` with the best estimate.
@@ -496,8 +496,6 @@ def render(
     return_info = flag(return_info, "return_info", where="render")
     if return_info and rtol is None:
         raise TypeError("render: return_info=True reports the settings rtol= chose; pass rtol= as well")
-    if rtol is not None and method not in ("raster", "radiosity"):
-        raise NotImplementedError(f"render: rtol= chooses the raster's and radiosity's settings; method={method!r} takes explicit ones (depth=)")
     if rtol is not None and supersample is not None:
         raise TypeError("render: rtol= chooses supersample itself; pass one or the other")
     if method == "radiosity":
@@ -555,8 +553,22 @@ def render(
         )
         return renderer(scene.params)
 
-    from ._accuracy import render_refining_edges, render_to_rtol  # noqa: PLC0415
+    from ._accuracy import RAYTRACE_DEPTHS, render_refining_edges, render_to_rtol  # noqa: PLC0415
 
+    if rtol is not None and traced:  # the tree's depth joins the knobs rtol chooses
+        if "depth" in options:
+            raise TypeError("render: rtol= chooses the ray tree's depth itself; pass rtol= or depth=, not both")
+        from ..raytrace import prepare as prepare_raytrace  # noqa: PLC0415 (raytrace imports render)
+
+        def raytrace_at(scene, supersample, depth):
+            with warnings.catch_warnings():  # a shallow pilot's cut is what the depth's estimate measures
+                warnings.filterwarnings("ignore", message="raytrace: the depth .* leave out")
+                tracer = prepare_raytrace(scene, supersample=supersample, dtype=dtype, backend=backend, rfilter=rfilter,
+                                          depth=depth, **options)
+            return tracer(scene.params)
+
+        image, info = render_to_rtol(scene, rtol, raytrace_at, depths=RAYTRACE_DEPTHS)
+        return (image, info) if return_info else image
     if rtol is None:
         if supersample is not None:
             return render_at(scene, positive_int(supersample, "supersample", where="render"))
