@@ -256,3 +256,45 @@ def test_the_default_raytraced_render_agrees_with_mitsuba():
     assert e.noise_rel_rmse < RMSE_BOUND / 4, e
     assert e.rel_rmse < RMSE_BOUND, e
     assert e.median_rel < MEDIAN_BOUND, e
+
+
+# --------------------------------------------------------------------------- the ray bundles against Mitsuba's particle tracer
+
+#: The caustic check: a glass ball over a diffuse floor lit from the side, seen from above so that the caustic on the
+#: floor is seen directly (Mitsuba's ``ptracer`` renders what is seen through smooth glass black, mitsuba3#916; it
+#: renders a caustic on a diffuse surface seen directly exactly, by tracing from the light and connecting to the camera).
+CAUSTIC_SIZE = 32
+CAUSTIC_SPP = 4096  # per seed; two seeds
+#: Allowances of bias and of model relative RMSE beyond the reference's noise (``mc_agreement``), each plus 4 standard
+#: errors, on the floor's pixels. Measured (32 x 32, 4 x 4 samples per pixel, ``bundles=True``): bias -0.03 % +- 0.28 %,
+#: model RMSE 3.2 % (the kernel's blur of the caustic's peak and of the shadow's edge); the tree alone: bias -34 %.
+CAUSTIC_ALLOWANCES = (5e-3, 0.03)
+
+
+def _caustic_scene():
+    ball = ds.Phong(kd=0.0, ks=0.0, ka=0.0, kt=1.0, ior=IOR, fresnel=True)
+    floor = ds.Shape(g.rectangle(g.scale(4.0)), ds.lambertian(0.5), name="floor")
+    shapes = [floor, ds.Shape(g.icosphere((0.0, 0.0, 0.6), 0.4, level=3), ball, name="ball", sphere=((0.0, 0.0, 0.6), 0.4))]
+    cam = ds.Camera.look_at((0.9, 0.0, 4.0), (0.9, 0.0, 0.0), (0.0, 1.0, 0.0), fov=30.0, width=CAUSTIC_SIZE, height=CAUSTIC_SIZE,
+                            rfilter="box")
+    return ds.Scene(cam, shapes, lights=[ds.PointLight((-2.0, 0.0, 2.0), intensity=3.0)])
+
+
+def test_the_bundles_caustic_agrees_with_mitsubas_particle_tracer():
+    from diffshade.mitsuba import to_mitsuba
+
+    scene = _caustic_scene()
+    d = to_mitsuba(scene, variant=VARIANT)
+    d["integrator"] = {"type": "ptracer", "max_depth": 10, "hide_emitters": True}
+    assert d["ball"]["type"] == "sphere" and d["ball"]["bsdf"]["type"] == "dielectric"
+    mi_scene = mi.load_dict(d)
+    ref_a, ref_b = (np.asarray(mi.render(mi_scene, spp=CAUSTIC_SPP, seed=s), np.float64) for s in SEEDS)
+    first = raytrace.trace_tree(scene, depth=0).levels[0]
+    floor = (first.hit & (first.shape == 0)).reshape(CAUSTIC_SIZE, CAUSTIC_SIZE)  # seen directly, not through the ball
+    both = np.asarray(raytrace.prepare(scene, supersample=4, bundles=True)(scene.params))
+    alone = np.asarray(raytrace.prepare(scene, supersample=4)(scene.params))
+    agreement = mc_agreement(both, ref_a, floor, b2=ref_b)
+    without = mc_agreement(alone, ref_a, floor, b2=ref_b)
+    print(f"caustic, with bundles: {agreement}; the tree alone: {without}")
+    assert agreement.within(*CAUSTIC_ALLOWANCES), agreement
+    assert without.bias < -0.2  # the light through the ball is a third of the floor's: the tree alone misses it
