@@ -12,6 +12,7 @@ References are independent of the bundles' code:
 - float64 central differences for the gradient in ``ior`` through a caustic.
 """
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -77,22 +78,45 @@ def _floor_points(camera):
 ALLOWED = {"point": (6e-3, 4.5e-3), "spot": (4e-3, 3.6e-3), "directional": (3e-3, 5e-4), "area": (2.5e-2, 6e-3)}
 
 
-@pytest.mark.parametrize("kind", sorted(LIGHTS))
-def test_a_mirror_lights_the_floor_as_the_lights_mirror_image(kind):
-    light, image = LIGHTS[kind]
+def _only(params, k):
+    """``params`` with every light but ``k`` switched off (the images are linear in the lights: no new compile)."""
+    lights = tuple(light if j == k else eqx.tree_at(lambda x: x.intensity, light, jnp.zeros_like(light.intensity))
+                   for j, light in enumerate(params.lights))
+    return params._replace(lights=lights)
+
+
+@pytest.fixture(scope="module")
+def mirror_images():
+    """Per light of ``LIGHTS``: the light the bundles add (with them minus without) and its mirror image's render.
+
+    One scene holds the four lights; each is rendered alone by switching the others off in the
+    parameters. Each light's kernel width is its own (``light_widths``), so each light's image is
+    what a scene with that light alone gives.
+    """
+    kinds = sorted(LIGHTS)
     cam = _camera()
-    scene = ds.Scene(cam, [_floor(), _mirror()], lights=[light])
-    plain = np.asarray(raytrace.prepare(scene, supersample=1)(scene.params))
+    scene = ds.Scene(cam, [_floor(), _mirror()], lights=[LIGHTS[k][0] for k in kinds])
+    plain = raytrace.prepare(scene, supersample=1)
     tracer = raytrace.prepare(scene, supersample=1, bundles=True)
-    caustic = np.asarray(tracer(scene.params)) - plain
-    reference = np.asarray(ds.render(ds.Scene(cam, [_floor()], lights=[image]), supersample=1))
-    inside = (_floor_points(cam)[..., 0] < MIRROR_X - 0.3)[..., None] & (reference > 0.02 * reference.max())
+    images = ds.Scene(cam, [_floor()], lights=[LIGHTS[k][1] for k in kinds])
+    reference = ds.prepare(images, supersample=1)
+    out = {}
+    for j, kind in enumerate(kinds):
+        caustic = np.asarray(tracer(_only(scene.params, j))) - np.asarray(plain(_only(scene.params, j)))
+        out[kind] = caustic, np.asarray(reference(_only(images.params, j))), tracer.bundle_widths[j]
+    return out
+
+
+@pytest.mark.parametrize("kind", sorted(LIGHTS))
+def test_a_mirror_lights_the_floor_as_the_lights_mirror_image(kind, mirror_images):
+    caustic, reference, width = mirror_images[kind]
+    inside = (_floor_points(_camera())[..., 0] < MIRROR_X - 0.3)[..., None] & (reference > 0.02 * reference.max())
     err = (caustic - reference)[np.broadcast_to(inside, reference.shape)]
     ref = reference[np.broadcast_to(inside, reference.shape)]
     rel_rmse = np.sqrt(np.mean(err**2) / np.mean(ref**2))
     bias = err.mean() / ref.mean()
     assert inside.mean() > 0.3
-    assert rel_rmse < ALLOWED[kind][0], (kind, rel_rmse, tracer.bundle_width)
+    assert rel_rmse < ALLOWED[kind][0], (kind, rel_rmse, width)
     assert abs(bias) < ALLOWED[kind][1], (kind, bias)
 
 

@@ -41,8 +41,9 @@ once, with the tree; a pair beyond ``h`` adds 0.
 
 The width ``h`` (``bundle_width``) is the knob that trades the estimate's
 bias (it blurs a caustic's edge over ``h``) against its ripple (fewer rays per
-kernel); ``None`` picks the median distance from a deposit to its
-``WIDTH_NEIGHBOURS``-th nearest (about that many rays in a kernel).
+kernel); ``None`` picks, per light, the median distance from one of its
+deposits to its ``WIDTH_NEIGHBOURS``-th nearest of the same light (about that
+many of its rays in a kernel; ``light_widths``).
 Light from a point light spreads by the inverse-square law by itself (the
 rays' density): a light with another ``Attenuation`` is carried as if it had
 the default (a warning). The estimate lights the diffuse term only (``k_d``).
@@ -70,12 +71,12 @@ from ._fold import _pad, bucket, descend, node_arrays
 from ._tree import Primitives, RayTree, trace_rays
 
 __all__ = ["Emission", "BundleTrace", "Bundles", "emit", "trace_bundles", "bundle_arrays", "irradiance", "receives",
-           "node_normals", "auto_width", "pairs", "node_keys", "moved", "deposit_keys", "WIDTH_NEIGHBOURS", "PAIR_MARGIN", "DEFAULT_BUNDLES"]
+           "node_normals", "light_widths", "deposit_widths", "pairs", "node_keys", "moved", "deposit_keys", "WIDTH_NEIGHBOURS", "PAIR_MARGIN", "DEFAULT_BUNDLES"]
 
 #: ``bundles=True``: rays per light. On a mirror beside a floor it leaves 0.1 % relative RMSE against the closed form
 #: (benchmarks/raytrace.py, docs/benchmarks.md §10).
 DEFAULT_BUNDLES = 65536
-#: ``bundle_width=None``: the median distance from a deposit to its this-many-th nearest deposit.
+#: ``bundle_width=None``: per light, the median distance from a deposit to its this-many-th nearest of the light's.
 WIDTH_NEIGHBOURS = 32
 #: Receivers and deposits pair within this many kernel widths (a pair beyond 1 adds 0): the slack that lets the
 #: deposits move a little (a fit's steps) before the pairs must be found again (``changed``).
@@ -297,24 +298,43 @@ def trace_bundles(scene: Scene, prims: Primitives, *, rays: int, depth: int, cut
     return BundleTrace(emission, tree, flat, pts, nrm, shape, ray)
 
 
-def auto_width(trace: BundleTrace) -> float:
-    """``bundle_width=None``: the median distance from a deposit to its ``WIDTH_NEIGHBOURS``-th nearest (module docstring)."""
-    q = trace.points.shape[0]
-    if q < 2:
-        return 0.0
-    k = min(WIDTH_NEIGHBOURS, q - 1)
-    dist, _ = cKDTree(trace.points).query(trace.points, k=k + 1)
-    return float(np.median(dist[:, k]))
+def light_widths(trace: BundleTrace, n_lights: int, width=None) -> np.ndarray:
+    """``(n_lights,)``: each light's kernel width ``h``: ``width`` for all, or (None) from its own deposits' density.
+
+    The median distance from one of the light's deposits to its ``WIDTH_NEIGHBOURS``-th
+    nearest of the same light: each light's rays are a pattern of their own, whose
+    estimate is smooth once a kernel holds enough of *its* rays (the deposits of two
+    lights, together, are not a finer pattern). A light with too few deposits gets the
+    largest width of the others (it adds little light).
+    """
+    if width is not None:
+        return np.full(n_lights, float(width))
+    light = trace.emission.light[trace.ray]
+    out = np.full(n_lights, np.nan)
+    for k in range(n_lights):
+        pts = trace.points[light == k]
+        if pts.shape[0] > WIDTH_NEIGHBOURS:
+            out[k] = float(np.median(cKDTree(pts).query(pts, k=WIDTH_NEIGHBOURS + 1)[0][:, WIDTH_NEIGHBOURS]))
+    fallback = np.nanmax(out) if np.isfinite(out).any() else (float(np.linalg.norm(np.ptp(trace.points, axis=0))) or 1.0)
+    return np.where(np.isfinite(out), out, fallback)
 
 
-def pairs(receivers, normals, shape, trace: BundleTrace, width: float, margin: float = PAIR_MARGIN):
-    """``(receiver (P,), deposit (P,))``: the receivers and deposits on the same shape and side within ``margin * width``."""
-    if not (trace.points.shape[0] and receivers.shape[0] and width > 0):
+def deposit_widths(trace: BundleTrace, widths) -> np.ndarray:
+    """``(Q,)``: each deposit's kernel width, its light's (``light_widths``)."""
+    return np.asarray(widths, np.float64)[trace.emission.light[trace.ray]]
+
+
+def pairs(receivers, normals, shape, trace: BundleTrace, widths, margin: float = PAIR_MARGIN):
+    """``(receiver (P,), deposit (P,))``: the receivers and deposits on the same shape and side within ``margin`` times
+    the deposit's width (``widths`` per light)."""
+    h = deposit_widths(trace, widths)
+    if not (trace.points.shape[0] and receivers.shape[0]):
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    near = cKDTree(receivers).sparse_distance_matrix(cKDTree(trace.points), margin * width, output_type="ndarray")
+    near = cKDTree(receivers).sparse_distance_matrix(cKDTree(trace.points), margin * float(h.max()), output_type="ndarray")
     r, q = near["i"].astype(np.int64), near["j"].astype(np.int64)
-    same = (shape[r] == trace.shape[q]) & (np.einsum("pc,pc->p", normals[r], trace.normals[q]) > 0.0)
-    return r[same], q[same]
+    keep = ((shape[r] == trace.shape[q]) & (np.einsum("pc,pc->p", normals[r], trace.normals[q]) > 0.0)
+            & (near["v"] < margin * h[q]))
+    return r[keep], q[keep]
 
 
 def node_keys(levels, masks) -> np.ndarray:
@@ -360,7 +380,8 @@ class Bundles(eqx.Module):
     ``measure`` (N,) per ray; ``deposit`` (Q,) flat indices into the levels;
     ``receiver``, ``source``, ``paired`` (P,): the pairs (receiver index into the
     camera tree's ``LocalArrays``, deposit index), ``paired`` False on padding;
-    ``width`` the kernel's ``h``.
+    ``widths`` (Q,) each deposit's kernel width ``h`` (its light's); ``light_widths``
+    the lights' (static, for reports).
     """
 
     levels: object
@@ -371,12 +392,13 @@ class Bundles(eqx.Module):
     receiver: jnp.ndarray
     source: jnp.ndarray
     paired: jnp.ndarray
+    widths: jnp.ndarray
     lights: tuple = eqx.field(static=True)
-    width: float = eqx.field(static=True)
+    light_widths: tuple = eqx.field(static=True)
     eps: float = eqx.field(static=True)
 
 
-def bundle_arrays(trace: BundleTrace, receiver, source, width: float, dtype) -> Bundles:
+def bundle_arrays(trace: BundleTrace, receiver, source, widths, dtype) -> Bundles:
     """The traced bundles and their pairs on the device, padded to buckets."""
     levels = node_arrays(trace.tree, dtype)
     first = trace.tree.levels[0].sample
@@ -393,11 +415,12 @@ def bundle_arrays(trace: BundleTrace, receiver, source, width: float, dtype) -> 
         directions=device_array(d, dtype),
         measure=device_array(_pad(trace.emission.measure[first], n, 0.0), dtype),
         deposit=device_array(_pad(trace.deposit, bucket(trace.deposit.size), 0), np.int32),
+        widths=device_array(_pad(deposit_widths(trace, widths), bucket(trace.deposit.size), 1.0), dtype),
         receiver=device_array(_pad(receiver, m, 0), np.int32),
         source=device_array(_pad(source, m, 0), np.int32),
         paired=device_array(_pad(np.ones(receiver.size, bool), m, False)),
         lights=spans,
-        width=float(width),
+        light_widths=tuple(float(w) for w in widths),
         eps=float(trace.tree.prims.eps),
     )
 
@@ -424,7 +447,8 @@ def irradiance(b: Bundles, params, receivers):
     n = b.levels.width
     phi = jnp.concatenate(carried)[b.deposit]  # (Q, 3)
     x = nodes.p.reshape(L * n, 3)[b.deposit]
-    r2 = jnp.sum((receivers[b.receiver] - x[b.source]) ** 2, axis=-1) / (b.width * b.width)
-    kernel = jnp.where(b.paired & (r2 < 1.0), 3.0 / (jnp.pi * b.width * b.width) * jnp.square(1.0 - jnp.minimum(r2, 1.0)), 0.0)
+    h2 = jnp.square(b.widths[b.source])
+    r2 = jnp.sum((receivers[b.receiver] - x[b.source]) ** 2, axis=-1) / h2
+    kernel = jnp.where(b.paired & (r2 < 1.0), 3.0 / (jnp.pi * h2) * jnp.square(1.0 - jnp.minimum(r2, 1.0)), 0.0)
     return jax.ops.segment_sum(kernel[:, None] * phi[b.source], b.receiver, num_segments=receivers.shape[0])
 

@@ -39,7 +39,8 @@ from ..visibility import checked_pixel_indices
 from ._bundles import (
     DEFAULT_BUNDLES,
     PAIR_MARGIN,
-    auto_width,
+    deposit_widths,
+    light_widths,
     bundle_arrays,
     deposit_keys,
     moved,
@@ -93,8 +94,13 @@ class RayTracer(eqx.Module):
 
     @property
     def bundle_width(self) -> float | None:
-        """The ray bundles' kernel width ``h`` in scene units (``bundle_width=``, or the one chosen); None without bundles."""
-        return None if self.bundles is None else self.bundles.width
+        """The ray bundles' kernel width ``h`` in scene units (``bundle_width=``, or the largest chosen); None without bundles."""
+        return None if self.bundles is None else max(self.bundles.light_widths)
+
+    @property
+    def bundle_widths(self) -> tuple | None:
+        """Each light's kernel width ``h`` (``bundle_width=``, or chosen from its rays' density); None without bundles."""
+        return None if self.bundles is None else self.bundles.light_widths
 
     @property
     def dtype(self):
@@ -231,8 +237,8 @@ class _Host:
 class _BundleState:
     """What ``changed`` needs of the bundles traced: the trace, the kernel width, the pairs and their receivers."""
 
-    def __init__(self, trace, width, receiver, source, receivers):
-        self.trace, self.width, self.receiver, self.source, self.receivers = trace, width, receiver, source, receivers
+    def __init__(self, trace, widths, receiver, source, receivers):
+        self.trace, self.widths, self.receiver, self.source, self.receivers = trace, widths, receiver, source, receivers
 
     def changed(self, scene, tree, o) -> np.ndarray:
         """``(N0,)`` bool: the camera samples whose light from the bundles the traced pairs no longer model.
@@ -240,7 +246,8 @@ class _BundleState:
         Those that paired with a deposit of an emitted ray whose path changed,
         and those whose receiver is now within ``h`` of a deposit that is new, or
         that it (or the deposit) moved more than half the pairs' slack
-        ``(PAIR_MARGIN - 1) h`` towards: a pair the trace could not have found.
+        ``(PAIR_MARGIN - 1) h`` towards (``h`` the deposit's width; a receiver's, the smallest): a pair the trace could
+        not have found.
         """
         out = np.zeros(tree.directions.shape[0], bool)
         new = trace_bundles(scene, tree.prims, rays=o["bundles"], depth=o["depth"], cutoff=o["cutoff"], backend=o["backend"])
@@ -249,10 +256,10 @@ class _BundleState:
                 else np.full(old.emission.light.size, bool(old.tree.levels) != bool(new.tree.levels)))
         out[self.receivers.sample[self.receiver[rays[old.ray[self.source]]]]] = True
         now = _receivers(scene, tree)
-        slack = 0.5 * (PAIR_MARGIN - 1.0) * self.width
-        dep_moved = moved(deposit_keys(old), old.points, deposit_keys(new), new.points) > slack
-        recv_moved = moved(self.receivers.keys, self.receivers.points, now.keys, now.points) > slack
-        r, q = pairs(now.points, now.normals, now.shapes, new, self.width, margin=1.0)
+        slack = 0.5 * (PAIR_MARGIN - 1.0)
+        dep_moved = moved(deposit_keys(old), old.points, deposit_keys(new), new.points) > slack * deposit_widths(new, self.widths)
+        recv_moved = moved(self.receivers.keys, self.receivers.points, now.keys, now.points) > slack * float(np.min(self.widths))
+        r, q = pairs(now.points, now.normals, now.shapes, new, self.widths, margin=1.0)
         out[now.sample[r[dep_moved[q] | rays[new.ray[q]] | recv_moved[r]]]] = True
         return out
 
@@ -385,8 +392,8 @@ def _bundles(scene, tree, rays, width, depth, cutoff, backend, dtype, host):
         warnings.warn("raytrace: the ray bundles reach no diffuse surface off a mirror or through glass "
                       "(no shape reflects or transmits, or none lights a kd > 0 surface): they add nothing", stacklevel=4)
         return None
-    h = auto_width(trace) if width is None else float(width)
+    widths = light_widths(trace, len(scene.lights), width)
     receivers = _receivers(scene, tree)
-    r, q = pairs(receivers.points, receivers.normals, receivers.shapes, trace, h)
-    host.bundles = _BundleState(trace, h, r, q, receivers)
-    return bundle_arrays(trace, receivers.index[r], q, h, dtype)
+    r, q = pairs(receivers.points, receivers.normals, receivers.shapes, trace, widths)
+    host.bundles = _BundleState(trace, widths, r, q, receivers)
+    return bundle_arrays(trace, receivers.index[r], q, widths, dtype)
