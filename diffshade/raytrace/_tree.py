@@ -82,6 +82,9 @@ class Primitives(NamedTuple):
         centres (S, 3), radii (S,), sphere_shape (S,): the analytic spheres.
         eps: the offset secondary and shadow rays leave a surface by (``shadow_ray_offset``
             of the whole scene's extent).
+        face_plane (F,): faces that a ray may hit one for another with the same result share an
+            id: flat faces (vertex normals the face's) of one shape in one plane, such as a floor's
+            triangles; every other face is its own. ``changed_samples`` compares these.
     """
 
     vertices: np.ndarray
@@ -93,6 +96,7 @@ class Primitives(NamedTuple):
     radii: np.ndarray
     sphere_shape: np.ndarray
     eps: float
+    face_plane: np.ndarray = np.zeros(0, np.int64)
 
     @property
     def spheres(self):
@@ -104,7 +108,8 @@ class Primitives(NamedTuple):
         keep = np.asarray(keep, bool)
         f, s = keep[self.face_shape], keep[self.sphere_shape]
         return self._replace(faces=self.faces[f], face_normals=self.face_normals[f], face_shape=self.face_shape[f],
-                             centres=self.centres[s], radii=self.radii[s], sphere_shape=self.sphere_shape[s])
+                             centres=self.centres[s], radii=self.radii[s], sphere_shape=self.sphere_shape[s],
+                             face_plane=self.face_plane[f] if self.face_plane.size else self.face_plane)
 
 
 def primitives(scene: Scene) -> Primitives:
@@ -121,8 +126,23 @@ def primitives(scene: Scene) -> Primitives:
     centres = np.array([np.asarray(scene.shapes[k].sphere[0], np.float64) for k in sphere_shapes]).reshape(-1, 3)
     radii = np.array([float(scene.shapes[k].sphere[1]) for k in sphere_shapes], np.float64)
     extent = np.concatenate([vertices, *sphere_extent(centres, radii)])
-    return Primitives(vertices, vnormals, np.asarray(faces, np.int64), fnormals, face_shape, centres, radii,
-                      np.asarray(sphere_shapes, np.int64), shadow_ray_offset(extent))
+    faces = np.asarray(faces, np.int64)
+    return Primitives(vertices, vnormals, faces, fnormals, face_shape, centres, radii, np.asarray(sphere_shapes, np.int64),
+                      shadow_ray_offset(extent), _face_planes(vertices, vnormals, faces, fnormals, face_shape))
+
+
+def _face_planes(vertices, vnormals, faces, fnormals, face_shape) -> np.ndarray:
+    """``Primitives.face_plane``: one id per plane of a shape's flat faces, the face's own index otherwise."""
+    ids = np.arange(faces.shape[0], dtype=np.int64)
+    if not faces.size:
+        return ids
+    flat = np.all(np.abs(vnormals[faces] - fnormals[:, None, :]).max(axis=-1) < 1e-9, axis=1)
+    offset = np.einsum("fc,fc->f", fnormals, vertices[faces[:, 0]])
+    scale = 1e-9 * (1.0 + np.abs(vertices).max())
+    key = np.column_stack([face_shape, np.round(fnormals / 1e-9), np.round(offset / scale)])[flat]
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    ids[flat] = np.flatnonzero(flat)[first][inverse.reshape(-1)]
+    return ids
 
 
 class Level(NamedTuple):
@@ -410,14 +430,17 @@ def _records(tree: RayTree) -> np.ndarray:
     """One int64 row per node: sample, level, path, and everything the tree records of it (``changed_samples``).
 
     ``path`` names the node within its sample's tree: the parent's times 3 plus
-    the branch (1 reflected, 2 transmitted), wrapping in int64; the shadow
-    visibilities enter as a hash of their 0/1 entries.
+    the branch (1 reflected, 2 transmitted), wrapping in int64; a face enters by
+    its ``Primitives.face_plane`` (a ray that crosses from one of a floor's
+    triangles to the next hits the same plane: nothing the fold computes changes);
+    the shadow visibilities enter as a hash of their 0/1 entries.
     """
     rows, path = [], None
     rng = np.random.default_rng(0)
     for k, lv in enumerate(tree.levels):
         path = np.zeros(lv.parent.shape, np.int64) if k == 0 else path[lv.parent] * 3 + lv.branch
-        fields = [lv.sample, np.full(lv.parent.shape, k), path, lv.face, lv.sphere, lv.root, lv.shape, lv.hit, lv.front, lv.tir]
+        plane = np.where(lv.face >= 0, tree.prims.face_plane[np.maximum(lv.face, 0)], -1) if tree.prims.face_plane.size else lv.face
+        fields = [lv.sample, np.full(lv.parent.shape, k), path, plane, lv.sphere, lv.root, lv.shape, lv.hit, lv.front, lv.tir]
         for block in (lv.visibility or ()) + (lv.crossed or ()):
             bits = (np.asarray(block).reshape(block.shape[0], -1) > 0.5).astype(np.uint64)
             weights = rng.integers(1, 2**62, size=bits.shape[1], dtype=np.int64).astype(np.uint64)
