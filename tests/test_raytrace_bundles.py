@@ -90,8 +90,8 @@ def mirror_images():
     """Per light of ``LIGHTS``: the light the bundles add (with them minus without) and its mirror image's render.
 
     One scene holds the four lights; each is rendered alone by switching the others off in the
-    parameters. Each light's kernel width is its own (``light_widths``), so each light's image is
-    what a scene with that light alone gives.
+    parameters. Each light's kernel widths are its own deposits' (``kernel_widths``), so each
+    light's image is what a scene with that light alone gives.
     """
     kinds = sorted(LIGHTS)
     cam = _camera()

@@ -41,9 +41,11 @@ once, with the tree; a pair beyond ``h`` adds 0.
 
 The width ``h`` (``bundle_width``) is the knob that trades the estimate's
 bias (it blurs a caustic's edge over ``h``) against its ripple (fewer rays per
-kernel); ``None`` picks, per light, the median distance from one of its
-deposits to its ``WIDTH_NEIGHBOURS``-th nearest of the same light (about that
-many of its rays in a kernel; ``light_widths``).
+kernel); ``None`` gives a light's deposits the distance that holds about
+``WIDTH_NEIGHBOURS`` of its rays where they are dense (its median), and a
+wider one of their own where they are sparse (the few rays a glass ball's
+surface reflects over a floor: ``kernel_widths``). Each deposit's kernel
+integrates to its flux whatever its width, so the light is conserved.
 Light from a point light spreads by the inverse-square law by itself (the
 rays' density): a light with another ``Attenuation`` is carried as if it had
 the default (a warning). The estimate lights the diffuse term only (``k_d``).
@@ -71,13 +73,17 @@ from ._fold import _pad, bucket, descend, node_arrays
 from ._tree import Primitives, RayTree, trace_rays
 
 __all__ = ["Emission", "BundleTrace", "Bundles", "emit", "trace_bundles", "bundle_arrays", "irradiance", "receives",
-           "node_normals", "light_widths", "deposit_widths", "pairs", "node_keys", "moved", "deposit_keys", "WIDTH_NEIGHBOURS", "PAIR_MARGIN", "DEFAULT_BUNDLES"]
+           "node_normals", "kernel_widths", "pairs", "node_keys", "moved", "deposit_keys", "WIDTH_NEIGHBOURS", "WIDTH_SPARSE", "WIDTH_CAP", "PAIR_MARGIN", "DEFAULT_BUNDLES"]
 
 #: ``bundles=True``: rays per light. On a mirror beside a floor it leaves 0.1 % relative RMSE against the closed form
 #: (benchmarks/raytrace.py, docs/benchmarks.md §10).
 DEFAULT_BUNDLES = 65536
-#: ``bundle_width=None``: per light, the median distance from a deposit to its this-many-th nearest of the light's.
+#: ``bundle_width=None``: a deposit's kernel reaches its this-many-th nearest deposit of the same light ...
 WIDTH_NEIGHBOURS = 32
+#: ... where the deposits are this many times sparser than the light's median (``kernel_widths``) ...
+WIDTH_SPARSE = 2.0
+#: ... and no farther than this many times the light's median reach.
+WIDTH_CAP = 8.0
 #: Receivers and deposits pair within this many kernel widths (a pair beyond 1 adds 0): the slack that lets the
 #: deposits move a little (a fit's steps) before the pairs must be found again (``changed``).
 PAIR_MARGIN = 1.5
@@ -298,36 +304,41 @@ def trace_bundles(scene: Scene, prims: Primitives, *, rays: int, depth: int, cut
     return BundleTrace(emission, tree, flat, pts, nrm, shape, ray)
 
 
-def light_widths(trace: BundleTrace, n_lights: int, width=None) -> np.ndarray:
-    """``(n_lights,)``: each light's kernel width ``h``: ``width`` for all, or (None) from its own deposits' density.
+def kernel_widths(trace: BundleTrace, width=None) -> np.ndarray:
+    """``(Q,)``: each deposit's kernel width ``h``: ``width`` for all, or (None) from its neighbourhood's density.
 
-    The median distance from one of the light's deposits to its ``WIDTH_NEIGHBOURS``-th
-    nearest of the same light: each light's rays are a pattern of their own, whose
-    estimate is smooth once a kernel holds enough of *its* rays (the deposits of two
-    lights, together, are not a finer pattern). A light with too few deposits gets the
-    largest width of the others (it adds little light).
+    ``m``, the light's median distance from a deposit to its ``WIDTH_NEIGHBOURS``-th
+    nearest deposit of the same light (about that many of its rays in a kernel),
+    where its light is that dense or denser (a caustic, a mirror's reflection); where
+    it is sparser than ``WIDTH_SPARSE`` times that spacing (the few rays a glass
+    ball's surface reflects over a floor), ``1 / WIDTH_SPARSE`` of the deposit's own
+    distance, so that sparse light is smooth, not dotted; at most ``WIDTH_CAP m``.
+    One width where the light is dense: a kernel's reach that varies with a regular
+    pattern's own spacing ripples (1.6 % against 0.5 % through an index-matched
+    ball). Per light: each light's rays are a pattern of their own (the deposits of
+    two lights together are not a finer one). A light with too few deposits for a
+    neighbourhood gets the largest width of the others (it adds little light).
     """
+    q = trace.points.shape[0]
     if width is not None:
-        return np.full(n_lights, float(width))
+        return np.full(q, float(width))
     light = trace.emission.light[trace.ray]
-    out = np.full(n_lights, np.nan)
-    for k in range(n_lights):
-        pts = trace.points[light == k]
-        if pts.shape[0] > WIDTH_NEIGHBOURS:
-            out[k] = float(np.median(cKDTree(pts).query(pts, k=WIDTH_NEIGHBOURS + 1)[0][:, WIDTH_NEIGHBOURS]))
-    fallback = np.nanmax(out) if np.isfinite(out).any() else (float(np.linalg.norm(np.ptp(trace.points, axis=0))) or 1.0)
-    return np.where(np.isfinite(out), out, fallback)
+    out = np.full(q, np.nan)
+    for k in np.unique(light):
+        at = np.flatnonzero(light == k)
+        if at.size > WIDTH_NEIGHBOURS:
+            d = cKDTree(trace.points[at]).query(trace.points[at], k=WIDTH_NEIGHBOURS + 1)[0][:, WIDTH_NEIGHBOURS]
+            m = np.median(d)
+            out[at] = np.clip(d / WIDTH_SPARSE, m, WIDTH_CAP * m)
+    if np.isfinite(out).any():
+        return np.where(np.isfinite(out), out, np.nanmax(out))
+    return np.full(q, float(np.linalg.norm(np.ptp(trace.points, axis=0))) or 1.0 if q else 1.0)
 
 
-def deposit_widths(trace: BundleTrace, widths) -> np.ndarray:
-    """``(Q,)``: each deposit's kernel width, its light's (``light_widths``)."""
-    return np.asarray(widths, np.float64)[trace.emission.light[trace.ray]]
-
-
-def pairs(receivers, normals, shape, trace: BundleTrace, widths, margin: float = PAIR_MARGIN):
+def pairs(receivers, normals, shape, trace: BundleTrace, h, margin: float = PAIR_MARGIN):
     """``(receiver (P,), deposit (P,))``: the receivers and deposits on the same shape and side within ``margin`` times
-    the deposit's width (``widths`` per light)."""
-    h = deposit_widths(trace, widths)
+    the deposit's width ``h`` (Q,)."""
+    h = np.asarray(h, np.float64)
     if not (trace.points.shape[0] and receivers.shape[0]):
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     near = cKDTree(receivers).sparse_distance_matrix(cKDTree(trace.points), margin * float(h.max()), output_type="ndarray")
@@ -380,8 +391,8 @@ class Bundles(eqx.Module):
     ``measure`` (N,) per ray; ``deposit`` (Q,) flat indices into the levels;
     ``receiver``, ``source``, ``paired`` (P,): the pairs (receiver index into the
     camera tree's ``LocalArrays``, deposit index), ``paired`` False on padding;
-    ``widths`` (Q,) each deposit's kernel width ``h`` (its light's); ``light_widths``
-    the lights' (static, for reports).
+    ``widths`` (Q,) each deposit's kernel width ``h`` (``kernel_widths``); ``light_widths``
+    each light's median (static, for reports).
     """
 
     levels: object
@@ -398,7 +409,7 @@ class Bundles(eqx.Module):
     eps: float = eqx.field(static=True)
 
 
-def bundle_arrays(trace: BundleTrace, receiver, source, widths, dtype) -> Bundles:
+def bundle_arrays(trace: BundleTrace, receiver, source, h, n_lights: int, dtype) -> Bundles:
     """The traced bundles and their pairs on the device, padded to buckets."""
     levels = node_arrays(trace.tree, dtype)
     first = trace.tree.levels[0].sample
@@ -415,12 +426,13 @@ def bundle_arrays(trace: BundleTrace, receiver, source, widths, dtype) -> Bundle
         directions=device_array(d, dtype),
         measure=device_array(_pad(trace.emission.measure[first], n, 0.0), dtype),
         deposit=device_array(_pad(trace.deposit, bucket(trace.deposit.size), 0), np.int32),
-        widths=device_array(_pad(deposit_widths(trace, widths), bucket(trace.deposit.size), 1.0), dtype),
+        widths=device_array(_pad(h, bucket(trace.deposit.size), 1.0), dtype),
         receiver=device_array(_pad(receiver, m, 0), np.int32),
         source=device_array(_pad(source, m, 0), np.int32),
         paired=device_array(_pad(np.ones(receiver.size, bool), m, False)),
         lights=spans,
-        light_widths=tuple(float(w) for w in widths),
+        light_widths=tuple(float(np.median(h[trace.emission.light[trace.ray] == k])) if np.any(trace.emission.light[trace.ray] == k)
+                           else float("nan") for k in range(n_lights)),
         eps=float(trace.tree.prims.eps),
     )
 

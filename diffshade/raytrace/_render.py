@@ -39,8 +39,7 @@ from ..visibility import checked_pixel_indices
 from ._bundles import (
     DEFAULT_BUNDLES,
     PAIR_MARGIN,
-    deposit_widths,
-    light_widths,
+    kernel_widths,
     bundle_arrays,
     deposit_keys,
     moved,
@@ -94,12 +93,13 @@ class RayTracer(eqx.Module):
 
     @property
     def bundle_width(self) -> float | None:
-        """The ray bundles' kernel width ``h`` in scene units (``bundle_width=``, or the largest chosen); None without bundles."""
-        return None if self.bundles is None else max(self.bundles.light_widths)
+        """The ray bundles' kernel width ``h`` in scene units (``bundle_width=``, or the largest light's median of the
+        deposits' own); None without bundles."""
+        return None if self.bundles is None else float(np.nanmax(self.bundles.light_widths))
 
     @property
     def bundle_widths(self) -> tuple | None:
-        """Each light's kernel width ``h`` (``bundle_width=``, or chosen from its rays' density); None without bundles."""
+        """Each light's median kernel width (``bundle_width=``, or of its deposits' own); None without bundles."""
         return None if self.bundles is None else self.bundles.light_widths
 
     @property
@@ -237,8 +237,8 @@ class _Host:
 class _BundleState:
     """What ``changed`` needs of the bundles traced: the trace, the kernel width, the pairs and their receivers."""
 
-    def __init__(self, trace, widths, receiver, source, receivers):
-        self.trace, self.widths, self.receiver, self.source, self.receivers = trace, widths, receiver, source, receivers
+    def __init__(self, trace, width, h, receiver, source, receivers):
+        self.trace, self.width, self.h, self.receiver, self.source, self.receivers = trace, width, h, receiver, source, receivers
 
     def changed(self, scene, tree, o) -> np.ndarray:
         """``(N0,)`` bool: the camera samples whose light from the bundles the traced pairs no longer model.
@@ -257,9 +257,10 @@ class _BundleState:
         out[self.receivers.sample[self.receiver[rays[old.ray[self.source]]]]] = True
         now = _receivers(scene, tree)
         slack = 0.5 * (PAIR_MARGIN - 1.0)
-        dep_moved = moved(deposit_keys(old), old.points, deposit_keys(new), new.points) > slack * deposit_widths(new, self.widths)
-        recv_moved = moved(self.receivers.keys, self.receivers.points, now.keys, now.points) > slack * float(np.min(self.widths))
-        r, q = pairs(now.points, now.normals, now.shapes, new, self.widths, margin=1.0)
+        h_new = kernel_widths(new, self.width)
+        dep_moved = moved(deposit_keys(old), old.points, deposit_keys(new), new.points) > slack * h_new
+        recv_moved = moved(self.receivers.keys, self.receivers.points, now.keys, now.points) > slack * float(np.min(self.h))
+        r, q = pairs(now.points, now.normals, now.shapes, new, h_new, margin=1.0)
         out[now.sample[r[dep_moved[q] | rays[new.ray[q]] | recv_moved[r]]]] = True
         return out
 
@@ -392,8 +393,8 @@ def _bundles(scene, tree, rays, width, depth, cutoff, backend, dtype, host):
         warnings.warn("raytrace: the ray bundles reach no diffuse surface off a mirror or through glass "
                       "(no shape reflects or transmits, or none lights a kd > 0 surface): they add nothing", stacklevel=4)
         return None
-    widths = light_widths(trace, len(scene.lights), width)
+    h = kernel_widths(trace, width)
     receivers = _receivers(scene, tree)
-    r, q = pairs(receivers.points, receivers.normals, receivers.shapes, trace, widths)
-    host.bundles = _BundleState(trace, widths, r, q, receivers)
-    return bundle_arrays(trace, receivers.index[r], q, widths, dtype)
+    r, q = pairs(receivers.points, receivers.normals, receivers.shapes, trace, h)
+    host.bundles = _BundleState(trace, width, h, r, q, receivers)
+    return bundle_arrays(trace, receivers.index[r], q, h, len(scene.lights), dtype)
