@@ -341,11 +341,18 @@ def pairs(receivers, normals, shape, trace: BundleTrace, h, margin: float = PAIR
     h = np.asarray(h, np.float64)
     if not (trace.points.shape[0] and receivers.shape[0]):
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    near = cKDTree(receivers).sparse_distance_matrix(cKDTree(trace.points), margin * float(h.max()), output_type="ndarray")
-    r, q = near["i"].astype(np.int64), near["j"].astype(np.int64)
-    keep = ((shape[r] == trace.shape[q]) & (np.einsum("pc,pc->p", normals[r], trace.normals[q]) > 0.0)
-            & (near["v"] < margin * h[q]))
-    return r[keep], q[keep]
+    # by bands of width a factor 2 apart: one query radius for all would take the widest kernel's for every deposit
+    band = np.floor(np.log2(h / h.min())).astype(np.int64)
+    near_tree, rs, qs = cKDTree(receivers), [], []
+    for b in np.unique(band):
+        at = np.flatnonzero(band == b)
+        near = near_tree.sparse_distance_matrix(cKDTree(trace.points[at]), margin * float(h[at].max()), output_type="ndarray")
+        r, q = near["i"].astype(np.int64), at[near["j"]]
+        keep = ((shape[r] == trace.shape[q]) & (np.einsum("pc,pc->p", normals[r], trace.normals[q]) > 0.0)
+                & (near["v"] < margin * h[q]))
+        rs.append(r[keep])
+        qs.append(q[keep])
+    return np.concatenate(rs), np.concatenate(qs)
 
 
 def node_keys(levels, masks) -> np.ndarray:
