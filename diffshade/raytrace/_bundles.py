@@ -70,7 +70,7 @@ from .._numerics import dot3, safe_normalize
 from .._xla import device_array
 from ..scene import AreaLight, DirectionalLight, MeshAreaLight, PointLight, Scene, SpotLight
 from ._fold import _pad, bucket, descend, node_arrays
-from ._tree import Primitives, RayTree, trace_rays
+from ._tree import Primitives, RayTree, node_paths, trace_rays
 
 __all__ = ["Emission", "BundleTrace", "Bundles", "emit", "trace_bundles", "bundle_arrays", "irradiance", "receives",
            "node_normals", "kernel_widths", "pairs", "node_keys", "moved", "deposit_keys", "WIDTH_NEIGHBOURS", "WIDTH_SPARSE", "WIDTH_CAP", "PAIR_MARGIN", "DEFAULT_BUNDLES"]
@@ -358,12 +358,10 @@ def pairs(receivers, normals, shape, trace: BundleTrace, h, margin: float = PAIR
 def node_keys(levels, masks) -> np.ndarray:
     """``(n, 3)`` int64 rows ``(sample, level, path)`` naming the nodes ``masks[k]`` of each level across traces.
 
-    ``path`` is the parent's times 3 plus the branch, as ``_tree._records``: a
-    node keeps its key in a trace whose structure is the same along its path.
+    ``path`` is ``_tree.node_paths``'s, the name ``changed_samples`` compares nodes by.
     """
-    rows, path = [], None
-    for k, (lv, m) in enumerate(zip(levels, masks)):
-        path = np.zeros(lv.parent.shape, np.int64) if k == 0 else path[lv.parent] * 3 + lv.branch
+    rows = []
+    for k, (lv, m, path) in enumerate(zip(levels, masks, node_paths(levels))):
         rows.append(np.stack([lv.sample[m], np.full(int(m.sum()), k), path[m]], axis=1))
     return np.concatenate(rows) if rows else np.zeros((0, 3), np.int64)
 

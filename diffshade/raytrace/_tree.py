@@ -58,7 +58,7 @@ from ..visibility import (
     sphere_extent,
 )
 
-__all__ = ["Primitives", "Level", "RayTree", "primitives", "trace_tree", "trace_rays", "changed_samples", "check_options", "TRANSPARENT_SHADOWS", "DEFAULT_DEPTH",
+__all__ = ["Primitives", "Level", "RayTree", "primitives", "trace_tree", "trace_rays", "node_paths", "changed_samples", "check_options", "TRANSPARENT_SHADOWS", "DEFAULT_DEPTH",
            "DEFAULT_CUTOFF", "REFLECTED", "TRANSMITTED"]
 
 #: ``render(method="raytrace", transparent_shadows=...)``: Mitsuba's convention, or Whitted's k_t.
@@ -426,6 +426,16 @@ def _etas(materials, shape, front):
     return np.where(front, 1.0 / ior, ior)
 
 
+def node_paths(levels) -> list:
+    """Per level, ``(N_k,)`` int64 names of its nodes within their sample's tree: the parent's times 3 plus the branch
+    (1 reflected, 2 transmitted), 0 on level 0, wrapping in int64. A node keeps its name in a trace whose structure is
+    the same along its path."""
+    out = []
+    for k, lv in enumerate(levels):
+        out.append(np.zeros(lv.parent.shape, np.int64) if k == 0 else out[-1][lv.parent] * 3 + lv.branch)
+    return out
+
+
 def _records(tree: RayTree) -> np.ndarray:
     """One int64 row per node: sample, level, path, and everything the tree records of it (``changed_samples``).
 
@@ -435,10 +445,9 @@ def _records(tree: RayTree) -> np.ndarray:
     triangles to the next hits the same plane: nothing the fold computes changes);
     the shadow visibilities enter as a hash of their 0/1 entries.
     """
-    rows, path = [], None
+    rows = []
     rng = np.random.default_rng(0)
-    for k, lv in enumerate(tree.levels):
-        path = np.zeros(lv.parent.shape, np.int64) if k == 0 else path[lv.parent] * 3 + lv.branch
+    for k, (lv, path) in enumerate(zip(tree.levels, node_paths(tree.levels))):
         plane = np.where(lv.face >= 0, tree.prims.face_plane[np.maximum(lv.face, 0)], -1) if tree.prims.face_plane.size else lv.face
         fields = [lv.sample, np.full(lv.parent.shape, k), path, plane, lv.sphere, lv.root, lv.shape, lv.hit, lv.front, lv.tir]
         for block in (lv.visibility or ()) + (lv.crossed or ()):
