@@ -209,6 +209,7 @@ def test_a_structure_the_bundles_no_longer_have_is_counted():
     (dict(bundles=64, bundle_width=0.0), "bundle_width must be"),
     (dict(bundles=64, bundle_width=float("nan")), "bundle_width must be"),
     (dict(bundles=64, transparent_shadows="attenuate"), "choose one"),
+    (dict(bundle_width=0.1), "it needs bundles="),
 ])
 def test_bad_bundle_options_are_named(options, match):
     scene = _ball_on_floor(res=8)

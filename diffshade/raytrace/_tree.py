@@ -282,6 +282,8 @@ def check_options(depth=DEFAULT_DEPTH, cutoff=DEFAULT_CUTOFF, transparent_shadow
         raise ValueError(f"raytrace: bundles must be an integer >= 0 (rays per light; 0: none) or True, got {bundles!r}")
     if bundle_width is not None and not (isinstance(bundle_width, (int, float)) and np.isfinite(bundle_width) and bundle_width > 0):
         raise ValueError(f"raytrace: bundle_width must be a number > 0 (the kernel's radius, in scene units) or None, got {bundle_width!r}")
+    if bundle_width is not None and not bundles:
+        raise ValueError("raytrace: bundle_width= is the ray bundles' kernel width; it needs bundles= (rays per light, or True)")
     if bundles and transparent_shadows == "attenuate":
         raise ValueError("raytrace: bundles= and transparent_shadows='attenuate' both bring the light through transparent "
                          "shapes (the bundles refracted, the shadow rays straight): choose one")
