@@ -107,6 +107,8 @@ FULL = dict(
     default_hemicube=(16, 32, 64),
     default_samples=(1, 4),
     cbox_spp=1024,
+    hierarchical_counts=(2500, 5000, 10000, 20000),
+    hierarchical_eps=(5e-3, 1e-3),
 )
 QUICK = dict(
     size=64,
@@ -120,6 +122,8 @@ QUICK = dict(
     default_hemicube=(16, 32),
     default_samples=(4,),
     cbox_spp=256,
+    hierarchical_counts=(2500,),
+    hierarchical_eps=(),
 )
 SOLVERS = ("direct", "jacobi", "gauss_seidel", "progressive", "cg")
 
@@ -344,6 +348,44 @@ def default_row(M, scene, truth, count=None, form_factors="hemicube", **options)
         "solve": _info(info),
         "gather": truth.errors(image),
         **_patch_display_errors(renderer, B, truth),
+        "loadavg_1min": (M.load_average() or [None])[0],
+    }
+
+
+def hierarchical_row(M, scene, truth, count, eps=None):
+    """One render of hierarchical radiosity (``prepare(hierarchical=True)``): its elements, links, errors, seconds."""
+    np = M.np
+    params = scene.params
+    t0 = time.perf_counter()
+    renderer, timings = M.rad.prepare_with_timings(scene, hierarchical=True, count=count, eps=eps)
+    prepare_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    image = np.asarray(renderer(params))
+    first_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    image = np.asarray(renderer(params))
+    warm_s = time.perf_counter() - t0
+    B, info = renderer.radiosities(params)
+    import dataclasses
+
+    flat = dataclasses.replace(renderer, gather=None, direct=None)
+    return {
+        "count_asked": count,
+        "eps": M.rad.DEFAULT_EPS if eps is None else eps,
+        "elements": renderer.F.n_elements,
+        "leaves": renderer.count,
+        "links": int(renderer.F.receiver.shape[0]),
+        "gather_pairs": renderer.gather.pairs,
+        "prepare_s": prepare_s,
+        "hierarchy_s": timings.form_factors,
+        "rays_s": timings.visibility,
+        "gbuffer_s": timings.gbuffer,
+        "render_first_s": first_s,
+        "render_warm_s": warm_s,
+        "total_s": prepare_s + first_s,
+        "solve": _info(info),
+        "gather": truth.errors(image),
+        "flat": truth.errors(flat.display(B)),
         "loadavg_1min": (M.load_average() or [None])[0],
     }
 
@@ -588,6 +630,16 @@ def tables(results: dict) -> dict[str, str]:
             [["cbox.xml layout (OBJ quads), defaults", c["rfilter"], _pct(c["wall_max"]), _pct(c["box_max"]),
               _pct(c["rel_rmse"]), _pct(c["reference"]["wall_noise_max"]), _pct(c["reference"]["noise_rel_rmse"]),
               f"{_s(c['first_s'])} / {_s(c['second_s'])}"]])
+    if results.get("hierarchical"):
+        out["radiosity-hierarchical"] = _table(
+            ["count (smallest element)", "eps", "leaves", "elements", "links", "gather pairs", "gather: walls",
+             "gather: boxes", "gather: RMSE", "leaves (flat): walls", "refinement s", "of it rays s",
+             "G-buffer + gather s", "first render s", "total s"],
+            [[r["count_asked"], f"{r['eps']:g}", r["leaves"], r["elements"], r["links"], r["gather_pairs"],
+              _pct(r["gather"]["wall_max"]), _pct(r["gather"]["box_max"]), _pct(r["gather"]["rel_rmse"]),
+              _pct(r["flat"]["wall_max"]), _s(r["hierarchy_s"] + r["rays_s"]), _s(r["rays_s"]), _s(r["gbuffer_s"]),
+              _s(r["render_first_s"]), _s(r["total_s"])] for r in results["hierarchical"]],
+        )
     rows = results["count"]
     out["radiosity-count"] = _table(
         ["patches", "walls max err", "walls (flat)", "boxes max err", "image rel. RMSE", "gather: walls",
@@ -714,6 +766,16 @@ def run(cfg):
     c = results["cbox"]
     log(f"  walls {c['wall_max']:.2%}, RMSE {c['rel_rmse']:.2%} (reference noise {c['reference']['noise_rel_rmse']:.2%}); "
         f"ds.render {c['first_s']:.1f} s, again {c['second_s']:.1f} s")
+    log("== hierarchical radiosity: smallest element by count, and eps ==")
+    results["hierarchical"] = []
+    settings = [(c, None) for c in cfg["hierarchical_counts"]]
+    settings += [(cfg["hierarchical_counts"][-1], e) for e in cfg["hierarchical_eps"]]
+    for count, eps in settings:
+        row = hierarchical_row(M, scene, truth, count, eps)
+        results["hierarchical"].append(row)
+        log(f"  count {count}, eps {row['eps']:g}: {row['leaves']} leaves, {row['links']} links, "
+            f"{row['gather_pairs']} gather pairs; walls {row['gather']['wall_max']:.2%}, boxes "
+            f"{row['gather']['box_max']:.2%}, RMSE {row['gather']['rel_rmse']:.2%}; {row['total_s']:.1f} s")
     log("== patch count (contour, 4 samples, direct) and the five solvers on each F ==")
     results["count"], results["solvers"] = [], []
     if cfg["sweep_count"] not in cfg["counts"]:

@@ -1163,6 +1163,16 @@ def _rad_row(R, count):
     return R["rad"]["count"][counts.index(count)]
 
 
+def _rad_hr(R, count, eps=None):
+    """The hierarchical row of ``count`` at ``eps`` (None: the default eps, the first row of that count)."""
+    rows = [r for r in R["rad"]["hierarchical"] if r["count_asked"] == count]
+    if eps is not None:
+        rows = [r for r in rows if abs(r["eps"] - eps) <= 1e-12]
+    if not rows:
+        raise KeyError(f"no hierarchical radiosity row at count {count}, eps {eps}")
+    return rows[0]
+
+
 def _rad_default_value(path, fmt, **selector):
     """A ``VALUES`` entry: the field ``path`` (``"gather.wall_max"``) of the ``_rad_default`` row ``selector`` picks, formatted."""
 
@@ -1336,8 +1346,8 @@ def _radiosity_tables(R):
     return module.tables(R["rad"])
 
 
-for _name in ("default", "default-method", "cbox", "count", "samples", "method", "solvers", "solver-detail", "growth",
-              "reference"):
+for _name in ("default", "default-method", "cbox", "hierarchical", "count", "samples", "method", "solvers",
+              "solver-detail", "growth", "reference"):
     TABLES[f"radiosity-{_name}"] = lambda R, _n=_name: _radiosity_tables(R)[f"radiosity-{_n}"].strip("\n")
 
 
@@ -1620,6 +1630,12 @@ VALUES = {
     # radiosity, at the sweep's 4000-patch row
     "rad.size": lambda R: str(R["rad"]["config"]["size"]),
     "rad.spp": lambda R: str(R["rad"]["config"]["spp"]),
+    "rad.hr_leaves_20000": lambda R: f"{_rad_hr(R, 20000)['leaves']:,}",
+    "rad.hr_links_20000": lambda R: f"{_rad_hr(R, 20000)['links'] / 1e6:.2f} M",
+    "rad.hr_total_s_20000": lambda R: f"{_rad_hr(R, 20000)['total_s']:.0f}",
+    "rad.hr_wall_20000": lambda R: f"{_rad_hr(R, 20000)['gather']['wall_max']:.1%}",
+    "rad.hr_box_20000": lambda R: f"{_rad_hr(R, 20000)['gather']['box_max']:.1%}",
+    "rad.hr_rmse_20000": lambda R: f"{_rad_hr(R, 20000)['gather']['rel_rmse']:.1%}",
     "rad.patches_4000": lambda R: str(_rad_row(R, 4000)["patches"]),
     "rad.wall_max_4000": lambda R: f"{_rad_row(R, 4000)['gouraud']['wall_max']:.1%}",
     "rad.box_max_4000": lambda R: f"{_rad_row(R, 4000)['gouraud']['box_max']:.1%}",

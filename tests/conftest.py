@@ -129,6 +129,7 @@ LONGEST_FIRST = (
     "tests/test_raytrace.py",
     "tests/test_raytrace_mitsuba.py",
     "tests/test_raytrace_rtol.py",
+    "tests/test_radiosity_hierarchy.py",
     "tests/test_geometry.py",
     "tests/test_fits.py",
     "tests/test_film.py",

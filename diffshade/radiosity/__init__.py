@@ -13,6 +13,9 @@ The energy balance ``B_i = W_i + rho_i sum_j F_ij B_j``, i.e.
 - ``solve`` runs one of five solver objects (``Direct``, ``Jacobi``, ``GaussSeidel``,
   ``Progressive``, ``CG``; their names are shorthands), differentiable by implicit
   differentiation;
+- ``prepare(scene, hierarchical=True)`` is hierarchical radiosity (``_hierarchy.py``):
+  elements in a quadtree per triangle, links between levels, the solve over the
+  leaves through a ``FormFactorOperator`` (``HierarchicalF``);
 - ``prepare(scene)`` does all of the geometry once and returns a renderer of
   ``scene.params`` (``render(scene, method="radiosity")``, ``fit(..., method="radiosity")``).
 
@@ -31,9 +34,10 @@ from ._form_factors import (
     gather_factors,
     point_to_polygon,
 )
+from ._hierarchy import DEFAULT_ELEMENTS, DEFAULT_EPS, HierarchicalF
 from ._patches import DEFAULT_COUNT, Patches, locate, make_patches, vertex_average
 from ._render import RadiosityRenderer, RadiosityTimings, prepare, prepare_with_timings
-from ._solve import CG, AbstractSolver, Direct, GaussSeidel, Jacobi, Progressive, as_solver
+from ._solve import CG, AbstractSolver, Direct, FormFactorOperator, GaussSeidel, Jacobi, Progressive, as_solver
 from ._solve import METHODS as SOLVER_METHODS
 from ._solve import SolveConvergenceError, SolveConvergenceWarning, SolveInfo, solve
 
@@ -68,4 +72,8 @@ __all__ = [
     "prepare_with_timings",
     "RadiosityRenderer",
     "RadiosityTimings",
+    "FormFactorOperator",
+    "HierarchicalF",
+    "DEFAULT_EPS",
+    "DEFAULT_ELEMENTS",
 ]

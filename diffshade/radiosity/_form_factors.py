@@ -848,25 +848,15 @@ def _contour_matrix(patches, samples, visibility, backend, tol, near, far, progr
     F[near_i, near_j] = 0.0
     n_near, unconverged = 0, 0
     if near_i.size:
-        # pairs where each patch has a part strictly in front of the other
-        eps = PLANE_EPS * (np.abs(patches.vertices).max() + 1.0)
-        h_ji = np.einsum("mkc,mc->mk", P[near_j] - c[near_i][:, None, :], n[near_i])
-        h_ij = np.einsum("mkc,mc->mk", P[near_i] - c[near_j][:, None, :], n[near_j])
-        sees = (h_ji.max(axis=1) > eps) & (h_ij.max(axis=1) > eps)
-        ni, nj = near_i[sees], near_j[sees]
-        n_near = int(ni.size)
-        if n_near:
-            tris, valid = _clip_polygons(P[ni], c[nj], n[nj], np.full(n_near, eps))
-            roots = tris[valid]
-            root_pair = np.nonzero(valid)[0]
-            integral, _, unconverged = _integrate(roots, root_pair, n[ni], P[nj][:, None], A[ni], c[nj], diam[nj], tol)
-            F[ni, nj] = integral / A[ni]
-            if unconverged:
-                warnings.warn(
-                    f"form_factor_matrix: {unconverged} near pairs did not reach tol={tol} within {MAX_DEPTH} levels "
-                    "of refinement",
-                    stacklevel=3,
-                )
+        F[near_i, near_j], n_near, unconverged = near_factors(
+            P[near_i], n[near_i], A[near_i], c[near_i], P[near_j], n[near_j], c[near_j], diam[near_j], tol,
+            PLANE_EPS * (np.abs(patches.vertices).max() + 1.0))
+        if unconverged:
+            warnings.warn(
+                f"form_factor_matrix: {unconverged} near pairs did not reach tol={tol} within {MAX_DEPTH} levels "
+                "of refinement",
+                stacklevel=3,
+            )
     np.clip(F, 0.0, None, out=F)  # the rules are sums of non-negative terms up to rounding (~1e-17)
     t1 = time.perf_counter()
 
@@ -880,6 +870,35 @@ def _contour_matrix(patches, samples, visibility, backend, tol, near, far, progr
     F = F[np.ix_(inv, inv)]
     info = FormFactorInfo("contour", t1 - t0, t2 - t1, N * (N - 1) // 2, n_near, rays, backend, unconverged)
     return F, info
+
+
+def near_factors(Pa, na, Aa, ca, Pb, nb, cb, diam_b, tol, eps):
+    """Unoccluded form factors from triangles ``a`` to triangles ``b``, pair by pair, by the adaptive rule.
+
+    For pairs close against their size, where the fixed rules fail (a shared
+    edge is singular): each receiver is clipped to the part strictly in front
+    of ``b``'s plane (by ``eps``), and ``int_a point_to_polygon(x, n_a, b) dA / A_a``
+    integrated to ``tol`` (``_integrate``). A pair where either lies wholly
+    behind the other's plane is 0.
+
+    Args:
+        Pa, Pb: (P, 3, 3) the triangles; na, nb: (P, 3) unit normals; Aa: (P,) receiver areas;
+        ca, cb: (P, 3) centroids; diam_b: (P,) the targets' diameters.
+
+    Returns:
+        ``(F (P,), pairs integrated, pairs unconverged)``.
+    """
+    out = np.zeros(Pa.shape[0])
+    h_ba = np.einsum("mkc,mc->mk", Pb - ca[:, None, :], na)
+    h_ab = np.einsum("mkc,mc->mk", Pa - cb[:, None, :], nb)
+    sees = np.flatnonzero((h_ba.max(axis=1) > eps) & (h_ab.max(axis=1) > eps))
+    if sees.size == 0:
+        return out, 0, 0
+    tris, valid = _clip_polygons(Pa[sees], cb[sees], nb[sees], np.full(sees.size, eps))
+    integral, _, unconverged = _integrate(tris[valid], np.nonzero(valid)[0], na[sees], Pb[sees][:, None], Aa[sees],
+                                          cb[sees], diam_b[sees], tol)
+    out[sees] = integral / Aa[sees]
+    return out, int(sees.size), unconverged
 
 
 def _segments_blocked(caster, start, end):

@@ -60,6 +60,7 @@ from ..scene import as_rfilter
 from ..scene import AREA_LIGHTS, Scene
 from ..visibility import GBuffer, gbuffer, scene_geometry, shadow_ray_offset, take_samples
 from ._form_factors import AbstractFormFactorMethod, _newell, as_form_factor_method, form_factor_matrix, gather_factors
+from ._hierarchy import DEFAULT_ELEMENTS, DEFAULT_EPS, SparseGather, build_hierarchy, gather_links, hierarchical_operator
 from ._patches import locate, make_patches
 from ._solve import AbstractSolver, as_solver, solve
 
@@ -139,8 +140,8 @@ class RadiosityRenderer(eqx.Module):
         index, film = self.film.at_pixels(idx, self.dtype)
         gathered = {}
         if self.gather is not None:
-            gathered = {"gather": take_samples(self.gather, index),
-                        "direct": None if self.direct is None else self.direct.at_pixels(idx)}
+            take = self.gather.take(index) if isinstance(self.gather, SparseGather) else take_samples(self.gather, index)
+            gathered = {"gather": take, "direct": None if self.direct is None else self.direct.at_pixels(idx)}
         return dataclasses.replace(
             self,
             gbuffer=self.gbuffer.at_samples(index),
@@ -202,10 +203,16 @@ class RadiosityRenderer(eqx.Module):
         if self.direct is None:  # the patches emit too: gather all of B, and show the emission seen
             seen = self.pixel_patch >= 0
             emitted = jnp.where(seen[..., None], W[jnp.where(seen, self.pixel_patch, 0)], 0.0) / jnp.pi
-            return self.film(emitted + kd / jnp.pi * jnp.einsum("hwn,nc->hwc", self.gather, B))
+            return self.film(emitted + kd / jnp.pi * self._gather(B))
         reflected = B - W  # what the patches reflect; the direct renderer has the emission
-        indirect = kd / jnp.pi * jnp.einsum("hwn,nc->hwc", self.gather, reflected)
+        indirect = kd / jnp.pi * self._gather(reflected)
         return self.direct(params) + self.film(indirect)
+
+    def _gather(self, values):
+        """(Hs, Ws, C) ``sum_j G_xj values_j``: dense over the patches, or sparse over the hierarchy's elements."""
+        if isinstance(self.gather, SparseGather):
+            return self.gather.apply(self.F.pull(values))
+        return jnp.einsum("hwn,nc->hwc", self.gather, values)
 
     @property
     def covered(self) -> np.ndarray:
@@ -256,8 +263,8 @@ def _check_scene(scene: Scene):
             )
 
 
-def _gather_points(gbuf, patch, front, patches):
-    """(M, 3) the points the front samples gather at: each hit moved ``shadow_ray_offset`` towards its patch's centroid.
+def _gather_points(x, centroids, vertices):
+    """(M, 3) the points ``x`` the front samples gather at: each moved ``shadow_ray_offset`` towards ``centroids``, its patch's.
 
     A hit on the line where two walls meet lies in the plane of the other wall,
     which it would then not see at all (a point must be strictly in front of a
@@ -265,10 +272,9 @@ def _gather_points(gbuf, patch, front, patches):
     it. Moved into its own patch by far less than a pixel, it sees the other
     wall as its neighbours do, so the gather is continuous across the corner.
     """
-    x = np.asarray(gbuf.position, dtype=np.float64)[front]
-    towards = patches.centroids[patch[front]] - x
+    towards = centroids - x
     length = np.linalg.norm(towards, axis=1, keepdims=True)
-    step = np.minimum(shadow_ray_offset(patches.vertices), 0.5 * length)
+    step = np.minimum(shadow_ray_offset(vertices), 0.5 * length)
     return x + towards * (step / np.where(length > 0.0, length, 1.0))
 
 
@@ -301,6 +307,15 @@ def _check_matrix_memory(n: int):
     check_memory(BYTES_PER_PATCH_PAIR * float(n) ** 2, f"radiosity with {n:,} patches ({n:,} x {n:,} form factors)", "count or raise size")
 
 
+def _emitters(scene, shape):
+    """(n,) the area light each patch or element (of shapes ``shape``) emits for, -1 for none."""
+    names = [s.name for s in scene.shapes]
+    emitter = np.full(shape.shape[0], -1, dtype=np.int32)
+    for k, light in enumerate(scene.lights):
+        emitter[shape == names.index(light.shape)] = k
+    return emitter
+
+
 def prepare(scene: Scene, **options) -> RadiosityRenderer:
     """Radiosity's geometry stage for ``scene``: the renderer of ``prepare_with_timings`` (same options)."""
     return prepare_with_timings(scene, **options)[0]
@@ -311,9 +326,9 @@ def prepare_with_timings(
     *,
     count: int | None = None,
     size: float | None = None,
-    form_factors: str | AbstractFormFactorMethod = "hemicube",
+    form_factors: str | AbstractFormFactorMethod | None = None,
     samples: int | None = None,
-    solver: str | AbstractSolver = "direct",
+    solver: str | AbstractSolver | None = None,
     tol: float | None = None,
     max_iterations: int | None = None,
     interpolate: bool = True,
@@ -323,13 +338,17 @@ def prepare_with_timings(
     dtype=None,
     backend: str = "auto",
     progress=None,
+    hierarchical: bool = False,
+    eps: float | None = None,
 ) -> tuple[RadiosityRenderer, RadiosityTimings]:
     """Radiosity's geometry stage for ``scene`` (patches, form factors, the pixel-to-patch map), and its seconds.
 
     Args:
         scene: Lambertian shapes (``ks = 0``) and area lights attached to shapes.
         count, size: patch count or patch edge length (``make_patches``; default
-            ``DEFAULT_COUNT`` patches): the main accuracy knob.
+            ``DEFAULT_COUNT`` patches): the main accuracy knob. With
+            ``hierarchical``, ``count`` sets the smallest element (the scene's
+            area over ``count``; default ``DEFAULT_ELEMENTS``), and ``size`` is refused.
         form_factors: ``Hemicube(resolution)`` (default, ``"hemicube"``: one
             hemicube of ``HEMICUBE_RESOLUTION`` pixels across at each patch's
             centroid) or ``Contour(...)`` (``"contour"``: quadrature of Lambert's
@@ -352,6 +371,11 @@ def prepare_with_timings(
         dtype: the solve's float dtype (default JAX's default float).
         backend: ray back-end for visibility and the G-buffer (``"auto"``, ``"jax"``, ``"mitsuba"``).
         progress: optional ``callable(done, total)`` for the form factors.
+        hierarchical: hierarchical radiosity (``_hierarchy.py``): elements in a
+            quadtree per triangle and links between levels, refined where a
+            link's error bound exceeds ``eps``; solved by Jacobi over the leaves,
+            displayed by the gather (over the hierarchy) or per leaf (``interpolate=False``).
+        eps: with ``hierarchical``, the relative error bound per link (default ``DEFAULT_EPS``).
 
     Returns:
         ``(RadiosityRenderer, RadiosityTimings)``.
@@ -359,8 +383,16 @@ def prepare_with_timings(
     _check_scene(scene)
     gather = flag(gather, "gather", where="radiosity.prepare")
     interpolate = flag(interpolate, "interpolate", where="radiosity.prepare")
-    method = as_form_factor_method(form_factors, samples=samples)
-    solver = as_solver(solver, tol=tol, max_iterations=max_iterations)
+    hierarchical = flag(hierarchical, "hierarchical", where="radiosity.prepare")
+    if hierarchical:
+        return _prepare_hierarchical(scene, count=count, size=size, form_factors=form_factors, samples=samples,
+                                     solver=solver, tol=tol, max_iterations=max_iterations, interpolate=interpolate,
+                                     gather=gather, supersample=supersample, rfilter=rfilter, dtype=dtype,
+                                     backend=backend, progress=progress, eps=eps)
+    if eps is not None:
+        raise ValueError("radiosity.prepare: eps= is hierarchical radiosity's option; pass hierarchical=True")
+    method = as_form_factor_method("hemicube" if form_factors is None else form_factors, samples=samples)
+    solver = as_solver("direct" if solver is None else solver, tol=tol, max_iterations=max_iterations)
     if solver.needs_reciprocity and not method.reciprocal:
         raise ValueError(
             f"radiosity.prepare: solver {solver.name!r} needs reciprocal form factors (A_i F_ij = A_j F_ji), which "
@@ -389,17 +421,15 @@ def prepare_with_timings(
                      f"the final gather over {Hs * Ws:,} samples and {patches.count:,} patches",
                      "count or supersample, or pass gather=False")
         G = np.zeros((Hs, Ws, patches.count))
-        G[front], _ = gather_factors(_gather_points(gbuf, patch, front, patches),
+        x = np.asarray(gbuf.position, dtype=np.float64)[front]
+        G[front], _ = gather_factors(_gather_points(x, patches.centroids[patch[front]], patches.vertices),
                                      np.asarray(gbuf.geometric_normal, dtype=np.float64)[front], patches, backend=backend)
         if _lights_are_their_shapes(scene, patches):
             direct = prepare_raster(scene, supersample=supersample, rfilter=rfilter, fitted=("kd", "intensity"),
                                     dtype=dtype, backend=backend)
     t3 = time.perf_counter()
 
-    names = [s.name for s in scene.shapes]
-    emitter = np.full(patches.count, -1, dtype=np.int32)
-    for k, light in enumerate(scene.lights):
-        emitter[patches.shape == names.index(light.shape)] = k
+    emitter = _emitters(scene, patches.shape)
     V = patches.vertices.shape[0]
     w = np.repeat(patches.areas, 3)
     w_sum = np.bincount(patches.vertex_index.reshape(-1), weights=w, minlength=V)
@@ -424,3 +454,86 @@ def prepare_with_timings(
     )
     timings = RadiosityTimings(t1 - t0, float(info.seconds_unoccluded), float(info.seconds_visibility), t3 - t2)
     return renderer, timings
+
+
+def _prepare_hierarchical(scene, *, count, size, form_factors, samples, solver, tol, max_iterations, interpolate,
+                          gather, supersample, rfilter, dtype, backend, progress, eps):
+    """``prepare_with_timings(hierarchical=True)``: the hierarchy's leaves are the renderer's patches."""
+    where = "radiosity.prepare(hierarchical=True)"
+    for name, value in (("size", size), ("form_factors", form_factors), ("samples", samples)):
+        if value is not None:
+            raise ValueError(f"{where}: {name}= is the uniform patches' option; the hierarchy sets its elements "
+                             "by count= (the smallest) and eps= (the error bound per link)")
+    if not gather and interpolate:
+        raise ValueError(f"{where}: the leaves of a hierarchy do not conform (T-joints), so they cannot be "
+                         "interpolated Gouraud-style; use the gather (default) or shading='flat' (interpolate=False)")
+    count = DEFAULT_ELEMENTS if count is None else positive_int(count, "count", where=where)
+    eps = DEFAULT_EPS if eps is None else _positive_eps(eps, where)
+    solver = as_solver("jacobi" if solver is None else solver, tol=tol, max_iterations=max_iterations)
+    if not solver.supports_operator:
+        raise ValueError(f"{where}: solver {solver.name!r} needs a dense form-factor matrix; the hierarchy's links "
+                         "are an operator, solved by 'jacobi'")
+    dtype = shading_dtype(dtype, "radiosity.prepare")
+    supersample = positive_int(supersample, "supersample", where="radiosity.prepare")
+    rfilter = scene.camera.rfilter if rfilter is None else as_rfilter(rfilter, "radiosity.prepare")
+    film = Film.whole(rfilter, supersample, scene.camera.height, scene.camera.width)
+    kd_shape = np.array([np.asarray(s.material.kd, dtype=np.float64) * np.ones(3) for s in scene.shapes])
+    W_shape = np.zeros_like(kd_shape)
+    for k, light in enumerate(scene.lights):
+        W_shape[[s.name for s in scene.shapes].index(light.shape)] = np.pi * np.asarray(light.intensity) * np.ones(3)
+    t0 = time.perf_counter()
+    h = build_hierarchy(scene, lambda r: kd_shape[r.shape], lambda r: W_shape[r.shape], eps=eps, elements=count,
+                        backend=backend, progress=progress)
+    t1 = time.perf_counter()
+    geometry = scene_geometry(scene.shapes)
+    gbuf = gbuffer(scene.camera, geometry, supersample=supersample, backend=backend, dtype=dtype)
+    front = np.asarray(gbuf.front)
+    leaf = h.locate(np.asarray(gbuf.face_id), np.asarray(gbuf.barycentric, dtype=np.float64))
+    leaf = np.where(front, leaf, -1)
+    leaf_shape = h.roots.shape[h.root[h.leaves]]
+    F = hierarchical_operator(h, dtype)
+    G, direct = None, None
+    if gather:
+        # the gather's oracle needs B at every element: the hierarchy's last estimate, pulled up
+        B_est = F.pull(jnp.asarray(h.leaf_estimate, dtype))
+        B_est = np.asarray(B_est, np.float64)
+        Hs, Ws = front.shape
+        x = np.asarray(gbuf.position, dtype=np.float64)[front]
+        n = np.asarray(gbuf.geometric_normal, dtype=np.float64)[front]
+        kd = kd_shape[h.roots.shape[h.root[h.leaves[leaf[front]]]]]
+        x = _gather_points(x, h.corners[h.leaves[leaf[front]]].mean(axis=1), h.roots.vertices)
+        rows, els, vals = gather_links(h, x, n, kd, B_est, eps * h.b_ref, backend=backend)
+        sample = np.flatnonzero(front.reshape(-1))[rows]
+        G = SparseGather(jnp.asarray(sample, jnp.int32), jnp.asarray(els, jnp.int32), jnp.asarray(vals, dtype),
+                         (Hs, Ws))
+        if _lights_are_their_shapes(scene, h.roots):
+            direct = prepare_raster(scene, supersample=supersample, rfilter=rfilter, fitted=("kd", "intensity"),
+                                    dtype=dtype, backend=backend)
+    t2 = time.perf_counter()
+    L = h.count
+    f = lambda a: jnp.asarray(a, dtype=dtype)  # noqa: E731
+    renderer = RadiosityRenderer(
+        gbuffer=gbuf,
+        F=F,
+        areas=f(h.areas[h.leaves]),
+        patch_shape=jnp.asarray(leaf_shape, dtype=jnp.int32),
+        emitter=jnp.asarray(_emitters(scene, leaf_shape)),
+        pixel_patch=jnp.asarray(leaf, dtype=jnp.int32),
+        pixel_bary=f(np.zeros(front.shape + (3,))),
+        vertex_index=jnp.zeros((L, 3), jnp.int32),
+        vertex_weight=f(np.zeros((L, 3))),
+        num_vertices=1,
+        interpolate=False,
+        film=film,
+        solver=solver,
+        gather=G,
+        direct=direct,
+    )
+    rays = sum(p["ray_seconds"] for p in h.passes)
+    return renderer, RadiosityTimings(0.0, t1 - t0 - rays, rays, t2 - t1)
+
+
+def _positive_eps(eps, where):
+    if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not (0.0 < float(eps) < 1.0):
+        raise ValueError(f"{where}: eps must be a number in (0, 1), got {eps!r}")
+    return float(eps)

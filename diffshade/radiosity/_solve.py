@@ -81,6 +81,7 @@ __all__ = [
     "Progressive",
     "CG",
     "SolveInfo",
+    "FormFactorOperator",
     "SolveConvergenceWarning",
     "SolveConvergenceError",
     "METHODS",
@@ -120,6 +121,11 @@ GAUSS_SEIDEL_BLOCK = 64
 #: is left); the eps terms leave float32 room for the rounding of
 #: ``F_ji = A_i F_ij / A_j`` and of the probe sums (``_input_problems``).
 RECIPROCITY_RTOL = 1e-6
+
+#: Power steps and the floor of ``FormFactorOperator.contraction``'s vector (a leaf that
+#: receives nothing keeps ``x_i`` at the floor and a ratio of 0).
+POWER_STEPS = 40
+POWER_FLOOR = 1e-9
 
 #: ``q = max rho_i sum_j F_ij`` must stay below ``1 - SINGULAR_MARGIN_EPS * eps``: the
 #: condition number of ``I - K`` grows as ``1 / (1 - q)``, and a closed room with
@@ -199,6 +205,62 @@ def _budget_field(name):
     return eqx.field(static=True, default=None, converter=_budget_option(name))
 
 
+class FormFactorOperator(eqx.Module):
+    """Form factors as a linear operator instead of an ``(N, N)`` array (hierarchical radiosity's links).
+
+    ``solve`` takes one in place of ``F`` with the solvers that only multiply
+    by ``F`` (``supports_operator``: ``Jacobi``). Subclasses give ``shape``
+    ``(N, N)``, ``dtype``, ``astype(dtype)``, ``F @ x`` for ``x`` (N, C), ``.T``
+    (the adjoint operator) and ``entries()`` (the stored non-negative values, for
+    the input checks).
+
+    The bound ``q < 1`` that the input checks need is ``contraction``'s: for an
+    operator the row sums can exceed 1 where the spectral radius is far below it
+    (a hierarchy's coarse link gives all its receiver's leaves its mean factor,
+    and a leaf in a corner gets more than its own), so ``q`` is the
+    Collatz-Wielandt bound ``max_i (K x)_i / x_i`` at a positive ``x`` near
+    ``K``'s Perron vector, which bounds the spectral radius of any non-negative ``K``.
+    """
+
+    @property
+    @abc.abstractmethod
+    def shape(self): ...
+
+    @property
+    @abc.abstractmethod
+    def dtype(self): ...
+
+    @abc.abstractmethod
+    def astype(self, dtype): ...
+
+    @property
+    @abc.abstractmethod
+    def T(self): ...
+
+    @abc.abstractmethod
+    def __matmul__(self, x): ...
+
+    @abc.abstractmethod
+    def entries(self): ...
+
+    def contraction(self, rho):
+        """(N, C) ``(K x)_i / x_i`` with ``K = diag(rho) F`` and ``x`` after ``POWER_STEPS`` power steps from 1.
+
+        Their maximum bounds ``K``'s spectral radius (Collatz-Wielandt), so Jacobi
+        contracts when it is below 1; ``x`` is kept ``>= POWER_FLOOR`` of its maximum.
+        """
+        def step(x, _):
+            y = rho * (self @ x)
+            return jnp.maximum(safe_div(y, jnp.max(y, axis=0)), POWER_FLOOR), None
+
+        x, _ = lax.scan(step, jnp.ones_like(rho), None, length=POWER_STEPS)
+        return rho * (self @ x) / x
+
+    @property
+    def ndim(self):
+        return 2
+
+
 class AbstractSolver(eqx.Module):
     """A radiosity solver: ``(I - K) x = b`` and its transpose, with the solver's own options.
 
@@ -224,6 +286,8 @@ class AbstractSolver(eqx.Module):
     needs_areas: ClassVar[bool] = False
     #: Whether it needs reciprocal form factors (checked with the inputs).
     needs_reciprocity: ClassVar[bool] = False
+    #: Whether it takes ``F`` as a ``FormFactorOperator`` (it only multiplies by ``F`` and ``F^T``).
+    supports_operator: ClassVar[bool] = False
 
     def init(self, F, rho, areas):
         return None
@@ -304,6 +368,7 @@ class Jacobi(AbstractSolver):
     """
 
     name: ClassVar[str] = "jacobi"
+    supports_operator: ClassVar[bool] = True
     tol: float | None = _tol_field()
     max_iterations: int | None = _budget_field("max_iterations")
     adjoint_max_iterations: int | None = _budget_field("adjoint_max_iterations")
@@ -497,7 +562,7 @@ def solve(
         tol = DEFAULT_TOL.get(jnp.dtype(dtype).name, 100 * float(jnp.finfo(dtype).eps))
     max_iterations, adjoint_max_iterations = solver.budgets(N)
 
-    traced = any(isinstance(x, jax.core.Tracer) for x in (F, rho, emission, areas))
+    traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((F, rho, emission, areas)))
     if check_inputs:
         F = _check_values(F, rho, emission, areas, solver.needs_reciprocity, traced)
 
@@ -526,14 +591,19 @@ def solve(
 
 def _as_arrays(F, rho, emission, areas, solver):
     """The inputs as arrays of one float dtype, with their shapes checked."""
-    arrays = {"F": F, "rho": rho, "emission": emission}
+    operator = isinstance(F, FormFactorOperator)
+    if operator and not solver.supports_operator:
+        raise ValueError(f"method={solver.name!r} needs the form factors as an (N, N) array; with a "
+                         f"{type(F).__name__} (hierarchical radiosity's links) use method='jacobi'")
+    arrays = {"rho": rho, "emission": emission} if operator else {"F": F, "rho": rho, "emission": emission}
     for name, x in arrays.items():
         if not hasattr(x, "shape"):
             arrays[name] = x = np.asarray(x)
         if not (jnp.issubdtype(x.dtype, jnp.floating) or jnp.issubdtype(x.dtype, jnp.integer)):
             raise TypeError(f"{name} must be a real array, got dtype {x.dtype}")
-    F, rho, emission = arrays["F"], arrays["rho"], arrays["emission"]
-    dtype = jnp.result_type(F, rho, emission)
+    rho, emission = arrays["rho"], arrays["emission"]
+    F = F if operator else arrays["F"]
+    dtype = jnp.result_type(F.dtype, rho, emission)
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.result_type(float)
     if F.ndim != 2 or F.shape[0] != F.shape[1]:
@@ -557,7 +627,8 @@ def _as_arrays(F, rho, emission, areas, solver):
         areas = np.asarray(areas)
     if tuple(areas.shape) != (N,):
         raise ValueError(f"areas must have shape ({N},), one per patch, got {tuple(areas.shape)}")
-    return tuple(jnp.asarray(x, dtype) for x in (F, rho, emission, areas))
+    F = F.astype(dtype) if operator else jnp.asarray(F, dtype)
+    return (F,) + tuple(jnp.asarray(x, dtype) for x in (rho, emission, areas))
 
 
 def _reciprocity_rtol(dtype, n):
@@ -567,7 +638,10 @@ def _reciprocity_rtol(dtype, n):
 
 def _check_values_eager(F, rho, emission, areas, reciprocity):
     """Raise ``ValueError`` naming the first problem in concrete inputs (numpy; see ``_input_problems``)."""
-    F, rho, W, A = (np.asarray(x) for x in (F, rho, emission, areas))
+    operator = isinstance(F, FormFactorOperator)
+    ratios = np.asarray(F.contraction(jnp.asarray(rho))) if operator else None
+    F = np.asarray(F.entries()) if operator else np.asarray(F)
+    rho, W, A = (np.asarray(x) for x in (rho, emission, areas))
     eps = float(np.finfo(F.dtype).eps)
     for name, x in (("F", F), ("rho", rho), ("emission", W), ("areas", A)):
         bad = ~np.isfinite(x)
@@ -579,16 +653,27 @@ def _check_values_eager(F, rho, emission, areas, reciprocity):
         i = int(np.argmax(A <= 0))
         raise ValueError(f"areas must be > 0: patch {i} has area {A[i]}")
     if (F < -_NEGATIVE_SLACK_EPS * eps).any():
+        if operator:
+            k = int(np.argmin(F))
+            raise ValueError(f"form factors must be >= 0: link {k} has {F[k]}")
         i, j = (int(k) for k in np.unravel_index(np.argmin(F), F.shape))
         raise ValueError(f"form factors must be >= 0: F[{i}, {j}] = {F[i, j]}")
     for cond, what in ((rho < 0, "< 0"), (rho > 1, "> 1 (it would create energy)")):
         if cond.any():
             i, c = (int(k) for k in np.argwhere(cond)[0])
             raise ValueError(f"reflectances must lie in [0, 1]: rho[{i}, {c}] = {rho[i, c]} {what}")
-    q = rho * F.sum(axis=1)[:, None]
+    rows = None if operator else F.sum(axis=1)
+    q = ratios if operator else rho * rows[:, None]
+    if operator and (q >= 1 - SINGULAR_MARGIN_EPS * eps).any():
+        i, c = (int(k) for k in np.unravel_index(np.argmax(q), q.shape))
+        raise ValueError(
+            f"the form-factor operator with these reflectances has a spectral-radius bound {q[i, c]:.6g} >= 1 "
+            f"(Collatz-Wielandt, at patch {i}, channel {c}): (I - diag(rho) F) would create energy or is singular "
+            "(a closed room with rho = 1); lower the reflectances"
+        )
     if (q >= 1 - SINGULAR_MARGIN_EPS * eps).any():
         i, c = (int(k) for k in np.unravel_index(np.argmax(q), q.shape))
-        row = float(F[i].sum())
+        row = float(rows[i])
         if row > 1.0 + SINGULAR_MARGIN_EPS * eps:  # the form factors, not the reflectance, break the bound
             raise ValueError(
                 f"the form factors of patch {i} sum to {row:.6g} > 1 (a patch cannot see more than its whole "
@@ -639,14 +724,17 @@ def _input_problems(F, rho, emission, areas, reciprocity):
     took ~1 s at N = 4000, more than a CG solve.
     """
     eps = jnp.finfo(F.dtype).eps
+    operator = isinstance(F, FormFactorOperator)
+    q = F.contraction(rho) if operator else rho * jnp.sum(F, axis=1)[:, None]
+    F_values = F.entries() if operator else F
     flags = [
-        ~jnp.all(jnp.isfinite(F)),
+        ~jnp.all(jnp.isfinite(F_values)),
         ~jnp.all(jnp.isfinite(rho)),
         ~jnp.all(jnp.isfinite(emission)),
         ~jnp.all(jnp.isfinite(areas) & (areas > 0)),
-        jnp.any(F < -_NEGATIVE_SLACK_EPS * eps),
+        jnp.any(F_values < -_NEGATIVE_SLACK_EPS * eps),
         jnp.any((rho < 0) | (rho > 1)),
-        jnp.any(rho * jnp.sum(F, axis=1)[:, None] >= 1 - SINGULAR_MARGIN_EPS * eps),
+        jnp.any(q >= 1 - SINGULAR_MARGIN_EPS * eps),
     ]
     if reciprocity:
         # Reciprocity by probes, not by forming G - G^T (transposing F took 0.3-0.7 s at

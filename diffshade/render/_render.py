@@ -511,6 +511,9 @@ def render(
 
         if rtol is None:
             return radiosity_at(scene, 1 if supersample is None else supersample)
+        if options.get("hierarchical"):
+            raise TypeError("render: rtol= chooses the uniform patches' count; hierarchical radiosity refines by its "
+                            "own eps=, so pass one or the other")
         chosen = sorted({"count", "size"} & set(options))
         if chosen:
             raise TypeError(f"render: rtol= chooses radiosity's patch count itself; pass rtol= or {chosen[0]}=, not both")
