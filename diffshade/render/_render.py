@@ -473,7 +473,8 @@ def render(
     (``diffshade.radiosity.prepare``; ``shading``: ``"gather"``, the default, is
     the per-pixel final gather, ``"gouraud"`` interpolates vertex radiosities
     across patches, ``"flat"`` shows one value per patch; ``options`` such as
-    ``count=``, ``samples=``, ``solver=`` go to it).
+    ``count=``, ``samples=``, ``solver=`` go to it, and ``hierarchical=True``,
+    ``eps=`` for hierarchical radiosity).
     ``method="raytrace"`` is Whitted's ray tree (``diffshade.raytrace``;
     ``options`` ``depth=``, ``cutoff=``, ``transparent_shadows=``, and
     ``bundles=``, ``bundle_width=`` for the ray bundles from the lights, the
