@@ -1656,6 +1656,7 @@ VALUES = {
     "rad.patches_1000": lambda R: str(_rad_default(R, 1000)["patches"]),
     "rad.gather_wall_1000": _rad_default_value("gather.wall_max", ".1%", count=1000),
     "rad.gather_rmse_1000": _rad_default_value("gather.rel_rmse", ".1%", count=1000),
+    "rad.gather_box_1000": _rad_default_value("gather.box_max", ".1%", count=1000),
     "rad.gouraud_wall_1000": _rad_default_value("gouraud.wall_max", ".1%", count=1000),
     "rad.gouraud_rmse_1000": _rad_default_value("gouraud.rel_rmse", ".1%", count=1000),
     "rad.total_s_1000": _rad_default_value("total_s", ".1f", count=1000),
