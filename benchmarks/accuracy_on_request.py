@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 import diffshade as ds
-from diffshade.render._accuracy import AREA_SAMPLES, SUPERSAMPLES, _with_area_samples, relative_rmse, render_to_rtol
+from diffshade.render._accuracy import AREA_SAMPLES, SUPERSAMPLES, relative_rmse, render_to_rtol
 from diffshade.scene.mesh import rectangle, rotate, scale, translate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -81,7 +81,7 @@ def _has_area(scene):
 
 
 def _render(scene, s, S):
-    return np.asarray(ds.render(scene if S is None else _with_area_samples(scene, S), supersample=s))
+    return np.asarray(ds.render(scene if S is None else scene.with_area_samples(S), supersample=s))
 
 
 def _cornell_lower(width):

@@ -213,3 +213,59 @@ def test_an_image_mostly_edges_is_rendered_4x4_whole():
     one = np.asarray(ds.render(scene, supersample=1))
     assert edge_pixels(one).size > 0.5 * 12 * 12
     np.testing.assert_array_equal(np.asarray(ds.render(scene)), np.asarray(ds.render(scene, supersample=EDGE_SUPERSAMPLE)))
+
+
+def _floor_with_highlight(ks, n, width=24):
+    """A Phong floor filling the film under a point light near it: an edge-free image but for its highlight."""
+    floor = rectangle(translate((0.0, -1.0, 0.0)) @ rotate((1.0, 0.0, 0.0), -90.0) @ scale(4.0))
+    camera = ds.Camera.look_at((0.0, 1.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0), fov=40.0, width=width, height=width)
+    material = ds.Phong(ka=0.0, kd=0.4, ks=ks, n=n)
+    return ds.Scene(camera, [ds.Shape(floor, material, name="floor")], [ds.PointLight(position=(0.1, 0.2, 0.05), intensity=1.0)])
+
+
+def test_fit_render_rtol_chooses_again_at_the_optimum():
+    """fit(render_rtol=): a dull start needs no supersampling, the sharp highlight it fits to does; the fit is redone finer.
+
+    Reference: the true values behind a converged target (supersample 16). At
+    supersample 1 the highlight's pixel integral biases ks and n (measured: ks
+    0.54 for 0.6); the settings ``render(rtol=)`` picks at the optimum take the
+    bias down to a third.
+    """
+    truth, start = _floor_with_highlight(0.6, 200.0), _floor_with_highlight(0.05, 10.0)
+    target = np.asarray(ds.render(truth, supersample=16))
+    rtol = 0.002
+    assert ds.render(start, rtol=rtol, return_info=True)[1].supersample == 1  # the start calls for no supersampling
+    at_truth = ds.render(truth, rtol=rtol, return_info=True)[1].supersample
+    assert at_truth > 1
+    names = ["kd", "ks", "n"]
+    plain = ds.fit(start, target, names, grey=("ks",))
+    chosen = ds.fit(start, target, names, grey=("ks",), render_rtol=rtol)
+    (info,) = chosen.render_info
+    assert info.supersample == at_truth == chosen.renderers[0].film.supersample and info.met
+    assert "render_rtol" in chosen.seconds
+    assert abs(plain.params["ks"] - 0.6) > 0.04  # the bias the knob is there for
+    assert abs(chosen.params["ks"] - 0.6) < 0.02 and abs(chosen.params["n"] - 200.0) < 8.0, chosen.params
+
+
+def test_fit_render_rtol_and_explicit_settings_do_not_mix():
+    scene = _floor_with_highlight(0.3, 20.0, width=8)
+    target = np.asarray(ds.render(scene, supersample=1))
+    with pytest.raises(TypeError, match="render_rtol= chooses supersample"):
+        ds.fit(scene, target, ["kd"], render_rtol=0.01, supersample=2)
+    with pytest.raises(TypeError, match="method_options 'count'"):
+        ds.fit(scene, target, ["kd"], method="radiosity", render_rtol=0.01, method_options={"count": 100})
+    with pytest.raises(ValueError, match="render_rtol"):
+        ds.fit(scene, target, ["kd"], render_rtol=-0.1)
+
+
+def test_a_renderer_named_another_sample_count_says_so():
+    """An area light's samples are where its shadow rays went: params with another count are a named error."""
+    v = np.array([[-0.3, 1.5, -0.3], [0.3, 1.5, -0.3], [0.3, 1.5, 0.3], [-0.3, 1.5, 0.3]])
+    ball = ds.Shape(ds.geometry.icosphere((0.0, -0.6, 0.0), 0.4, level=1), ds.lambertian(0.7), name="ball")
+    scene = _floor_under(ds.AreaLight(v, 20.0), width=8)
+    scene = ds.Scene(scene.camera, [scene.shapes[0], ball], scene.lights)
+    renderer = ds.prepare(scene)
+    with pytest.raises(ValueError, match="light 0 has 64 samples, but its shadows were traced at prepare for 16"):
+        renderer(scene.with_area_samples(64).params)
+    finer = scene.with_area_samples(64)
+    np.testing.assert_allclose(ds.prepare(finer)(finer.params), ds.render(finer, supersample=1), rtol=1e-6)

@@ -213,7 +213,8 @@ def test_rtol_chooses_the_patch_count_and_meets_it_against_the_path_tracer():
     scene = ds.load(d)
     refs = [np.asarray(mi.render(mi.load_dict(d), spp=1024, seed=s), dtype=np.float64) for s in (0, 1)]
     rtol = 0.1
-    image, info = ds.render(scene, method="radiosity", rtol=rtol, return_info=True)
+    renderer, image, info = ds.radiosity.prepare_to_rtol(scene, rtol)  # what render(method="radiosity", rtol=) shows
+    np.testing.assert_allclose(renderer(scene.params), image, rtol=1e-6)  # the renderer chosen is the image's
     assert info.met and info.area_samples is None and info.error_count > 0.0, info
     assert info.count in (250, 1000) and info.steps[0][1] == 250 and info.renders >= 3, info
     acc = importlib.import_module("diffshade.render._accuracy")
@@ -221,6 +222,8 @@ def test_rtol_chooses_the_patch_count_and_meets_it_against_the_path_tracer():
     assert acc.relative_rmse(image, refs[0]) < rtol, info
     with pytest.raises(TypeError, match="rtol= chooses radiosity's patch count itself"):
         ds.render(scene, method="radiosity", rtol=rtol, count=100)
+    with pytest.raises(TypeError, match="prepare: rtol= chooses radiosity's patch count itself; pass rtol= or supersample="):
+        ds.radiosity.prepare(scene, rtol=rtol, supersample=2)
 
 
 def test_rtol_beyond_the_finest_patch_count_warns_with_its_estimate(cornell):

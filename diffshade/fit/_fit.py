@@ -110,7 +110,7 @@ from .._validate import positive_int, positive_number, shading_dtype
 from .._xla import device_array, enable_compilation_cache
 from ..radiosity import prepare as prepare_radiosity
 from ..raytrace import prepare as prepare_raytrace
-from ..render import cast_floats, prepare, radiosity_display
+from ..render import cast_floats, prepare, radiosity_display, render
 from ..scene import Scene
 from ._diagnostics import bound_sentences, diagnostics
 from ._loop import Pieces, Solver, Solve, solve, solver_from
@@ -376,6 +376,86 @@ def _result(spec: Spec, opts: _Options, run: Solve, start: _Start, found, xi_opt
     )
 
 
+class _RenderSettings(NamedTuple):
+    """What ``fit(render_rtol=)`` renders with: the finest of each knob ``render(rtol=)`` chose over the scenes."""
+
+    supersample: int
+    area_samples: int | None
+    count: int | None
+    depth: int | None
+
+    @classmethod
+    def chosen(cls, infos) -> "_RenderSettings":
+        def finest(values):
+            values = [v for v in values if v is not None]
+            return max(values) if values else None
+
+        return cls(*(finest([getattr(i, f) for i in infos]) for f in cls._fields))
+
+    def covers(self, other: "_RenderSettings") -> bool:
+        """Every knob of ``other`` is at most this one's (None: the knob does not apply)."""
+        return all(b is None or (a is not None and a >= b) for a, b in zip(self, other))
+
+    def finest_with(self, other: "_RenderSettings") -> "_RenderSettings":
+        return _RenderSettings.chosen([self, other])
+
+
+#: The options ``fit(render_rtol=)`` chooses itself, so they may not be given with it.
+_RTOL_CHOSEN = ("count", "size", "depth", "hierarchical")
+
+
+def _fit_to_render_rtol(call: dict) -> FitResult:
+    """``fit(render_rtol=r)``: fit with the settings ``render(rtol=r)`` chooses, at the start and again at the optimum.
+
+    The settings are chosen by ``render``'s pilot renders (``render._accuracy``)
+    at each scene's start values, the finest of each knob over the scenes:
+    supersampling and area-light samples (raster), the patch count (radiosity),
+    the tree's depth (ray tracing). A start can call for less than the optimum
+    does (``ks = 0`` has no highlight to resolve), so they are chosen again at
+    the optimum; where a knob must be finer there, the fit runs once more from
+    the optimum at the finer settings. ``FitResult.render_info`` holds the
+    choice at the optimum.
+    """
+    rtol = positive_number(call["render_rtol"], "render_rtol", where="fit")
+    if call["supersample"] is not None:
+        raise TypeError("fit: render_rtol= chooses supersample itself; pass one or the other")
+    given = sorted(set(_RTOL_CHOSEN) & set(call["method_options"] or {}))
+    if given:
+        raise TypeError(f"fit: render_rtol= chooses the renders' settings itself; pass render_rtol= or "
+                        f"method_options {given[0]!r}, not both")
+    several = isinstance(call["scene"], (list, tuple))
+    t0 = time.perf_counter()
+
+    def choose(scenes):
+        options = {k: v for k, v in (call["method_options"] or {}).items() if k != "rfilter"}
+        infos = [render(s, method=call["method"], shading=call["shading"], rfilter=call["rfilter"], rtol=rtol,
+                        dtype=call["dtype"], backend=call["backend"], return_info=True, **options)[1] for s in scenes]
+        return infos, _RenderSettings.chosen(infos)
+
+    def fit_with(scenes, settings, **changes):
+        if settings.area_samples is not None:
+            scenes = [s.with_area_samples(settings.area_samples) for s in scenes]
+        options = dict(call["method_options"] or {})
+        options.update({k: v for k, v in (("count", settings.count), ("depth", settings.depth)) if v is not None})
+        return fit(**{**call, "scene": scenes if several else scenes[0], "render_rtol": None,
+                      "supersample": settings.supersample, "method_options": options, **changes})
+
+    infos, settings = choose(list(call["scene"]) if several else [call["scene"]])
+    seconds = time.perf_counter() - t0
+    result = fit_with(list(call["scene"]) if several else [call["scene"]], settings)
+    t0 = time.perf_counter()
+    infos, at_optimum = choose(result.scenes)
+    seconds += time.perf_counter() - t0
+    if not settings.covers(at_optimum):
+        total = result.seconds["total"]
+        result = fit_with(list(result.scenes), settings.finest_with(at_optimum), init="start")
+        result.seconds["total"] += total
+    result.render_info = tuple(infos)
+    result.seconds["render_rtol"] = seconds
+    result.seconds["total"] += seconds
+    return result
+
+
 def fit(
     scene,
     target,
@@ -392,7 +472,7 @@ def fit(
     shading: str | None = None,
     method: str = "raster",
     method_options=None,
-    supersample: int = 1,
+    supersample: int | None = None,
     rfilter=None,
     dtype=None,
     backend: str = "auto",
@@ -401,6 +481,7 @@ def fit(
     atol: float | None = None,
     progress=None,
     allow_negative: bool = False,
+    render_rtol: float | None = None,
 ) -> FitResult:
     """Fit the named material and light values of ``scene`` to ``target``.
 
@@ -428,8 +509,8 @@ def fit(
             fitted, else ``"start"``), ``"scan"`` or ``"start"`` (the scene's
             values as given).
         shading, supersample, backend: passed to ``prepare`` (use the
-            supersampling the target was rendered with); ``shading`` defaults
-            to ``"phong"`` (raster) or ``"gouraud"`` (radiosity).
+            supersampling the target was rendered with; default 1); ``shading``
+            defaults to ``"phong"`` (raster) or ``"gather"`` (radiosity).
         rfilter: the film's reconstruction filter, passed to ``prepare``:
             default the camera's, so a fit to a Mitsuba render of a loaded
             scene models that render's film; ``"box"`` is the cheap mode (each
@@ -451,6 +532,13 @@ def fit(
             (``params``: name -> value), for progress lines.
         allow_negative: accept negative target values (noisy measurements);
             by default they are an error, as radiance is >= 0.
+        render_rtol: the relative RMSE asked of the fit's renders (as
+            ``render(rtol=)``, which chooses them): the supersampling and
+            area-light samples (raster), the patch count (radiosity) or the
+            tree's depth (ray tracing), chosen at the start and checked at the
+            optimum (``_fit_to_render_rtol``); ``FitResult.render_info`` says
+            what was chosen. Not with ``supersample`` or those options.
+            (``rtol`` is the solver's tolerance.)
 
     Returns:
         ``FitResult``. Emits a warning when the fit did not converge or when the
@@ -465,10 +553,12 @@ def fit(
     "The pieces"); its length is this docstring and the argument list.
     """
     call = dict(locals())  # the arguments, should the ray tree need tracing again at the optimum (``_retrace``)
+    if render_rtol is not None:
+        return _fit_to_render_rtol(call)
     t_start = time.perf_counter()
     enable_compilation_cache()
     opts = _options(scene, target, params, grey, loss, init, dtype, solver, max_steps, rtol, atol)
-    supersample = positive_int(supersample, "supersample", where="fit")
+    supersample = 1 if supersample is None else positive_int(supersample, "supersample", where="fit")
     values, xi0, conventions = fitted_values(opts.scenes, opts.params, opts.grey, bounds)
     spec = Spec(values, opts.huber, opts.solver.minimiser)
     t0 = time.perf_counter()

@@ -51,6 +51,10 @@ class FitResult:
         retraces: how many times a ray-traced fit traced its tree again at an
             optimum and restarted there (``fit(method="raytrace")``); the other
             fields are those of the last round.
+        render_info: with ``fit(render_rtol=)``, one ``render.RenderInfo`` per
+            scene: the settings ``render(rtol=)`` chose at the optimum, with
+            their error estimate (the fit rendered with the finest of them);
+            empty otherwise.
     """
 
     params: dict
@@ -73,6 +77,7 @@ class FitResult:
     scenes: tuple = field(default=(), repr=False)
     renderers: tuple = field(default=(), repr=False)
     retraces: int = 0
+    render_info: tuple = field(default=(), repr=False)
 
     @property
     def scene(self):

@@ -36,7 +36,7 @@ from ._form_factors import (
 )
 from ._hierarchy import DEFAULT_ELEMENTS, DEFAULT_EPS, HierarchicalF
 from ._patches import DEFAULT_COUNT, Patches, locate, make_patches, vertex_average
-from ._render import RadiosityRenderer, RadiosityTimings, prepare, prepare_with_timings
+from ._render import KEPT_PILOTS, RadiosityRenderer, RadiosityTimings, prepare, prepare_to_rtol, prepare_with_timings
 from ._solve import CG, AbstractSolver, Direct, FormFactorOperator, GaussSeidel, Jacobi, Progressive, as_solver
 from ._solve import METHODS as SOLVER_METHODS
 from ._solve import SolveConvergenceError, SolveConvergenceWarning, SolveInfo, solve
@@ -70,6 +70,8 @@ __all__ = [
     "SOLVER_METHODS",
     "prepare",
     "prepare_with_timings",
+    "prepare_to_rtol",
+    "KEPT_PILOTS",
     "RadiosityRenderer",
     "RadiosityTimings",
     "FormFactorOperator",

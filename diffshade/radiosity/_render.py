@@ -54,7 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._validate import check_memory, flag, positive_int, shading_dtype
-from ..render import Film, Renderer, cast_floats
+from ..render import RADIOSITY_COUNTS, RADIOSITY_MAX_SUPERSAMPLE, Film, Renderer, cast_floats, render_to_rtol
 from ..render import prepare as prepare_raster
 from ..scene import as_rfilter
 from ..scene import AREA_LIGHTS, Scene
@@ -316,9 +316,49 @@ def _emitters(scene, shape):
     return emitter
 
 
-def prepare(scene: Scene, **options) -> RadiosityRenderer:
-    """Radiosity's geometry stage for ``scene``: the renderer of ``prepare_with_timings`` (same options)."""
+def prepare(scene: Scene, *, rtol: float | None = None, **options) -> RadiosityRenderer:
+    """Radiosity's geometry stage for ``scene``: the renderer of ``prepare_with_timings`` (same options).
+
+    With ``rtol``, the renderer ``prepare_to_rtol`` chooses: the patch count and
+    the gather's supersampling estimated to reach that relative RMSE.
+    """
+    if rtol is not None:
+        return prepare_to_rtol(scene, rtol, **options)[0]
     return prepare_with_timings(scene, **options)[0]
+
+
+#: How many of its pilots' renderers ``prepare_to_rtol`` keeps, so that the chosen one is seldom prepared twice.
+KEPT_PILOTS = 3
+
+
+def prepare_to_rtol(scene: Scene, rtol, *, where: str = "prepare", **options) -> tuple:
+    """``(renderer, image, RenderInfo)``: the cheapest patch count and gather supersampling estimated to reach ``rtol``.
+
+    ``rtol`` is the relative RMSE over covered pixels against the converged
+    image, estimated from pilot renders at ``render.RADIOSITY_COUNTS`` patches
+    and supersampling up to ``render.RADIOSITY_MAX_SUPERSAMPLE``
+    (``render.render_to_rtol``; docs/accuracy.md). ``image`` is the renderer's
+    image of ``scene.params``; the other ``options`` are ``prepare_with_timings``'s.
+    ``render(scene, method="radiosity", rtol=)`` is this renderer's image.
+    """
+    if options.get("hierarchical"):
+        raise TypeError(f"{where}: rtol= chooses the uniform patches' count; hierarchical radiosity refines by its "
+                        "own eps=, so pass one or the other")
+    chosen = sorted({"count", "size", "supersample"} & set(options))
+    if chosen:
+        raise TypeError(f"{where}: rtol= chooses radiosity's patch count itself; pass rtol= or {chosen[0]}=, not both")
+    kept = {}
+
+    def renderer_at(supersample, count):
+        if (supersample, count) not in kept:
+            kept[(supersample, count)] = prepare_with_timings(scene, supersample=supersample, count=count, **options)[0]
+            while len(kept) > KEPT_PILOTS:
+                kept.pop(next(iter(kept)))
+        return kept[(supersample, count)]
+
+    image, info = render_to_rtol(scene, rtol, lambda s, supersample, count: renderer_at(supersample, count)(s.params),
+                                 max_supersample=RADIOSITY_MAX_SUPERSAMPLE, counts=RADIOSITY_COUNTS)
+    return renderer_at(info.supersample, info.count), image, info
 
 
 def prepare_with_timings(

@@ -10,9 +10,12 @@ through ``render(method=...)``.
 from ._accuracy import (
     EDGE_SUPERSAMPLE as EDGE_SUPERSAMPLE,
     EDGE_THRESHOLD as EDGE_THRESHOLD,
+    RADIOSITY_COUNTS as RADIOSITY_COUNTS,
+    RADIOSITY_MAX_SUPERSAMPLE as RADIOSITY_MAX_SUPERSAMPLE,
     RenderInfo as RenderInfo,
     RtolNotReachedWarning as RtolNotReachedWarning,
     edge_pixels as edge_pixels,
+    render_to_rtol as render_to_rtol,
 )
 from ._film import Film as Film, axis_weights as axis_weights
 from ._render import (

@@ -85,7 +85,6 @@ Neighbours: _render.py (``render``, ``prepare``: what is called per level).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 import warnings
@@ -261,12 +260,6 @@ def render_refining_edges(scene: Scene, render_at, rfilter):
     return flat.at[idx].set(fine.astype(flat.dtype)).reshape(image.shape)
 
 
-def _with_area_samples(scene: Scene, samples: int) -> Scene:
-    lights = [dataclasses.replace(light, samples=samples) if isinstance(light, AREA_LIGHTS) else light
-              for light in scene.lights]
-    return dataclasses.replace(scene, lights=lights)
-
-
 def _choose(levels, at, share, steps):
     """The first level whose estimated error is within ``share``: ``(level, image, error)`` (module docstring).
 
@@ -351,8 +344,8 @@ def render_to_rtol(scene: Scene, rtol, render_at, *, max_supersample: int = SUPE
         if counts is not None:
             return np.asarray(render_at(scene, s, K))
         if depths is not None:
-            return np.asarray(render_at(scene if K is None else _with_area_samples(scene, K), s, depth))
-        return np.asarray(render_at(scene if K is None else _with_area_samples(scene, K), s))
+            return np.asarray(render_at(scene if K is None else scene.with_area_samples(K), s, depth))
+        return np.asarray(render_at(scene if K is None else scene.with_area_samples(K), s))
 
     cache = {}
 

@@ -250,6 +250,12 @@ def _checked_structure(renderer: Renderer, params) -> ShadingParams:
             f"this renderer was prepared for lights {list(renderer.light_kinds)}, got {list(kinds)}: "
             "prepare again for the new lights"
         )
+    for k, (new, old) in enumerate(zip(params.lights, renderer.shadow_lights or ())):
+        if new.num_samples != old.num_samples:
+            raise ValueError(
+                f"light {k} has {new.num_samples} samples, but its shadows were traced at prepare for {old.num_samples}: "
+                "an area light's samples are a geometry-stage setting, so prepare again for the new count"
+            )
     missing = [] if renderer.effects_given else _missing_terms(renderer.effects, params)
     if missing:
         raise ValueError(
@@ -500,26 +506,13 @@ def render(
     if rtol is not None and supersample is not None:
         raise TypeError("render: rtol= chooses supersample itself; pass one or the other")
     if method == "radiosity":
-        from ..radiosity import prepare as prepare_radiosity  # noqa: PLC0415 (radiosity imports render)
-        from ._accuracy import RADIOSITY_COUNTS, RADIOSITY_MAX_SUPERSAMPLE, render_to_rtol  # noqa: PLC0415
+        from ..radiosity import prepare as prepare_radiosity, prepare_to_rtol  # noqa: PLC0415 (radiosity imports render)
 
-        def radiosity_at(scene, supersample, count=None):
-            renderer = prepare_radiosity(
-                scene, **radiosity_display(shading), supersample=supersample, dtype=dtype, backend=backend,
-                rfilter=rfilter, **options, **({} if count is None else {"count": count}),
-            )  # fmt: skip
-            return renderer(scene.params)
-
+        display = {**radiosity_display(shading), "dtype": dtype, "backend": backend, "rfilter": rfilter}
         if rtol is None:
-            return radiosity_at(scene, 1 if supersample is None else supersample)
-        if options.get("hierarchical"):
-            raise TypeError("render: rtol= chooses the uniform patches' count; hierarchical radiosity refines by its "
-                            "own eps=, so pass one or the other")
-        chosen = sorted({"count", "size"} & set(options))
-        if chosen:
-            raise TypeError(f"render: rtol= chooses radiosity's patch count itself; pass rtol= or {chosen[0]}=, not both")
-        image, info = render_to_rtol(scene, rtol, radiosity_at, max_supersample=RADIOSITY_MAX_SUPERSAMPLE,
-                                     counts=RADIOSITY_COUNTS)
+            return prepare_radiosity(scene, **display, supersample=1 if supersample is None else supersample,
+                                     **options)(scene.params)
+        _, image, info = prepare_to_rtol(scene, rtol, where="render", **display, **options)
         return (image, info) if return_info else image
     traced = method == "raytrace" and bool(scene_effects(scene) & SECONDARY_EFFECTS)
     if method == "raytrace":

@@ -34,6 +34,7 @@ Neighbours: lights.py and materials.py (the parts), render/ (uses ``effects``).
 
 from __future__ import annotations
 
+import dataclasses
 import weakref
 from typing import NamedTuple
 
@@ -184,6 +185,16 @@ class Scene(eqx.Module):
         lights = list(self.lights)
         lights[int(index)] = light
         return self.with_params(self.params._replace(lights=tuple(lights)))
+
+    def with_area_samples(self, samples: int) -> "Scene":
+        """This scene with every area light sampled at ``samples`` points (an ``AreaLight`` takes a perfect square).
+
+        The samples are a geometry-stage setting (a shadow ray goes to each), so
+        a renderer prepared for the old count is prepared again for the new one.
+        """
+        lights = tuple(dataclasses.replace(light, samples=samples) if isinstance(light, AREA_LIGHTS) else light
+                       for light in self.lights)
+        return self.with_params(self.params._replace(lights=lights))
 
     @property
     def effects(self) -> frozenset:
