@@ -405,7 +405,7 @@ def test_half_hidden_pair_sees_the_visible_fraction():
     p = make_patches([a, c, blocker], size=2.0)
     s = 9
     F0, _ = form_factor_matrix(p, visibility=False)
-    F, _ = form_factor_matrix(p, visibility=True, samples=s, backend="jax")
+    F, _ = form_factor_matrix(p, method=Contour(samples=s, visibility_tol=None), backend="jax")  # the segments alone
     from diffshade.radiosity._form_factors import _sample_points
 
     pts = _sample_points(p.corners, s)
@@ -417,6 +417,57 @@ def test_half_hidden_pair_sees_the_visible_fraction():
             mid = 0.5 * (pts[i] + q)  # the segments cross z = 0.5 at their midpoints
             visible = np.mean(mid[:, 0] >= 0.5)
             assert abs(F[i, j] - visible * F0[i, j]) < 1e-15
+
+
+def test_partly_hidden_pairs_are_measured_again_where_their_error_enters():
+    """Contour's default: a pair a segment found blocked gets kernel-weighted samples, a pair all segments passed none.
+
+    Reference: the blocker of the test above hides a segment exactly when its
+    midpoint has x < 1/2, and the kernel is symmetric under x -> 1 - x on both
+    squares, so the occluded factor is half the unoccluded one. The 4 segments'
+    mean times the unoccluded factor is 12.5 % off it (the product of two
+    averages); each triangle pair (F ~ 0.1) a segment found blocked gets 256
+    kernel samples (``F / (2 sqrt(S)) > 1e-3`` for fewer), which bring those
+    pairs nearer the truth, and 20000 samples show the estimate unbiased. A
+    pair whose 4 segments all pass keeps its unoccluded factor, partly hidden
+    or not: that is what 4 segments cannot see.
+    """
+    from diffshade.radiosity._form_factors import VISIBILITY_LEVELS, _segments_blocked, kernel_visibility, visibility_samples
+    from diffshade.visibility import ray_backend
+
+    a = Mesh(_rect(0, 1, 0, 1, 0.0), [[0, 1, 2], [0, 2, 3]])
+    c = Mesh(_rect(0, 1, 0, 1, 1.0, up=False), [[0, 1, 2], [0, 2, 3]])
+    blocker = Mesh(_rect(-1, 0.5, -1, 2, 0.5), [[0, 1, 2], [0, 2, 3]])
+    p = make_patches([a, c, blocker], size=2.0)
+    ia, ic, ib = p.shape == 0, p.shape == 1, p.shape == 2
+
+    def total(F):  # the square-to-square factor: area-weighted over a, summed over c
+        return (p.areas[ia] @ F[np.ix_(ia, ic)].sum(axis=1)) / p.areas[ia].sum()
+
+    F0, _ = form_factor_matrix(p, visibility=False)
+    half = 0.5 * total(F0)
+    segments, _ = form_factor_matrix(p, method=Contour(visibility_tol=None), backend="jax")
+    F, info = form_factor_matrix(p, method=Contour(), backend="jax")
+    assert abs(total(segments) / half - 1.0) > 0.1
+    # every segment of a -> blocker passes: no more rays, the unoccluded factor; a pair a segment found blocked: 256
+    np.testing.assert_array_equal(F[np.ix_(ia, ib)], F0[np.ix_(ia, ib)])
+    n_segments = 4 * int(np.count_nonzero(np.triu(F0 + F0.T, 1)))
+    blocked = int(np.count_nonzero(segments[np.ix_(ia, ic)] < F0[np.ix_(ia, ic)]))
+    assert blocked >= 2 and info.rays_cast == n_segments + blocked * VISIBILITY_LEVELS[-1]
+    v, f = p.mesh()
+    caster = ray_backend("jax", v, f, work=1.0, query="occluded")
+    i, j = (x.ravel() for x in np.meshgrid(np.flatnonzero(ia), np.flatnonzero(ic), indexing="ij"))
+    share = kernel_visibility(np.random.default_rng(1), lambda s, e: _segments_blocked(caster, s.T.copy(), e.T.copy()),
+                              p.corners[i], p.normals[i], p.corners[j], p.normals[j], 20000, 1e-6)
+    assert abs((p.areas[i] @ (F0[i, j] * share)) / p.areas[ia].sum() / half - 1.0) < 0.005
+    # the pairs measured again: within their 256 samples' noise of the unbiased estimate, where the segments were not
+    measured = segments[i, j] < F0[i, j]
+    exact = p.areas[i][measured] @ (F0[i, j] * share)[measured]
+    kernel_error = abs((p.areas[i][measured] @ F[i, j][measured]) / exact - 1.0)  # measured: 5.8 %
+    segment_error = abs((p.areas[i][measured] @ segments[i, j][measured]) / exact - 1.0)  # measured: 10.8 %
+    assert kernel_error < 0.08 and kernel_error < segment_error, (kernel_error, segment_error)
+    # the samples each pair gets: the fewest whose worst-case error F / (2 sqrt(S)) is within 1e-3
+    np.testing.assert_array_equal(visibility_samples(np.array([0.001, 0.012, 0.02, 0.5]), 1e-3), [16, 64, 256, 256])
 
 
 def test_back_facing_pairs_are_zero_in_the_matrix():

@@ -117,6 +117,11 @@ DEFAULT_TOL = 1e-5
 
 #: ``form_factor_matrix``'s default accuracy of its near pairs (absolute, per pair).
 MATRIX_TOL = 1e-5
+#: ``Contour``'s kernel-weighted visibility samples per partly blocked pair (``visibility_samples``), and their seed.
+VISIBILITY_LEVELS = (16, 64, 256)
+VISIBILITY_SEED = 0
+#: ``Contour.visibility_tol``'s default: 1e-3 of a factor (3e-4 and 3e-3 measured the same on the Cornell box).
+VISIBILITY_TOL = 1e-3
 
 #: Pairs whose centroid distance is below ``NEAR_DISTANCE`` times the larger
 #: patch diameter use the adaptive rule (module docstring: the 7-point rule's worst
@@ -712,8 +717,21 @@ class Contour(AbstractFormFactorMethod):
     short, so neither end patch blocks it. The visible fraction is symmetric,
     so reciprocity survives.
 
+    **Visibility samples where their error enters.** A pair that one of its
+    segments found blocked is measured again: its visible share by
+    ``kernel_visibility`` (random point pairs weighted by ``cos cos / r^2``, so
+    that the factor is the occluded integral, not the unoccluded factor times
+    the rays' mean, which darkens every pair beside an occluder), with the
+    fewest samples of ``VISIBILITY_LEVELS`` whose worst-case error on the factor,
+    ``F / (2 sqrt(S))``, is within ``visibility_tol`` (``visibility_samples``).
+    Pairs whose segments all pass cost no more rays. Measured on Mitsuba's
+    Cornell box at 1000 patches (docs/radiosity.md): walls 2.2 % -> 1.1 % from
+    the path tracer, for 1-2 s more.
+
     Attributes:
         samples: visibility segments per pair (default 4).
+        visibility_tol: the factor error each partly blocked pair's samples are
+            chosen for (default ``VISIBILITY_TOL``); None keeps the segments' mean.
         visibility: trace shadow segments (default True; False gives the unoccluded factors).
         tol: absolute accuracy of the near pairs (``MATRIX_TOL``).
         near, far: the rule thresholds, in larger-patch diameters (``NEAR_DISTANCE``, ``FAR_DISTANCE``).
@@ -727,6 +745,9 @@ class Contour(AbstractFormFactorMethod):
     near: float = eqx.field(static=True, default=NEAR_DISTANCE,
                             converter=lambda x: _positive_number(x, "near", "Contour"))
     far: float = eqx.field(static=True, default=FAR_DISTANCE, converter=lambda x: _positive_number(x, "far", "Contour"))
+    visibility_tol: float | None = eqx.field(
+        static=True, default=VISIBILITY_TOL,
+        converter=lambda x: None if x is None else _positive_number(x, "visibility_tol", "Contour"))
 
     def __check_init__(self):
         flag(self.visibility, "visibility", where="Contour")
@@ -735,7 +756,7 @@ class Contour(AbstractFormFactorMethod):
 
     def matrix(self, patches, backend, progress):
         return _contour_matrix(patches, self.samples, bool(self.visibility), backend, self.tol, self.near, self.far,
-                               progress)
+                               progress, self.visibility_tol)
 
 
 class Hemicube(AbstractFormFactorMethod):
@@ -811,7 +832,7 @@ def form_factor_matrix(patches: Patches, method="contour", *, backend: str = "au
     return method.matrix(patches, backend, progress)
 
 
-def _contour_matrix(patches, samples, visibility, backend, tol, near, far, progress):
+def _contour_matrix(patches, samples, visibility, backend, tol, near, far, progress, visibility_tol=None):
     t0 = time.perf_counter()
     N = patches.count
     order = np.argsort(patches.areas, kind="stable")  # smaller patch first; ties by index
@@ -862,7 +883,7 @@ def _contour_matrix(patches, samples, visibility, backend, tol, near, far, progr
 
     rays = 0
     if visibility:
-        rays = _apply_visibility(F, P, n, order, samples, patches, backend, progress, N)
+        rays = _apply_visibility(F, P, n, order, samples, patches, backend, progress, N, visibility_tol)
     t2 = time.perf_counter()
     # reciprocity: F[j, i] = A_i F[i, j] / A_j for i < j (sorted order)
     F += (F * A[:, None]).T / A[:, None]
@@ -901,6 +922,41 @@ def near_factors(Pa, na, Aa, ca, Pb, nb, cb, diam_b, tol, eps):
     return out, int(sees.size), unconverged
 
 
+def random_points(rng, corners, n=1):
+    """(P, n, 3) uniform random points on triangles ``corners`` (P, 1 or n, 3, 3)."""
+    u = rng.random((corners.shape[0], n, 2))
+    fold = u.sum(axis=-1) > 1.0
+    u[fold] = 1.0 - u[fold]
+    c0, c1, c2 = corners[..., 0, :], corners[..., 1, :], corners[..., 2, :]
+    return c0 + u[..., :1] * (c1 - c0) + u[..., 1:] * (c2 - c0)
+
+
+def kernel_visibility(rng, blocked, Pa, na, Pb, nb, samples, eps):
+    """(P,) the visible share of each pair ``a <- b`` of triangles, weighted by the kernel ``cos cos / r^2``.
+
+    ``samples`` random point pairs per pair of triangles (``random_points``), each
+    weighted by the form factor's kernel, so that the share is the occluded
+    factor over the unoccluded one (an unweighted mean of the rays would make the
+    factor a product of two averages, darker beside an occluder). The ends are
+    lifted ``eps`` along their normals; ``blocked(start (m, 3), end (m, 3)) -> (m,)
+    bool`` casts the segments. NaN where no point pair faces each other.
+
+    Args:
+        Pa, Pb: (P, 3, 3) triangles; na, nb: (P, 3) their unit normals.
+    """
+    x = random_points(rng, Pa[:, None], samples)
+    y = random_points(rng, Pb[:, None], samples)
+    d = y - x
+    r2 = np.sum(d * d, axis=-1)
+    r2 = np.where(r2 > 0.0, r2, np.inf)
+    w = np.clip(np.einsum("psd,pd->ps", d, na), 0.0, None) * np.clip(-np.einsum("psd,pd->ps", d, nb), 0.0, None) / (r2 * r2)
+    ii, ss = np.nonzero(w > 0.0)
+    seen = np.zeros_like(w)
+    seen[ii, ss] = ~blocked(x[ii, ss] + eps * na[ii], y[ii, ss] + eps * nb[ii])
+    total = w.sum(axis=1)
+    return np.where(total > 0.0, (w * seen).sum(axis=1) / np.where(total > 0.0, total, 1.0), np.nan)
+
+
 def _segments_blocked(caster, start, end):
     """Whether a triangle lies on each segment ``start -> end`` ((3, n) component arrays): (n,) bool.
 
@@ -915,12 +971,28 @@ def _segments_blocked(caster, start, end):
     return caster.occluded(start.T, d.T, (1.0 - SHADOW_TMAX_SHRINK) * length)
 
 
-def _apply_visibility(F, P, n, order, samples, patches, backend, progress, N):
+def visibility_samples(F, tol):
+    """(P,) the kernel-weighted samples ``Contour`` gives each partly blocked pair of unoccluded factor ``F`` (P,).
+
+    The visible share ``v`` of ``S`` samples errs by up to ``sqrt(v (1 - v) / S)
+    <= 1 / (2 sqrt(S))``, so the factor by ``F / (2 sqrt(S))``: each pair gets the
+    fewest of ``VISIBILITY_LEVELS`` that bring that within ``tol``, the finest
+    where none does.
+    """
+    out = np.full(F.shape, VISIBILITY_LEVELS[-1])
+    for S in VISIBILITY_LEVELS[::-1]:
+        out = np.where(F / (2.0 * math.sqrt(S)) <= tol, S, out)
+    return out
+
+
+def _apply_visibility(F, P, n, order, samples, patches, backend, progress, N, tol=None):
     """Multiply the upper triangle of ``F`` (sorted order) by each pair's visible fraction; rays cast.
 
     Sample points are kept as (3, s N) component arrays (sample-major), so a
     batch's segment ends are gathered straight into the (3, n) layout the
-    back-ends cast from.
+    back-ends cast from. With ``tol``, the pairs that a segment found blocked
+    are measured again by ``kernel_visibility``, with ``visibility_samples(F, tol)``
+    samples each (``Contour``).
     """
     vertices, faces = patches.mesh()
     eps = shadow_ray_offset(vertices)
@@ -933,7 +1005,7 @@ def _apply_visibility(F, P, n, order, samples, patches, backend, progress, N):
     pair_batch = max(1, _RAY_BATCH // samples)
     k = np.arange(samples)
     rays = 0
-    pending_i, pending_j = [], []
+    pending_i, pending_j, partial = [], [], []
 
     def flush():
         nonlocal rays
@@ -945,8 +1017,11 @@ def _apply_visibility(F, P, n, order, samples, patches, backend, progress, N):
         shift = (order[ii] + order[jj]) % samples  # original indices: independent of the sort
         at_i = (k[:, None] * N + ii[None, :]).reshape(-1)  # (s P,): sample k of pair p at k P + p
         at_j = (((k[:, None] + shift[None, :]) % samples) * N + jj[None, :]).reshape(-1)
-        blocked = _segments_blocked(caster, lifted[:, at_i], lifted[:, at_j])
-        F[ii, jj] *= 1.0 - blocked.reshape(samples, -1).mean(axis=0)
+        blocked = _segments_blocked(caster, lifted[:, at_i], lifted[:, at_j]).reshape(samples, -1)
+        if tol is not None:
+            some = blocked.any(axis=0)
+            partial.append((ii[some], jj[some], F[ii[some], jj[some]]))
+        F[ii, jj] *= 1.0 - blocked.mean(axis=0)
         rays += at_i.size
 
     count = 0
@@ -962,4 +1037,28 @@ def _apply_visibility(F, P, n, order, samples, patches, backend, progress, N):
         if progress is not None:
             progress(N + hi, 2 * N)
     flush()
+    if partial:
+        rays += _measure_partial(F, P, n, [np.concatenate(a) for a in zip(*partial)], tol, caster, eps)
+    return rays
+
+
+def _measure_partial(F, P, n, pairs, tol, caster, eps):
+    """``F[i, j] = F0 kernel_visibility`` for the partly blocked ``pairs = (i, j, F0)``, grouped by sample count; rays cast."""
+    ii, jj, F0 = pairs
+    rng = np.random.default_rng(VISIBILITY_SEED)
+    counts = visibility_samples(F0, tol)
+    rays = 0
+
+    def blocked(start, end):
+        nonlocal rays
+        rays += start.shape[0]
+        return _segments_blocked(caster, np.ascontiguousarray(start.T), np.ascontiguousarray(end.T))
+
+    for S in VISIBILITY_LEVELS:
+        at = np.flatnonzero(counts == S)
+        for lo in range(0, at.size, max(1, _RAY_BATCH // S)):
+            k = at[lo : lo + max(1, _RAY_BATCH // S)]
+            v = kernel_visibility(rng, blocked, P[ii[k]], n[ii[k]], P[jj[k]], n[jj[k]], S, eps)
+            seen = np.isfinite(v)  # no facing point pair drawn: the segments' estimate stands
+            F[ii[k][seen], jj[k][seen]] = F0[k][seen] * v[seen]
     return rays

@@ -97,7 +97,9 @@ from ._form_factors import (
     _contour,
     _evaluate,
     _segments_blocked,
+    kernel_visibility,
     near_factors,
+    random_points,
 )
 from ._patches import Patches, locate, make_patches
 from ._solve import FormFactorOperator, solve
@@ -358,15 +360,6 @@ def _ancestors(parent, leaves, areas):
     return anc_leaf, anc_element, areas[leaves[anc_leaf]] / areas[anc_element]
 
 
-def _random_points(rng, corners, n=1):
-    """(P, n, 3) uniform random points on triangles ``corners`` (P, 1 or n, 3, 3)."""
-    u = rng.random((corners.shape[0], n, 2))
-    fold = u.sum(axis=-1) > 1.0
-    u[fold] = 1.0 - u[fold]
-    c0, c1, c2 = corners[..., 0, :], corners[..., 1, :], corners[..., 2, :]
-    return c0 + u[..., :1] * (c1 - c0) + u[..., 1:] * (c2 - c0)
-
-
 class _Oracle:
     """Evaluates candidate links: their form factors, visibility and error terms (module docstring)."""
 
@@ -396,24 +389,13 @@ class _Oracle:
         return Fk, V
 
     def random_points(self, corners, n=1):
-        return _random_points(self.rng, corners, n)
+        return random_points(self.rng, corners, n)
 
     def kernel_visibility(self, p, q, samples):
         """(P,) the visible share of links ``p <- q``, weighted by the kernel ``cos cos / r^2``: ``samples`` random pairs each."""
         t = self.tree
-        x = self.random_points(t.corners[p][:, None], samples)
-        y = self.random_points(t.corners[q][:, None], samples)
-        d = y - x
-        r2 = np.sum(d * d, axis=-1)
-        r2 = np.where(r2 > 0.0, r2, np.inf)
-        w = np.clip(np.einsum("psd,pd->ps", d, t.normals[p]), 0.0, None) \
-            * np.clip(-np.einsum("psd,pd->ps", d, t.normals[q]), 0.0, None) / (r2 * r2)
-        ii, ss = np.nonzero(w > 0.0)
-        seen = np.zeros_like(w)
-        seen[ii, ss] = ~self.blocked(x[ii, ss] + self.eps_ray * t.normals[p[ii]],
-                                     y[ii, ss] + self.eps_ray * t.normals[q[ii]])
-        total = w.sum(axis=1)
-        return np.where(total > 0.0, (w * seen).sum(axis=1) / np.where(total > 0.0, total, 1.0), np.nan)
+        return kernel_visibility(self.rng, self.blocked, t.corners[p], t.normals[p], t.corners[q], t.normals[q],
+                                 samples, self.eps_ray)
 
 
 def _refine(tree, oracle, p, q, rho, B, bound, min_area, tol_plane, refine=True):
@@ -846,7 +828,7 @@ def gather_links(h: Hierarchy, x, n, kd, B_elements, bound, *, backend="auto", s
         hi = min(lo + (1 << 20), rows.size)
         start = x[rows[lo:hi]] + eps_ray * n[rows[lo:hi]]
         # a random point of the element: its expected visibility is the visible share, hidden parts included
-        end = _random_points(rng, h.corners[els[lo:hi]][:, None])[:, 0] + eps_ray * h.normals[els[lo:hi]]
+        end = random_points(rng, h.corners[els[lo:hi]][:, None])[:, 0] + eps_ray * h.normals[els[lo:hi]]
         blocked[lo:hi] = _segments_blocked(caster, np.ascontiguousarray(start.T), np.ascontiguousarray(end.T))
     keep = ~blocked
     return rows[keep], els[keep], F[keep]
