@@ -37,20 +37,13 @@ def _room_with_a_box(width=16):
     return ds.Scene(camera, shapes, [light])
 
 
-def _hierarchy(scene, **options):
-    kd = np.array([np.asarray(s.material.kd, dtype=np.float64) * np.ones(3) for s in scene.shapes])
-    W = np.zeros_like(kd)
-    names = [s.name for s in scene.shapes]
-    for light in scene.lights:
-        W[names.index(light.shape)] = np.pi * np.asarray(light.intensity) * np.ones(3)
-    return H.build_hierarchy(scene, lambda r: kd[r.shape], lambda r: W[r.shape], **options)
 
 
 @pytest.fixture(scope="module")
 def small():
     """The furnace's room with a coarse hierarchy: a few hundred leaves."""
     scene = _furnace(0.5)
-    return scene, _hierarchy(scene, eps=0.05, elements=400)
+    return scene, H.scene_hierarchy(scene, eps=0.05, elements=400)
 
 
 def _leaves_under(h, e):
@@ -59,22 +52,91 @@ def _leaves_under(h, e):
     return [leaf for c in h.children[e] for leaf in _leaves_under(h, c)]
 
 
+def _by_hand(h, receiver, source, factor):
+    """The operator of links ``receiver <- source``: each leaf under a receiver gathers the source's exposed-area mean."""
+    out = np.zeros((h.count, h.count))
+    weight = h.areas[h.leaves] * np.where(np.isnan(h.exposure), 1.0, h.exposure)
+    for p, q, f in zip(receiver, source, factor):
+        sources = _leaves_under(h, q)
+        w = weight[sources] / weight[sources].sum()
+        for leaf in _leaves_under(h, p):
+            out[leaf, sources] += f * w
+    return out
+
+
 def test_operator_is_its_links_pushed_to_the_leaves_and_pulled_from_them(small):
     _, h = small
     with jax.enable_x64(True):
         op = H.hierarchical_operator(h, jnp.float64)
         dense = np.asarray(op @ jnp.eye(h.count))
         dense_t = np.asarray(op.T @ jnp.eye(h.count))
-    by_hand = np.zeros((h.count, h.count))
-    weight = h.areas[h.leaves] * np.where(np.isnan(h.exposure), 1.0, h.exposure)
-    for p, q, f in zip(h.receiver, h.source, h.factor):
-        sources = _leaves_under(h, q)
-        w = weight[sources] / weight[sources].sum()
-        for leaf in _leaves_under(h, p):
-            by_hand[leaf, sources] += f * w
+    by_hand = _by_hand(h, h.receiver, h.source, h.factor)
     assert h.links > h.count  # a hierarchy, not one link per leaf
     np.testing.assert_allclose(dense, by_hand, rtol=0, atol=1e-15)
     np.testing.assert_allclose(dense_t, by_hand.T, rtol=0, atol=1e-15)
+
+
+def test_regathered_rows_are_each_leaf_centroid_gathering_the_elements(small):
+    """The solve's operator: a wholly exposed leaf's row is its centroid's gather links; in a closed box they sum to 1.
+
+    References: the links expanded by hand (as above); a point inside a closed
+    convex room sees all of it, so its point-to-element factors sum to 1 (exact
+    contour integrals, nothing to block); the other rows are the hierarchy's.
+    """
+    scene, h = small
+    kd = np.full((h.count, 3), 0.5)
+    with jax.enable_x64(True):
+        op = H.regathered_operator(h, kd, h.element_estimate, h.eps * h.b_ref, jnp.float64)
+        dense = np.asarray(op @ jnp.eye(h.count))
+        dense_t = np.asarray(op.T @ jnp.eye(h.count))
+    whole = h.exposure >= 1.0
+    assert whole.all()  # nothing encloses any part of an empty room
+    x = h.corners[h.leaves].mean(axis=1)
+    rows, els, vals = H.gather_links(h, x, h.normals[h.leaves], kd, h.element_estimate, h.eps * h.b_ref)
+    np.testing.assert_allclose(dense, _by_hand(h, h.leaves[rows], els, vals), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(dense_t, dense.T, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(dense.sum(axis=1), 1.0, atol=1e-6)
+
+
+def test_the_gather_is_continuous_across_a_leaf_border_and_into_a_concave_corner(small):
+    """Gathering a smooth field over the elements: the same on both sides of two leaves' shared edge, and towards a corner.
+
+    References: continuity (each side's links are exact point-to-polygon
+    factors, so a border point's value is the limit from either leaf); a point
+    inside a closed room sees all of it (factors summing to 1); at the corner
+    where three walls meet, the value approaches the corner's as the point does
+    (the difference shrinks with the distance, no jump), and is finite there.
+    """
+    from diffshade.radiosity._render import _gather_points
+
+    _, h = small
+    B = (1.0 + h.corners.mean(axis=1) @ np.array([0.3, 0.5, 0.7]))[:, None] * np.ones(3)
+    bound = 1e-3 * h.b_ref  # finer than the hierarchy's own: links down to the leaves near the point
+
+    def gathered(x, normal):
+        rows, els, vals = H.gather_links(h, x, np.tile(normal, (len(x), 1)), np.ones(3), B, bound)
+        E, F = np.zeros(len(x)), np.zeros(len(x))
+        np.add.at(E, rows, vals * B[els, 0])
+        np.add.at(F, rows, vals)
+        return E, F
+
+    back = h.leaves[np.abs(h.normals[h.leaves][:, 2] - 1.0) < 1e-9]  # the wall z = -1, facing +z
+    edges = {}
+    for e in back:
+        for k in range(3):
+            mid = 0.5 * (h.corners[e][k] + h.corners[e][(k + 1) % 3])
+            edges.setdefault(tuple(np.round(mid, 9)), []).append(e)
+    (mid, (e1, e2)), *_ = [(np.array(m), v) for m, v in edges.items() if len(v) == 2]
+    sides = np.stack([mid + 1e-7 * (h.corners[e].mean(axis=0) - mid) for e in (e1, e2)] + [mid])
+    E, F = gathered(sides, [0.0, 0.0, 1.0])
+    np.testing.assert_allclose(F, 1.0, atol=1e-6)
+    np.testing.assert_allclose(E, E[2], rtol=1e-6)
+    toward = np.array([[-1.0 + d, -1.0 + d, -1.0] for d in (0.0, 1e-2, 1e-3)])
+    x = _gather_points(toward, np.tile(h.corners[back[0]].mean(axis=0), (3, 1)), h.roots.vertices)
+    E, F = gathered(x, [0.0, 0.0, 1.0])
+    assert np.isfinite(E).all()
+    np.testing.assert_allclose(F, 1.0, atol=1e-6)
+    assert abs(E[2] - E[0]) < 0.3 * abs(E[1] - E[0])
 
 
 def test_hierarchical_furnace_shows_the_closed_form():
@@ -92,7 +154,7 @@ def test_hierarchical_furnace_shows_the_closed_form():
 
 def test_exposure_finds_the_floor_under_a_box_and_the_box_below_the_floor():
     scene = _room_with_a_box()
-    h = _hierarchy(scene, eps=0.02, elements=3000)
+    h = H.scene_hierarchy(scene, eps=0.02, elements=3000)
     names = [s.name for s in scene.shapes]
     shape = h.roots.shape[h.root[h.leaves]]
     area = h.areas[h.leaves]

@@ -56,21 +56,37 @@ pass re-examines the last one's links with the last solve's ``B`` (links from
 dark sources stay coarse), and solves again. So the hierarchy is refined for
 the reflectances and emission of the scene it is prepared from.
 
-**The solve** is over the leaves (``HierarchicalF``): gathered at each element
-from its links, pushed down to the leaves, pulled up as exposed-area-weighted
-means, ``B_leaf = W + rho * push(links(pull(B)))``: a sparse linear operator,
-never a matrix, solved by Jacobi (``solve`` with a ``FormFactorOperator``)
-and differentiated implicitly like the dense solves. The final gather at each
-pixel sample uses the hierarchy the same way (``gather_links``):
-point-to-element links, refined where a sample's light from an element, or
-its spread over the element's children, could exceed the bound.
+**The solve** is over the leaves. The links give ``HierarchicalF``: gathered
+at each element from its links, pushed down to the leaves, pulled up as
+exposed-area-weighted means, ``push(links(pull(B)))``, a sparse linear
+operator, never a matrix. The passes solve with it. But each link's error is
+bounded while a leaf gathers through a hundred links or more, and beside an
+occluder or in a corner their errors lean the same way (measured on
+Mitsuba's Cornell box: the boxes' faces in their own shadow 19 % off).
 
-**What it does not do well yet** (docs/radiosity.md, measured): each link's
-error is bounded, but a leaf gathers through a hundred links or more, and
-beside an occluder or in a corner their errors lean the same way. On
-Mitsuba's Cornell box the walls come within about 2 % of the path tracer,
-the boxes' faces in their own shadow 5 to 20 % off, where the uniform
-default is within 0.5 % and 1.6 %.
+**Re-gather** (``regathered_operator``). So the renderer's operator gives every
+wholly exposed leaf its own row: its centroid gathers the elements through
+point-to-element links refined by the last pass's radiosities, as a pixel
+sample does (``gather_links``), a collocation at the leaves over the
+hierarchy's elements. A leaf partly or wholly enclosed keeps its row of the
+links (its centroid may be in the enclosed part). ``RegatheredF`` selects the
+rows, ``B_leaf = W + rho * (K @ B)``, solved by Jacobi (``solve`` with a
+``FormFactorOperator``) and differentiated implicitly like the dense solves.
+Measured on the Cornell box: the boxes from 19 % to under 5 %, the walls
+from 2.4 % to under 2 %, for a few seconds more (docs/radiosity.md).
+
+The final gather at each pixel sample uses the hierarchy the same way
+(``gather_links``): point-to-element links, refined where a sample's light
+from an element, or its spread over the element's children, could exceed
+the bound.
+
+**What it does not do well yet** (docs/radiosity.md, measured): every surface
+of the Cornell box comes out 0.5 to 2 % dark of the path tracer, most in
+the red channel, the one with the most interreflected light, where the uniform default is
+within 0.5 % on the walls and 1.6 % on the boxes. A gather link's visibility is
+one ray to a random point of the element, unbiased for the element's visible
+area share but not for its kernel-weighted one; that is the suspect, not
+yet measured.
 
 Neighbours: _patches.py (the roots: the scene's triangles, ``make_patches`` at
 one patch per face), _form_factors.py (``_contour`` and the visibility
@@ -107,8 +123,12 @@ from ._solve import FormFactorOperator, solve
 __all__ = [
     "Hierarchy",
     "HierarchicalF",
+    "RegatheredF",
+    "regathered_operator",
     "SparseGather",
     "build_hierarchy",
+    "scene_hierarchy",
+    "shape_values",
     "gather_links",
     "DEFAULT_EPS",
     "DEFAULT_ELEMENTS",
@@ -283,7 +303,8 @@ class Hierarchy:
         passes: per pass, a dict of its counts (elements, leaves, links, candidates, rays, seconds).
         measured_links: links of the last pass whose visibility was sampled (a blocked oracle ray).
         min_area, eps: the options; b_ref: (3,) the reference radiosity the error is relative to.
-        leaf_estimate: (L, 3) the last pass's radiosities of the leaves (the scene's own reflectances and emission).
+        leaf_estimate: (L, 3) the last pass's radiosities of the leaves (the scene's own reflectances and emission);
+            element_estimate: (E, 3) the same pulled up to every element (what the gathers refine by).
     """
 
     corners: np.ndarray
@@ -309,6 +330,7 @@ class Hierarchy:
     eps: float
     b_ref: np.ndarray
     leaf_estimate: np.ndarray
+    element_estimate: np.ndarray
 
     @property
     def count(self) -> int:
@@ -398,7 +420,7 @@ class _Oracle:
                                  samples, self.eps_ray)
 
 
-def _refine(tree, oracle, p, q, rho, B, bound, min_area, tol_plane, refine=True):
+def _refine(tree, oracle, p, q, rho, B, bound, min_area, tol_plane):
     """Refine candidate links ``p <- q`` until each one's error bound is within ``bound`` (3,) per channel.
 
     ``rho``: (R, 3) per root; ``B``: callable element -> (n, 3) radiosity estimate, or None (pass 0:
@@ -411,7 +433,7 @@ def _refine(tree, oracle, p, q, rho, B, bound, min_area, tol_plane, refine=True)
         Fk, V = oracle.evaluate(p, q)
         FV = Fk * V
         F = FV[:, :_N_ESTIMATE].mean(axis=1)
-        if B is None or not refine:
+        if B is None:
             keep = F > 0.0
             out_p.append(p[keep]), out_q.append(q[keep]), out_f.append(F[keep]), out_m.append(np.zeros(keep.sum(), bool))
             break
@@ -562,6 +584,22 @@ def _estimate(n, leaves, anc, receiver, source, factor, rho_leaf, W_leaf):
         return np.asarray(B), np.asarray(op.pull(B))
 
 
+def shape_values(scene) -> tuple[np.ndarray, np.ndarray]:
+    """``(kd, W)``, each (S, 3): every shape's reflectance and emitted radiosity ``pi L_e`` (its area light's)."""
+    kd = np.array([np.asarray(s.material.kd, dtype=np.float64) * np.ones(3) for s in scene.shapes])
+    W = np.zeros_like(kd)
+    names = [s.name for s in scene.shapes]
+    for light in scene.lights:
+        W[names.index(light.shape)] = np.pi * np.asarray(light.intensity) * np.ones(3)
+    return kd, W
+
+
+def scene_hierarchy(scene, **options) -> Hierarchy:
+    """``build_hierarchy`` for ``scene``'s own reflectances and emission (``shape_values``); ``options`` are its."""
+    kd, W = shape_values(scene)
+    return build_hierarchy(scene, lambda r: kd[r.shape], lambda r: W[r.shape], **options)
+
+
 def build_hierarchy(scene, rho_root, W_root, *, eps=DEFAULT_EPS, elements=DEFAULT_ELEMENTS, passes=DEFAULT_PASSES,
                     backend="auto", progress=None) -> Hierarchy:
     """Elements and links for ``scene`` by link refinement (module docstring).
@@ -657,8 +695,8 @@ def build_hierarchy(scene, rho_root, W_root, *, eps=DEFAULT_EPS, elements=DEFAUL
         new_leaves = np.flatnonzero((tree.view("children")[:, 0] < 0) & np.isnan(exposure))
         exposure[new_leaves] = _exposure(tree, oracle, new_leaves)
     leaves, leaf_of, anc_leaf, anc_element, anc_weight, fac_op = _operator_arrays(tree, *links, exposure)
-    B_leaf, _ = _estimate(tree.n, leaves, (anc_leaf, anc_element, anc_weight), links[0], links[1], fac_op,
-                          rho[tree.root[leaves]], W[tree.root[leaves]])
+    B_leaf, B_element = _estimate(tree.n, leaves, (anc_leaf, anc_element, anc_weight), links[0], links[1], fac_op,
+                                  rho[tree.root[leaves]], W[tree.root[leaves]])
     stats.append({"pass": "contact", "elements": int(tree.n), "leaves": int(leaves.size), "links": int(links[0].size),
                   "candidates": 0, "rays": 0, "measured_links": 0, "ray_seconds": 0.0,
                   "seconds": time.perf_counter() - t0})
@@ -670,7 +708,7 @@ def build_hierarchy(scene, rho_root, W_root, *, eps=DEFAULT_EPS, elements=DEFAUL
         receiver=links[0], source=links[1], factor=fac_op, exposure=exposure[leaves].copy(),
         anc_leaf=anc_leaf, anc_element=anc_element, anc_weight=anc_weight,
         passes=tuple(stats), measured_links=measured_total, min_area=min_area, eps=float(eps), b_ref=np.asarray(b_ref),
-        leaf_estimate=B_leaf,
+        leaf_estimate=B_leaf, element_estimate=B_element,
     )
 
 
@@ -742,9 +780,67 @@ def _operator(n_elements, n_leaves, receiver, source, factor, anc_leaf, anc_elem
 
 
 def hierarchical_operator(h: Hierarchy, dtype) -> HierarchicalF:
-    """The renderer's operator of hierarchy ``h`` in ``dtype``."""
+    """The operator of hierarchy ``h``'s links in ``dtype``."""
     return _operator(h.areas.size, h.count, h.receiver, h.source, h.factor, h.anc_leaf, h.anc_element, h.anc_weight,
                      dtype)
+
+
+class RegatheredF(FormFactorOperator):
+    """Rows of ``gathered`` at the leaves ``mask`` selects, of ``links`` at the others; ``.T`` the adjoint.
+
+    ``pull`` is the hierarchy's (both operators share its elements).
+    """
+
+    gathered: HierarchicalF
+    links: HierarchicalF
+    mask: jnp.ndarray  # (L,) 1.0 where a leaf's row is gathered
+    transposed: bool = eqx.field(static=True, default=False)
+
+    @property
+    def shape(self):
+        return self.links.shape
+
+    @property
+    def dtype(self):
+        return self.links.dtype
+
+    def astype(self, dtype):
+        return dataclasses.replace(self, gathered=self.gathered.astype(dtype), links=self.links.astype(dtype),
+                                   mask=self.mask.astype(dtype))
+
+    @property
+    def T(self):
+        return dataclasses.replace(self, transposed=not self.transposed)
+
+    def entries(self):
+        return jnp.concatenate([self.gathered.entries(), self.links.entries()])
+
+    def pull(self, x):
+        return self.links.pull(x)
+
+    def __matmul__(self, x):
+        m = self.mask[:, None]
+        if not self.transposed:
+            return m * (self.gathered @ x) + (1.0 - m) * (self.links @ x)
+        return self.gathered.T @ (m * x) + self.links.T @ ((1.0 - m) * x)
+
+
+def regathered_operator(h: Hierarchy, kd_leaf, B_elements, bound, dtype, *, backend="auto") -> RegatheredF:
+    """The solve's operator: each wholly exposed leaf's row gathered at its centroid (module docstring, "Re-gather").
+
+    ``kd_leaf`` (L, 3) the leaves' reflectances and ``B_elements`` (E, 3) the
+    last pass's radiosities refine the leaves' gather links as they do a
+    pixel's (``gather_links``, to ``bound``). A leaf partly or wholly enclosed
+    keeps its row of the links (its centroid may lie in the enclosed part).
+    """
+    whole = np.flatnonzero(h.exposure >= 1.0)
+    x = h.corners[h.leaves[whole]].mean(axis=1)
+    rows, els, vals = gather_links(h, x, h.normals[h.leaves[whole]], kd_leaf[whole], B_elements, bound, backend=backend)
+    gathered = _operator(h.areas.size, h.count, h.leaves[whole][rows], els, vals, h.anc_leaf, h.anc_element,
+                         h.anc_weight, dtype)
+    mask = np.zeros(h.count)
+    mask[whole] = 1.0
+    return RegatheredF(gathered, hierarchical_operator(h, dtype), jnp.asarray(mask, dtype))
 
 
 # ----------------------------------------------------------------------------- the final gather

@@ -53,14 +53,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._validate import check_memory, flag, positive_int, shading_dtype
+from .._validate import check_memory, flag, positive_int, positive_number, shading_dtype
 from ..render import RADIOSITY_COUNTS, RADIOSITY_MAX_SUPERSAMPLE, Film, Renderer, cast_floats, render_to_rtol
 from ..render import prepare as prepare_raster
 from ..scene import as_rfilter
 from ..scene import AREA_LIGHTS, Scene
 from ..visibility import GBuffer, gbuffer, scene_geometry, shadow_ray_offset, take_samples
 from ._form_factors import AbstractFormFactorMethod, _newell, as_form_factor_method, form_factor_matrix, gather_factors
-from ._hierarchy import DEFAULT_ELEMENTS, DEFAULT_EPS, SparseGather, build_hierarchy, gather_links, hierarchical_operator
+from ._hierarchy import (DEFAULT_ELEMENTS, DEFAULT_EPS, SparseGather, gather_links, regathered_operator,
+                         scene_hierarchy, shape_values)
 from ._patches import locate, make_patches
 from ._solve import AbstractSolver, as_solver, solve
 
@@ -517,32 +518,27 @@ def _prepare_hierarchical(scene, *, count, size, form_factors, samples, solver, 
     supersample = positive_int(supersample, "supersample", where="radiosity.prepare")
     rfilter = scene.camera.rfilter if rfilter is None else as_rfilter(rfilter, "radiosity.prepare")
     film = Film.whole(rfilter, supersample, scene.camera.height, scene.camera.width)
-    kd_shape = np.array([np.asarray(s.material.kd, dtype=np.float64) * np.ones(3) for s in scene.shapes])
-    W_shape = np.zeros_like(kd_shape)
-    for k, light in enumerate(scene.lights):
-        W_shape[[s.name for s in scene.shapes].index(light.shape)] = np.pi * np.asarray(light.intensity) * np.ones(3)
+    kd_shape, _ = shape_values(scene)
     t0 = time.perf_counter()
-    h = build_hierarchy(scene, lambda r: kd_shape[r.shape], lambda r: W_shape[r.shape], eps=eps, elements=count,
-                        backend=backend, progress=progress)
+    h = scene_hierarchy(scene, eps=eps, elements=count, backend=backend, progress=progress)
+    leaf_shape = h.roots.shape[h.root[h.leaves]]
+    # the leaves' rows gathered at their centroids, refined by the hierarchy's last estimate (pulled up)
+    F = regathered_operator(h, kd_shape[leaf_shape], h.element_estimate, eps * h.b_ref, dtype, backend=backend)
     t1 = time.perf_counter()
     geometry = scene_geometry(scene.shapes)
     gbuf = gbuffer(scene.camera, geometry, supersample=supersample, backend=backend, dtype=dtype)
     front = np.asarray(gbuf.front)
     leaf = h.locate(np.asarray(gbuf.face_id), np.asarray(gbuf.barycentric, dtype=np.float64))
     leaf = np.where(front, leaf, -1)
-    leaf_shape = h.roots.shape[h.root[h.leaves]]
-    F = hierarchical_operator(h, dtype)
     G, direct = None, None
     if gather:
-        # the gather's oracle needs B at every element: the hierarchy's last estimate, pulled up
-        B_est = F.pull(jnp.asarray(h.leaf_estimate, dtype))
-        B_est = np.asarray(B_est, np.float64)
         Hs, Ws = front.shape
         x = np.asarray(gbuf.position, dtype=np.float64)[front]
         n = np.asarray(gbuf.geometric_normal, dtype=np.float64)[front]
-        kd = kd_shape[h.roots.shape[h.root[h.leaves[leaf[front]]]]]
-        x = _gather_points(x, h.corners[h.leaves[leaf[front]]].mean(axis=1), h.roots.vertices)
-        rows, els, vals = gather_links(h, x, n, kd, B_est, eps * h.b_ref, backend=backend)
+        seen = h.leaves[leaf[front]]
+        kd = kd_shape[h.roots.shape[h.root[seen]]]
+        x = _gather_points(x, h.corners[seen].mean(axis=1), h.roots.vertices)
+        rows, els, vals = gather_links(h, x, n, kd, h.element_estimate, eps * h.b_ref, backend=backend)
         sample = np.flatnonzero(front.reshape(-1))[rows]
         G = SparseGather(jnp.asarray(sample, jnp.int32), jnp.asarray(els, jnp.int32), jnp.asarray(vals, dtype),
                          (Hs, Ws))
@@ -574,6 +570,7 @@ def _prepare_hierarchical(scene, *, count, size, form_factors, samples, solver, 
 
 
 def _positive_eps(eps, where):
-    if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not (0.0 < float(eps) < 1.0):
-        raise ValueError(f"{where}: eps must be a number in (0, 1), got {eps!r}")
-    return float(eps)
+    eps = positive_number(eps, "eps", where=where)
+    if eps >= 1.0:
+        raise ValueError(f"{where}: eps must be below 1 (a share of the mean radiosity), got {eps!r}")
+    return eps
