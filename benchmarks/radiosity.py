@@ -280,6 +280,7 @@ def run_config(M, scene, truth, *, count, form_factors="contour", samples=4, res
         "patches": renderer.count,
         "form_factors": form_factors,
         "samples": samples if form_factors == "contour" else None,
+        **({"visibility_tol": method.visibility_tol} if form_factors == "contour" else {}),
         "hemicube_resolution": resolution if form_factors == "hemicube" else None,
         "prepare_s": prepare_s,
         "patches_s": timings.patches,
@@ -335,6 +336,7 @@ def default_row(M, scene, truth, count=None, form_factors="hemicube", **options)
         "patches": renderer.count,
         "form_factors": method.name,
         "samples": getattr(method, "samples", None),
+        **({"visibility_tol": method.visibility_tol} if method.name == "contour" else {}),
         "hemicube_resolution": getattr(method, "resolution", None),
         "prepare_s": prepare_s,
         "unoccluded_s": timings.form_factors,
@@ -594,7 +596,10 @@ def _sci(x):
 def _config_label(r):
     if r["form_factors"] == "hemicube":
         return f"hemicube, {r['hemicube_resolution']} px"
-    return f"contour, {r['samples']} sample{'s' if r['samples'] != 1 else ''}"
+    label = f"contour, {r['samples']} sample{'s' if r['samples'] != 1 else ''}"
+    if "visibility_tol" in r:  # rows from before the kernel-weighted visibility have no such key
+        label += ", segments alone" if r["visibility_tol"] is None else f", kernel samples to {r['visibility_tol']:g}"
+    return label
 
 
 def tables(results: dict) -> dict[str, str]:
@@ -756,11 +761,13 @@ def run(cfg):
         results["default_method"].append(row)
         log(f"  hemicube {res}: gather walls {row['gather']['wall_max']:.2%}, RMSE {row['gather']['rel_rmse']:.2%}, "
             f"{row['total_s']:.1f} s")
-    for samples in cfg["default_samples"]:
-        row = default_row(M, scene, truth, form_factors="contour", samples=samples)
+    contours = [M.rad.Contour(samples=s) for s in cfg["default_samples"]]
+    contours.append(M.rad.Contour(samples=cfg["samples_default"], visibility_tol=None))  # the segments' mean alone
+    for method in contours:
+        row = default_row(M, scene, truth, form_factors=method)
         results["default_method"].append(row)
-        log(f"  contour {samples}: gather walls {row['gather']['wall_max']:.2%}, RMSE {row['gather']['rel_rmse']:.2%}, "
-            f"{row['total_s']:.1f} s")
+        log(f"  {_config_label(row)}: gather walls {row['gather']['wall_max']:.2%}, boxes "
+            f"{row['gather']['box_max']:.2%}, RMSE {row['gather']['rel_rmse']:.2%}, {row['total_s']:.1f} s")
     log(f"== mitsuba-tutorials' cbox.xml layout at the defaults ({cfg['cbox_spp']} spp x 2 reference) ==")
     results["cbox"] = cbox_row(M, cfg["cbox_spp"])
     c = results["cbox"]

@@ -1185,14 +1185,19 @@ def _rad_default_value(path, fmt, **selector):
     return value
 
 
-def _rad_default(R, count=None, form_factors="hemicube", samples=None, resolution=None):
-    """A row of radiosity.json's defaults: the count sweep (``count``), or the form-factor rows at the default count."""
+def _rad_default(R, count=None, form_factors="hemicube", samples=None, resolution=None, segments=False):
+    """A row of radiosity.json's defaults: the count sweep (``count``), or the form-factor rows at the default count.
+
+    ``segments``: the contour row whose visibility is the segments' mean alone (``visibility_tol`` None);
+    otherwise the rows with the kernel-weighted samples (the default).
+    """
     if count is not None:
         rows = [r for r in R["rad"]["default"] if r["count_asked"] == count]
     else:
         rows = [r for r in R["rad"]["default_method"] if r["form_factors"] == form_factors
                 and (samples is None or r["samples"] == samples)
-                and (resolution is None or r["hemicube_resolution"] == resolution)]
+                and (resolution is None or r["hemicube_resolution"] == resolution)
+                and (form_factors != "contour" or (r.get("visibility_tol", 0) is None) == segments)]
     if not rows:
         raise KeyError(f"radiosity.json has no default row for count={count}, {form_factors}, samples={samples}, "
                        f"resolution={resolution}")
@@ -1668,6 +1673,13 @@ VALUES = {
     "rad.contour_gather_rmse_1000": _rad_default_value("gather.rel_rmse", ".1%", form_factors="contour", samples=4),
     "rad.contour1_gather_wall_1000": _rad_default_value("gather.wall_max", ".1%", form_factors="contour", samples=1),
     "rad.contour_total_s_1000": _rad_default_value("total_s", ".1f", form_factors="contour", samples=4),
+    "rad.contour_gather_box_1000": _rad_default_value("gather.box_max", ".1%", form_factors="contour", samples=4),
+    "rad.segments_gather_wall_1000": _rad_default_value("gather.wall_max", ".1%", form_factors="contour", samples=4,
+                                                        segments=True),
+    "rad.segments_gather_box_1000": _rad_default_value("gather.box_max", ".1%", form_factors="contour", samples=4,
+                                                       segments=True),
+    "rad.segments_total_s_1000": _rad_default_value("total_s", ".1f", form_factors="contour", samples=4,
+                                                    segments=True),
     "rad.hemicube_64_gather_wall_1000": _rad_default_value("gather.wall_max", ".1%", resolution=64),
     "rad.hemicube_16_gather_wall_1000": _rad_default_value("gather.wall_max", ".1%", resolution=16),
     # mitsuba-tutorials' cbox.xml layout at the defaults
