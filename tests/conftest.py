@@ -131,6 +131,7 @@ LONGEST_FIRST = (
     "tests/test_raytrace_rtol.py",
     "tests/test_radiosity_hierarchy.py",
     "tests/test_geometry.py",
+    "tests/test_textures.py",
     "tests/test_fits.py",
     "tests/test_film.py",
     "tests/test_form_factors.py",

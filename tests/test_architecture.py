@@ -1,7 +1,7 @@
 """docs/architecture.md against the package: the folders it lists, the way imports point, no private name across packages.
 
 The reference is the document itself: its folder table names every package of
-``diffshade/``, and its import order (scene -> visibility -> shading -> render
+``diffshade/``, and its import order (scene -> visibility -> shading and textures -> render
 and radiosity -> fit, mitsuba, cli; io after visibility; the root modules
 before everything) is checked on every module-level relative import, read with
 ``ast`` (nothing is imported). Function-local imports are exempt from the
@@ -24,7 +24,7 @@ ARCHITECTURE = ROOT / "docs" / "architecture.md"
 #: Position of each package in the import order of docs/architecture.md; "" is the root
 #: modules (_numerics, _lambert, _validate, _xla, color). A module may import, at module
 #: level, only packages whose rank is at most its own.
-RANK = {"": 0, "scene": 1, "visibility": 2, "shading": 3, "io": 3, "render": 4, "radiosity": 4, "raytrace": 4, "fit": 5, "mitsuba": 5, "cli": 6}
+RANK = {"": 0, "scene": 1, "visibility": 2, "shading": 3, "io": 3, "textures": 3, "render": 4, "radiosity": 4, "raytrace": 4, "fit": 5, "mitsuba": 5, "cli": 6}
 
 
 def _packages() -> set:
