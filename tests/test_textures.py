@@ -527,6 +527,11 @@ def test_mapping_gradients_are_finite_at_the_hard_points():
         (lambda: tx.cylindrical_uv(np.zeros(3), (0, 0, 0)), "axis must be a finite nonzero"),
         (lambda: tx.cylindrical_uv(np.zeros(3), length=0.0), "length must be a finite number > 0"),
         (lambda: tx.transform_uv(np.zeros(2), np.eye(2)), "to_uv must have shape"),
+        (lambda: tx.efros_leung(np.zeros((8, 8)), (6, 6), window=4), "efros_leung: window must be odd"),
+        (lambda: tx.efros_leung(np.zeros((8, 8)), (6, 6), window=9), "window 9 is larger than the exemplar 8 x 8"),
+        (lambda: tx.efros_leung(np.full((8, 8), np.nan), (6, 6), window=3), "exemplar holds 64 non-finite values"),
+        (lambda: tx.efros_leung(np.zeros((8, 8)), (6, 6), window=3, method="fast"), "method must be one of"),
+        (lambda: tx.efros_leung(np.zeros((8, 8)), (2, 6), window=3), "shape must be an integer >= 3"),
     ],
 )
 def test_bad_input_names_the_argument(call, message):
@@ -538,3 +543,35 @@ def test_bad_input_names_the_argument(call, message):
 def test_bitmap_raw_must_be_a_bool():
     with pytest.raises(TypeError, match="raw must be True or False"):
         tx.Bitmap(np.zeros((2, 2, 3)), raw="no")
+
+
+def _stripes_exemplar(size=20, noise=0.05):
+    """Vertical stripes two pixels wide (period 4), with a little noise so that matches are not all ties."""
+    x = np.arange(size)
+    return ((x[None, :] // 2) % 2).astype(float)[..., None] * np.ones((size, 1, 1)) + noise * RNG.random((size, size, 1))
+
+
+def test_efros_leung_continues_the_exemplar_structure():
+    """Stripes of period 4: the synthesised texture is stripes of period 4, every row the same, each value the exemplar's.
+
+    Reference: the exemplar's own structure (the model's neighbourhoods are its
+    windows, so a pixel beside a stripe edge can only continue it), and the
+    sampler's rule that each output pixel copies an exemplar pixel.
+    """
+    ex = _stripes_exemplar()
+    out = tx.efros_leung(ex, (14, 14), window=5, seed=1)
+    bars = np.round(out[..., 0])
+    assert np.all(bars == bars[0])  # every row the same
+    assert np.all(bars[0, 4:] == bars[0, :-4]) and not np.all(bars[0, 2:] == bars[0, :-2])  # period 4, not 2
+    assert np.isin(out, ex).all()
+
+
+def test_efros_leung_vectorised_is_the_naive_loop_and_seeded():
+    ex = _stripes_exemplar(16, noise=0.3)
+    fast = tx.efros_leung(ex, (10, 12), window=5, seed=7)
+    np.testing.assert_array_equal(fast, tx.efros_leung(ex, (10, 12), window=5, seed=7, method="naive"))
+    np.testing.assert_array_equal(fast, tx.efros_leung(ex, (10, 12), window=5, seed=7))
+    assert not np.array_equal(fast, tx.efros_leung(ex, (10, 12), window=5, seed=8))
+    calls = []
+    tx.efros_leung(ex[..., 0], (5, 5), window=3, progress=lambda done, total: calls.append((done, total)))
+    assert calls[-1] == (25, 25) and all(a < b for (a, _), (b, _) in zip(calls, calls[1:]))

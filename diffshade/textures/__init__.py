@@ -14,6 +14,9 @@ Three kinds, and the maps that feed them:
 - ``_bitmap.py``: ``Bitmap``, an image looked up as Mitsuba 3's ``bitmap``
   (nearest, bilinear, and trilinear over a mip pyramid; repeat, mirror,
   clamp), whose texels are the parameters a per-texel fit moves.
+- ``_markov.py``: a Markov random field texture synthesised from an exemplar
+  (``efros_leung``: Efros and Leung's non-parametric sampling, seeded, with a
+  vectorised neighbourhood search); numpy, not differentiable.
 
 Nothing here is wired into scenes or shading yet: these are the lookups the
 shading stage will call at each G-buffer point (docs/architecture.md).
@@ -26,6 +29,7 @@ from ._bitmap import (
     mip_sizes as mip_sizes,
     seam_safe_derivatives as seam_safe_derivatives,
 )
+from ._markov import EFROS_LEUNG_METHODS as EFROS_LEUNG_METHODS, efros_leung as efros_leung
 from ._mapping import (
     cylindrical_uv as cylindrical_uv,
     ellipsoid_point as ellipsoid_point,
@@ -68,4 +72,6 @@ __all__ = [
     "wood",
     "GRADIENTS_2D",
     "GRADIENTS_3D",
+    "efros_leung",
+    "EFROS_LEUNG_METHODS",
 ]
