@@ -43,7 +43,8 @@ test: setup
 # Every benchmark, one after another (their timings must not disturb each other), then
 # the docs regenerated from the results and checked against the code they measured.
 BENCHMARKS := shading_accuracy perf_shading raster_speed backend_speed mitsuba_spp fit_vs_mitsuba \
-              fit_accuracy radiosity cold_start mitsuba_agreement film accuracy_on_request default_render raytrace
+              fit_accuracy radiosity cold_start mitsuba_agreement film accuracy_on_request default_render raytrace \
+              textures
 
 bench: setup
 	set -e; for b in $(BENCHMARKS); do echo "== benchmarks/$$b.py"; $(RUN) $(PY) benchmarks/$$b.py; done

@@ -64,6 +64,7 @@ FILES = {
     "rtol": "accuracy_on_request.json",
     "default": "default_render.json",
     "rt": "raytrace.json",
+    "tex": "textures.json",
 }
 
 
@@ -982,6 +983,31 @@ def t_raytrace_bundles(R):
                   "warm [ms]"], rows)
 
 
+# ----------------------------------------------------------------------------------
+# textures.json
+# ----------------------------------------------------------------------------------
+
+
+def t_textures_filtering(R):
+    rows = [[f"`{r['filter']}`", _pct(r["rel_rmse"]), _pct(r["rel_rmse_far"]), _pct(r["rel_rmse_near"]),
+             ms(r["lookup"]["median_ms"]), f"{r['lookups']:,}"] for r in R["tex"]["filtering"]["rows"]]
+    return table(["filter (one lookup a pixel)", "rel. RMSE", "far half", "near half", "lookup [ms]", "lookups"], rows)
+
+
+def t_textures_efros_leung(R):
+    e = R["tex"]["efros_leung"]
+    rows = [[f"`{m}`", sec(e["seconds"][m])] for m in ("naive", "vectorised")]
+    rows.append(["speed-up", f"{e['speedup']:.1f}x"])
+    rows.append(["the same texture", "yes" if e["identical"] else "**no**"])
+    return table([f"Efros-Leung: {e['exemplar']}² exemplar, {e['output']}² texture, window {e['window']}", "seconds"],
+                 rows)
+
+
+def _tex_row(R, filt):
+    (row,) = [r for r in R["tex"]["filtering"]["rows"] if r["filter"] == filt]
+    return row
+
+
 def _perf_checks(R):
     """The per-call checks of perf_shading.json's run (float32 or float64) where they cost the largest share."""
     return max((r["call_checks"] for r in R["perf"]["runs"].values()), key=lambda c: c["share"])
@@ -1326,6 +1352,8 @@ TABLES = {
     "raytrace-cutoff": t_raytrace_cutoff,
     "raytrace-backend": t_raytrace_backend,
     "raytrace-bundles": t_raytrace_bundles,
+    "textures-filtering": t_textures_filtering,
+    "textures-efros-leung": t_textures_efros_leung,
     "default-render-cost": t_default_render_cost,
     "default-render-threshold": t_default_render_threshold,
     "backend-primary": t_backend_primary,
@@ -1484,6 +1512,14 @@ def _ss_level_error(R):
 
 VALUES = {
     # ray tracing
+    "tex.size": lambda R: str(R["tex"]["filtering"]["setup"]["texture"]),
+    "tex.pixels": lambda R: str(R["tex"]["filtering"]["setup"]["pixels"]),
+    "tex.texels_max": lambda R: f"{R['tex']['filtering']['setup']['texels_per_pixel_range'][1]:.0f}",
+    "tex.trilinear_rmse": lambda R: _pct(_tex_row(R, "trilinear")["rel_rmse"]),
+    "tex.bilinear_rmse": lambda R: _pct(_tex_row(R, "bilinear")["rel_rmse"]),
+    "tex.trilinear_far": lambda R: _pct(_tex_row(R, "trilinear")["rel_rmse_far"]),
+    "tex.trilinear_cost": lambda R: f"{_tex_row(R, 'trilinear')['lookup']['median_ms'] / _tex_row(R, 'bilinear')['lookup']['median_ms']:.1f}",
+    "tex.el_speedup": lambda R: f"{R['tex']['efros_leung']['speedup']:.0f}",
     "rt.size": lambda R: "{} x {}".format(*R["rt"]["config"]["size"]),
     "rt.backend_diff": lambda R: short(R["rt"]["backend_rel_diff"]),
     "rt.fit_error": lambda R: short(R["rt"]["fit"]["error"]),
