@@ -374,9 +374,11 @@ def hierarchical_row(M, scene, truth, count, eps=None):
     return {
         "count_asked": count,
         "eps": M.rad.DEFAULT_EPS if eps is None else eps,
-        "elements": renderer.F.n_elements,
+        "elements": renderer.F.links.n_elements,
         "leaves": renderer.count,
-        "links": int(renderer.F.receiver.shape[0]),
+        "links": int(renderer.F.links.receiver.shape[0]),
+        # the solve's own rows of the wholly exposed leaves, gathered at their centroids (``regathered_operator``)
+        "regather_pairs": int(renderer.F.gathered.receiver.shape[0]),
         "gather_pairs": renderer.gather.pairs,
         "prepare_s": prepare_s,
         "hierarchy_s": timings.form_factors,
@@ -637,10 +639,11 @@ def tables(results: dict) -> dict[str, str]:
               f"{_s(c['first_s'])} / {_s(c['second_s'])}"]])
     if results.get("hierarchical"):
         out["radiosity-hierarchical"] = _table(
-            ["count (smallest element)", "eps", "leaves", "elements", "links", "gather pairs", "gather: walls",
-             "gather: boxes", "gather: RMSE", "leaves (flat): walls", "refinement s", "of it rays s",
-             "G-buffer + gather s", "first render s", "total s"],
-            [[r["count_asked"], f"{r['eps']:g}", r["leaves"], r["elements"], r["links"], r["gather_pairs"],
+            ["count (smallest element)", "eps", "leaves", "elements", "links", "re-gather pairs", "gather pairs",
+             "gather: walls", "gather: boxes", "gather: RMSE", "leaves (flat): walls", "refinement + re-gather s",
+             "of it rays s", "G-buffer + gather s", "first render s", "total s"],
+            [[r["count_asked"], f"{r['eps']:g}", r["leaves"], r["elements"], r["links"], r.get("regather_pairs", "–"),
+              r["gather_pairs"],
               _pct(r["gather"]["wall_max"]), _pct(r["gather"]["box_max"]), _pct(r["gather"]["rel_rmse"]),
               _pct(r["flat"]["wall_max"]), _s(r["hierarchy_s"] + r["rays_s"]), _s(r["rays_s"]), _s(r["gbuffer_s"]),
               _s(r["render_first_s"]), _s(r["total_s"])] for r in results["hierarchical"]],
