@@ -430,9 +430,12 @@ def test_partly_hidden_pairs_are_measured_again_where_their_error_enters():
     kernel samples (``F / (2 sqrt(S)) > 1e-3`` for fewer), which bring those
     pairs nearer the truth, and 20000 samples show the estimate unbiased. A
     pair whose 4 segments all pass keeps its unoccluded factor, partly hidden
-    or not: that is what 4 segments cannot see.
+    or not: that is what 4 segments cannot see, and why fewer segments than
+    ``REMEASURE_MIN_SEGMENTS`` are not measured again (the measured pairs would
+    come out lighter while the missed ones stay at 1: biased high).
     """
-    from diffshade.radiosity._form_factors import VISIBILITY_LEVELS, _segments_blocked, kernel_visibility, visibility_samples
+    from diffshade.radiosity._form_factors import (REMEASURE_MIN_SEGMENTS, VISIBILITY_LEVELS, _segments_blocked,
+                                                  kernel_visibility, visibility_samples)
     from diffshade.visibility import ray_backend
 
     a = Mesh(_rect(0, 1, 0, 1, 0.0), [[0, 1, 2], [0, 2, 3]])
@@ -468,6 +471,12 @@ def test_partly_hidden_pairs_are_measured_again_where_their_error_enters():
     assert kernel_error < 0.08 and kernel_error < segment_error, (kernel_error, segment_error)
     # the samples each pair gets: the fewest whose worst-case error F / (2 sqrt(S)) is within 1e-3
     np.testing.assert_array_equal(visibility_samples(np.array([0.001, 0.012, 0.02, 0.5]), 1e-3), [16, 64, 256, 256])
+    assert REMEASURE_MIN_SEGMENTS > 1
+    # with fewer segments than REMEASURE_MIN_SEGMENTS, nothing is measured again: one segment's 0-or-1 mean stays
+    one, info_one = form_factor_matrix(p, method=Contour(samples=1), backend="jax")
+    alone, _ = form_factor_matrix(p, method=Contour(samples=1, visibility_tol=None), backend="jax")
+    np.testing.assert_array_equal(one, alone)
+    assert info_one.rays_cast == n_segments // 4
 
 
 def test_back_facing_pairs_are_zero_in_the_matrix():

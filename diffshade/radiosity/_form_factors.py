@@ -122,6 +122,9 @@ VISIBILITY_LEVELS = (16, 64, 256)
 VISIBILITY_SEED = 0
 #: ``Contour.visibility_tol``'s default: 1e-3 of a factor (3e-4 and 3e-3 measured the same on the Cornell box).
 VISIBILITY_TOL = 1e-3
+#: Fewer segments than this are not measured again (``Contour``'s docstring: the bias of measuring only the pairs
+#: a segment found blocked is ``P(every segment passes) (1 - v)``, up to 1/4 with one segment).
+REMEASURE_MIN_SEGMENTS = 4
 
 #: Pairs whose centroid distance is below ``NEAR_DISTANCE`` times the larger
 #: patch diameter use the adaptive rule (module docstring: the 7-point rule's worst
@@ -724,14 +727,21 @@ class Contour(AbstractFormFactorMethod):
     the rays' mean, which darkens every pair beside an occluder), with the
     fewest samples of ``VISIBILITY_LEVELS`` whose worst-case error on the factor,
     ``F / (2 sqrt(S))``, is within ``visibility_tol`` (``visibility_samples``).
-    Pairs whose segments all pass cost no more rays. Measured on Mitsuba's
-    Cornell box at 1000 patches (docs/radiosity.md): walls 2.2 % -> 1.1 % from
-    the path tracer, for 1-2 s more.
+    Pairs whose segments all pass cost no more rays. That choice has a bias: a
+    partly hidden pair (visible share ``v``) whose segments all happen to pass
+    keeps 1, while one they found blocked gets ``v``, so the expected factor is
+    ``P(all pass) (1 - v)`` too high, ``v (1 - v)`` with one segment (measured:
+    the Cornell box's boxes 29 % bright). Stratified segments make that
+    probability fall fast with their number, so pairs are measured again only
+    from ``REMEASURE_MIN_SEGMENTS`` (4, the default) segments on. Measured on
+    Mitsuba's Cornell box at 1000 patches (docs/radiosity.md): walls 2.2 % ->
+    1.1 % from the path tracer, for 1-2 s more.
 
     Attributes:
         samples: visibility segments per pair (default 4).
         visibility_tol: the factor error each partly blocked pair's samples are
-            chosen for (default ``VISIBILITY_TOL``); None keeps the segments' mean.
+            chosen for (default ``VISIBILITY_TOL``); None, or fewer than
+            ``REMEASURE_MIN_SEGMENTS`` segments, keeps the segments' mean.
         visibility: trace shadow segments (default True; False gives the unoccluded factors).
         tol: absolute accuracy of the near pairs (``MATRIX_TOL``).
         near, far: the rule thresholds, in larger-patch diameters (``NEAR_DISTANCE``, ``FAR_DISTANCE``).
@@ -883,7 +893,8 @@ def _contour_matrix(patches, samples, visibility, backend, tol, near, far, progr
 
     rays = 0
     if visibility:
-        rays = _apply_visibility(F, P, n, order, samples, patches, backend, progress, N, visibility_tol)
+        remeasure = visibility_tol if samples >= REMEASURE_MIN_SEGMENTS else None
+        rays = _apply_visibility(F, P, n, order, samples, patches, backend, progress, N, remeasure)
     t2 = time.perf_counter()
     # reciprocity: F[j, i] = A_i F[i, j] / A_j for i < j (sorted order)
     F += (F * A[:, None]).T / A[:, None]
