@@ -260,6 +260,15 @@ def _info(info):
     }
 
 
+def _remeasure(M, method) -> dict:
+    """A contour row's visibility: its ``visibility_tol``, and whether its pairs are measured again at all
+    (from ``REMEASURE_MIN_SEGMENTS`` segments on)."""
+    from diffshade.radiosity._form_factors import REMEASURE_MIN_SEGMENTS
+
+    return {"visibility_tol": method.visibility_tol,
+            "remeasured": method.visibility_tol is not None and method.samples >= REMEASURE_MIN_SEGMENTS}
+
+
 def run_config(M, scene, truth, *, count, form_factors="contour", samples=4, resolution=64, repeats=2, gather=False):
     """Prepare (patches, form factors, G-buffer), solve directly, compare with the reference: one row.
 
@@ -280,7 +289,7 @@ def run_config(M, scene, truth, *, count, form_factors="contour", samples=4, res
         "patches": renderer.count,
         "form_factors": form_factors,
         "samples": samples if form_factors == "contour" else None,
-        **({"visibility_tol": method.visibility_tol} if form_factors == "contour" else {}),
+        **(_remeasure(M, method) if form_factors == "contour" else {}),
         "hemicube_resolution": resolution if form_factors == "hemicube" else None,
         "prepare_s": prepare_s,
         "patches_s": timings.patches,
@@ -336,7 +345,7 @@ def default_row(M, scene, truth, count=None, form_factors="hemicube", **options)
         "patches": renderer.count,
         "form_factors": method.name,
         "samples": getattr(method, "samples", None),
-        **({"visibility_tol": method.visibility_tol} if method.name == "contour" else {}),
+        **(_remeasure(M, method) if method.name == "contour" else {}),
         "hemicube_resolution": getattr(method, "resolution", None),
         "prepare_s": prepare_s,
         "unoccluded_s": timings.form_factors,
@@ -599,8 +608,8 @@ def _config_label(r):
     if r["form_factors"] == "hemicube":
         return f"hemicube, {r['hemicube_resolution']} px"
     label = f"contour, {r['samples']} sample{'s' if r['samples'] != 1 else ''}"
-    if "visibility_tol" in r:  # rows from before the kernel-weighted visibility have no such key
-        label += ", segments alone" if r["visibility_tol"] is None else f", kernel samples to {r['visibility_tol']:g}"
+    if "remeasured" in r:  # rows from before the kernel-weighted visibility have no such key
+        label += f", kernel samples to {r['visibility_tol']:g}" if r["remeasured"] else ", segments alone"
     return label
 
 

@@ -81,8 +81,8 @@ from an element, or its spread over the element's children, could exceed
 the bound.
 
 **What it does not do well yet** (docs/radiosity.md, measured): every surface
-of the Cornell box comes out 0.5 to 2 % dark of the path tracer, most in
-the red channel, the one with the most interreflected light, where the uniform default is
+of the Cornell box comes out dark of the path tracer, the walls by 0.3 to
+1.8 % and the boxes by 2 to 5 %, most in the red channel, the one with the most interreflected light, where the uniform default is
 within 0.5 % on the walls and 1.6 % on the boxes. A gather link's visibility is
 one ray to a random point of the element, unbiased for the element's visible
 area share but not for its kernel-weighted one; that is the suspect, not
