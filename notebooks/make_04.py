@@ -428,20 +428,23 @@ print(f"largest wall error, empty box:   hemicube {largest(errs_e['hemicube']):.
 
 md(r"""
 With the same patches, contour form factors make every wall of the Cornell box
-darker than the path tracer, where the hemicube's errors are smaller on every
-wall and of either sign. In the empty box, with nothing but the light to hide
+darker than the path tracer (the last lines' means), where the hemicube's errors
+are of either sign. In the empty box, with nothing but the light to hide
 anything, contour's errors shrink to the hemicube's size (the table's last
 columns and its last line). So the darkening comes from occlusion, and from how
-`Contour` treats it: it multiplies a pair's *unoccluded* factor (exact, as
+`Contour` treats it. It multiplies a pair's *unoccluded* factor (exact, as
 section 2 checked) by the *mean* visibility of a few segments between the two
-patches. For
-a partly hidden pair (a floor patch and a wall patch with a box partly between
-them) the near parts of the two patches have both the larger kernel
-$\cos\theta_i \cos\theta_j / \pi r^2$ and the lesser chance of being blocked, so
-kernel and visibility are correlated and the product of their averages
-underestimates $F_{ij}$, the average of their product. Likewise a patch partly
-covered by a box, or partly hidden behind the light that hangs just under the
-ceiling, is treated as uniformly lit and as seeing uniformly. Every bounce loses
+patches. For a partly hidden pair (a floor patch and a wall patch with a box
+partly between them) the near parts of the two patches have both the larger
+kernel $\cos\theta_i \cos\theta_j / \pi r^2$ and the lesser chance of being
+blocked, so kernel and visibility are correlated and the product of their
+averages underestimates $F_{ij}$, the average of their product. So a pair that
+one of its segments found blocked is measured again, with samples weighted by
+that kernel (`Contour.visibility_tol`; without it the walls here are twice as
+far off: docs/radiosity.md). But a partly hidden pair whose few segments all
+pass keeps its unoccluded factor, and a patch partly covered by a box, or partly
+hidden behind the light that hangs just under the ceiling, is treated as
+uniformly lit and as seeing uniformly. Every bounce loses
 a little light, and the losses compound over the bounces. The hemicube is a
 collocation at each patch's centroid: it sees a partly hidden pair as it is from
 there, with no such bias. Its price is reciprocity: its rows are not reciprocal
