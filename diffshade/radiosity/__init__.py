@@ -14,8 +14,9 @@ The energy balance ``B_i = W_i + rho_i sum_j F_ij B_j``, i.e.
   ``Progressive``, ``CG``; their names are shorthands), differentiable by implicit
   differentiation;
 - ``prepare(scene, hierarchical=True)`` is hierarchical radiosity (``_hierarchy.py``):
-  elements in a quadtree per triangle, links between levels, the solve over the
-  leaves through a ``FormFactorOperator`` (``HierarchicalF``);
+  elements in a quadtree per triangle, links between levels (``HierarchicalF``),
+  the solve over the leaves through a ``FormFactorOperator`` whose wholly exposed
+  leaves gather at their centroids (``RegatheredF``);
 - ``prepare(scene)`` does all of the geometry once and returns a renderer of
   ``scene.params`` (``render(scene, method="radiosity")``, ``fit(..., method="radiosity")``).
 
@@ -34,7 +35,7 @@ from ._form_factors import (
     gather_factors,
     point_to_polygon,
 )
-from ._hierarchy import DEFAULT_ELEMENTS, DEFAULT_EPS, HierarchicalF
+from ._hierarchy import DEFAULT_ELEMENTS, DEFAULT_EPS, HierarchicalF, RegatheredF
 from ._patches import DEFAULT_COUNT, Patches, locate, make_patches, vertex_average
 from ._render import KEPT_PILOTS, RadiosityRenderer, RadiosityTimings, prepare, prepare_to_rtol, prepare_with_timings
 from ._solve import CG, AbstractSolver, Direct, FormFactorOperator, GaussSeidel, Jacobi, Progressive, as_solver
@@ -76,6 +77,7 @@ __all__ = [
     "RadiosityTimings",
     "FormFactorOperator",
     "HierarchicalF",
+    "RegatheredF",
     "DEFAULT_EPS",
     "DEFAULT_ELEMENTS",
 ]
