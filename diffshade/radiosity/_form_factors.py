@@ -623,7 +623,7 @@ def gather_factors(x, n, patches: Patches, *, backend: str = "auto"):
         if ii.size == 0:
             continue
         ii += lo
-        blocked = _segments_blocked(caster, np.ascontiguousarray(start_all[ii].T), np.ascontiguousarray(end_all[jj].T))
+        blocked = points_blocked(caster, start_all[ii], end_all[jj])
         G[ii[blocked], jj[blocked]] = 0.0
         rays += int(ii.size)
     return G, rays
@@ -968,6 +968,13 @@ def kernel_visibility(rng, blocked, Pa, na, Pb, nb, samples, eps):
     return np.where(total > 0.0, (w * seen).sum(axis=1) / np.where(total > 0.0, total, 1.0), np.nan)
 
 
+def points_blocked(caster, start, end):
+    """``_segments_blocked`` for segment ends given as rows, ``start`` and ``end`` (m, 3): (m,) bool; none for m = 0."""
+    if start.shape[0] == 0:
+        return np.zeros(0, bool)
+    return _segments_blocked(caster, np.ascontiguousarray(start.T), np.ascontiguousarray(end.T))
+
+
 def _segments_blocked(caster, start, end):
     """Whether a triangle lies on each segment ``start -> end`` ((3, n) component arrays): (n,) bool.
 
@@ -1063,12 +1070,12 @@ def _measure_partial(F, P, n, pairs, tol, caster, eps):
     def blocked(start, end):
         nonlocal rays
         rays += start.shape[0]
-        return _segments_blocked(caster, np.ascontiguousarray(start.T), np.ascontiguousarray(end.T))
+        return points_blocked(caster, start, end)
 
     for S in VISIBILITY_LEVELS:
-        at = np.flatnonzero(counts == S)
-        for lo in range(0, at.size, max(1, _RAY_BATCH // S)):
-            k = at[lo : lo + max(1, _RAY_BATCH // S)]
+        at, batch = np.flatnonzero(counts == S), max(1, _RAY_BATCH // S)
+        for lo in range(0, at.size, batch):
+            k = at[lo : lo + batch]
             v = kernel_visibility(rng, blocked, P[ii[k]], n[ii[k]], P[jj[k]], n[jj[k]], S, eps)
             seen = np.isfinite(v)  # no facing point pair drawn: the segments' estimate stands
             F[ii[k][seen], jj[k][seen]] = F0[k][seen] * v[seen]

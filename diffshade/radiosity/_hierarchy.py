@@ -112,9 +112,9 @@ from ._form_factors import (
     PLANE_EPS,
     _contour,
     _evaluate,
-    _segments_blocked,
     kernel_visibility,
     near_factors,
+    points_blocked,
     random_points,
 )
 from ._patches import Patches, locate, make_patches
@@ -392,10 +392,8 @@ class _Oracle:
 
     def blocked(self, start, end):
         self.rays += start.shape[0]
-        if start.shape[0] == 0:
-            return np.zeros(0, bool)
         t0 = time.perf_counter()
-        out = _segments_blocked(self.caster, np.ascontiguousarray(start.T), np.ascontiguousarray(end.T))
+        out = points_blocked(self.caster, start, end)
         self.seconds += time.perf_counter() - t0
         return out
 
@@ -925,7 +923,7 @@ def gather_links(h: Hierarchy, x, n, kd, B_elements, bound, *, backend="auto", s
         start = x[rows[lo:hi]] + eps_ray * n[rows[lo:hi]]
         # a random point of the element: its expected visibility is the visible share, hidden parts included
         end = random_points(rng, h.corners[els[lo:hi]][:, None])[:, 0] + eps_ray * h.normals[els[lo:hi]]
-        blocked[lo:hi] = _segments_blocked(caster, np.ascontiguousarray(start.T), np.ascontiguousarray(end.T))
+        blocked[lo:hi] = points_blocked(caster, start, end)
     keep = ~blocked
     return rows[keep], els[keep], F[keep]
 

@@ -342,6 +342,7 @@ def prepare_to_rtol(scene: Scene, rtol, *, where: str = "prepare", **options) ->
     image of ``scene.params``; the other ``options`` are ``prepare_with_timings``'s.
     ``render(scene, method="radiosity", rtol=)`` is this renderer's image.
     """
+    rtol = positive_number(rtol, "rtol", where=where)
     if options.get("hierarchical"):
         raise TypeError(f"{where}: rtol= chooses the uniform patches' count; hierarchical radiosity refines by its "
                         "own eps=, so pass one or the other")
